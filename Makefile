@@ -1,0 +1,31 @@
+# The README's two commands: `make run` and `make test`. Each makes .venv if needed.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+OUT    ?= out
+
+.PHONY: run test bench clean
+
+$(BIN)/.installed-run: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[plot]'
+	touch $@
+
+$(BIN)/.installed-test: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[plot,test]'
+	touch $@ $(BIN)/.installed-run
+
+run: $(BIN)/.installed-run
+	$(BIN)/bpc-rt simulate freq --config configs/paper-sim.yaml --out $(OUT)/freq
+
+test: $(BIN)/.installed-test
+	$(BIN)/python -m pytest -q
+
+bench: $(BIN)/.installed-test
+	$(BIN)/python tools/bench_kernel.py --json $(OUT)/bench_kernel.json
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache

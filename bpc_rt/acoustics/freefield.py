@@ -1,0 +1,75 @@
+"""Free-field propagation between point monopoles, as in the paper.
+
+G(f) = exp(-j k r) / r with k = 2 pi f / c, with no 4 pi, so that the paper's
+regularisation beta = 0.9 means what it meant there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["distances", "transfer_matrix", "impulse_responses"]
+
+
+def distances(points: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """Distances between every point and every source.
+
+    Parameters
+    ----------
+    points : (P, 3) ndarray
+    sources : (S, 3) ndarray
+
+    Returns
+    -------
+    r : (P, S) ndarray, float64
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    sources = np.asarray(sources, dtype=np.float64).reshape(-1, 3)
+    r = np.linalg.norm(points[:, None, :] - sources[None, :, :], axis=-1)
+    if (r <= 0.0).any():
+        p, s = np.argwhere(r <= 0.0)[0]
+        raise ValueError(f"point {p} coincides with source {s}: a monopole's field is "
+                         f"infinite at the source")
+    return r
+
+
+def transfer_matrix(points, sources, freqs, c: float) -> np.ndarray:
+    """Transfer functions from every source to every point, at every frequency.
+
+    Parameters
+    ----------
+    points : (P, 3) ndarray
+    sources : (S, 3) ndarray
+    freqs : (F,) ndarray or float, Hz
+    c : float, speed of sound, m/s
+
+    Returns
+    -------
+    G : (F, P, S) ndarray, complex128
+        ``G[f, p, s] = exp(-j 2 pi f r / c) / r``.
+    """
+    r = distances(points, sources)
+    k = 2.0 * np.pi * np.atleast_1d(np.asarray(freqs, dtype=np.float64)) / c
+    return np.exp(-1j * k[:, None, None] * r[None]) / r[None]
+
+
+def impulse_responses(points, sources, *, fs: float, c: float, n_taps: int,
+                      fft_size: int = 8192) -> np.ndarray:
+    """Impulse responses by the paper's method.
+
+    The transfer functions are sampled on the ``fft_size`` bins of a DFT at
+    ``fs`` (0 .. fs, the upper half the conjugate of the lower), brought back
+    to time by an inverse FFT, and the first ``n_taps`` taps are kept.
+
+    Returns
+    -------
+    h : (P, S, n_taps) ndarray, float64
+    """
+    if n_taps > fft_size:
+        raise ValueError(f"n_taps ({n_taps}) must not exceed fft_size ({fft_size})")
+    freqs = np.fft.rfftfreq(fft_size, d=1.0 / fs)
+    H = transfer_matrix(points, sources, freqs, c)          # (F, P, S)
+    if fft_size % 2 == 0:
+        H[-1] = H[-1].real  # the Nyquist bin of a real signal is real
+    h = np.fft.irfft(H, n=fft_size, axis=0)[:n_taps]        # (n_taps, P, S)
+    return np.ascontiguousarray(np.moveaxis(h, 0, -1))

@@ -1,0 +1,95 @@
+"""The command line: ``bpc-rt SUBCOMMAND ...``; ``main(argv=None) -> int``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from pathlib import Path
+
+from . import __version__
+from .errors import BpcError
+
+PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+def _cmd_config_validate(args) -> int:
+    from .config import load_config
+    load_config(args.file)
+    print("ok")
+    return 0
+
+
+def _cmd_simulate_freq(args) -> int:
+    from .config import load_config
+    from .modes.simulate_freq import run_freq_study, summary_table, write_freq_outputs
+    cfg = load_config(args.config)
+    res = run_freq_study(cfg, beta=args.beta, fmin=args.fmin, fmax=args.fmax,
+                         fstep=args.fstep, progress=True)
+    paths = write_freq_outputs(res, args.out)
+    g = res.geometry
+    print(f"frequency-domain BPC: {g.n_mics} mics on r = {g.sphere_radius:g} m, "
+          f"{g.n_sources} sources, {len(g.observation)} interior points, "
+          f"beta = {res.beta:g}, c = {res.speed_of_sound:g} m/s, "
+          f"{len(res.frequency_hz)} frequencies in {res.seconds:.2f} s")
+    eig = ", ".join(f"{f:.1f}" for f in res.eigenfrequencies_hz[:6])
+    print(f"Dirichlet eigenfrequencies (Hz): {eig or 'none in range'}")
+    print(summary_table(res))
+    for p in paths.values():
+        print(f"wrote {p}")
+    if "png" not in paths:
+        print("no plot: matplotlib is not installed (pip install 'bpc-rt[plot]')",
+              file=sys.stderr)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="bpc-rt",
+        description="Real-time multichannel Boundary Pressure Control (FXLMS).")
+    p.add_argument("--version", action="version", version=f"bpc-rt {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="show tracebacks on errors")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    pc = sub.add_parser("config", help="configuration files")
+    csub = pc.add_subparsers(dest="config_command", metavar="ACTION")
+    pv = csub.add_parser("validate", help="check a YAML file; print ok or every error")
+    pv.add_argument("file")
+    pv.set_defaults(func=_cmd_config_validate)
+
+    ps = sub.add_parser("simulate", help="the paper's simulation studies")
+    ssub = ps.add_subparsers(dest="simulate_command", metavar="STUDY")
+    pf = ssub.add_parser("freq", help="frequency-domain optimal control (paper section 3.2)")
+    pf.add_argument("--config", required=True, help="YAML configuration")
+    pf.add_argument("--beta", type=float, help="regularisation (overrides simulate.freq.beta)")
+    pf.add_argument("--fmin", type=float, help="Hz")
+    pf.add_argument("--fmax", type=float, help="Hz")
+    pf.add_argument("--fstep", type=float, help="Hz")
+    pf.add_argument("--out", required=True, help="output folder for freq.json and freq.png")
+    pf.set_defaults(func=_cmd_simulate_freq)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        sub = {"config": "config", "simulate": "simulate"}.get(args.command)
+        if sub:
+            parser.parse_args([sub, "--help"])
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except BpcError as exc:
+        if args.verbose:
+            traceback.print_exc()
+        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

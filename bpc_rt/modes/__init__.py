@@ -1,0 +1,1 @@
+"""The run modes: each takes a validated Config and does one job."""
