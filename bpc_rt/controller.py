@@ -1,0 +1,707 @@
+"""The leaky multichannel FXLMS controller: the Python face of :mod:`bpc_rt.kernels`.
+
+>>> ctl = FxlmsController(g_hat, n_taps=90, step=1e-3, leakage=1e-4,
+...                       groups=[(range(16), range(16)), (range(16, 30), range(16, 30))])
+>>> ctl.warm_up()                 # compile before the stream opens
+>>> y = np.empty((30, 32))
+>>> ctl.process(x, e, out=y)      # real-time path: allocates nothing
+
+The algorithm and its two variants are documented in :mod:`bpc_rt.kernels.fxlms`.
+All checks happen here; the kernels trust what they are given.
+
+``parallel=True`` splits the work into one share per thread (whole groups, or
+ranges of a group's sources, balanced by cost). The calling thread runs the
+first share; each other share has a worker thread that spins, GIL released,
+on the block sequence number and so starts within a microsecond. A worker
+that has seen no block for ``spin_s`` sleeps, and the next block wakes it
+(slow; milliseconds in a VM). numba's own thread pool is not used: its
+threads sleep between blocks and took milliseconds to wake here.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import weakref
+
+import numpy as np
+
+from .errors import BpcError, ConfigError, PathModelError
+from .kernels import fxlms_block, par_block, par_end, par_wait, pause_loop, worker_loop
+
+__all__ = ["FxlmsController", "BlockError", "warm_up", "working_set_bytes"]
+
+_DTYPES = {"float64": np.float64, "float32": np.float32}
+
+
+class BlockError(BpcError, ValueError):
+    """A block handed to :meth:`FxlmsController.process` does not fit the controller."""
+
+
+def _aligned_zeros(shape, dtype, align=64):
+    """Zeros whose data starts on an ``align``-byte boundary (the kernels' rows need it)."""
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape, dtype=np.int64))
+    buf = np.zeros(n * dtype.itemsize + align, np.uint8)
+    off = (-buf.ctypes.data) % align
+    return buf[off:off + n * dtype.itemsize].view(dtype).reshape(shape)
+
+
+def _ceil(n, m):
+    return -(-int(n) // int(m)) * int(m)
+
+
+def _index_list(v, n, what):
+    """A list of distinct ints in [0, n) from any iterable of integers."""
+    try:
+        arr = np.asarray(list(v))
+    except TypeError:
+        raise ConfigError(f"{what}: expected a list of indices, got {type(v).__name__}") from None
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        if not (np.issubdtype(arr.dtype, np.floating) and np.all(arr == np.round(arr))):
+            raise ConfigError(f"{what}: indices must be integers, got {arr.tolist()!r}")
+    arr = arr.astype(np.int64).ravel()
+    bad = arr[(arr < 0) | (arr >= n)]
+    if bad.size:
+        raise ConfigError(f"{what}: index {int(bad[0])} out of range 0..{n - 1}")
+    if np.unique(arr).size != arr.size:
+        vals, counts = np.unique(arr, return_counts=True)
+        raise ConfigError(f"{what}: index {int(vals[counts > 1][0])} listed twice")
+    return [int(i) for i in arr]
+
+
+def _check_groups(groups, n_mics, n_src):
+    """Validate groups; returns a list of (mics, sources) lists of ints."""
+    if groups is None:
+        return [(list(range(n_mics)), list(range(n_src)))]
+    try:
+        groups = list(groups)
+    except TypeError:
+        raise ConfigError("groups: expected a list of (mic indices, source indices)") from None
+    if not groups:
+        raise ConfigError("groups: empty list (use None for one group of everything)")
+    out = []
+    mic_owner, src_owner = {}, {}
+    for g, item in enumerate(groups):
+        try:
+            mics, srcs = item
+        except (TypeError, ValueError):
+            raise ConfigError(f"groups[{g}]: expected a pair (mic indices, source indices)") \
+                from None
+        mics = _index_list(mics, n_mics, f"groups[{g}] mics")
+        srcs = _index_list(srcs, n_src, f"groups[{g}] sources")
+        if not srcs:
+            raise ConfigError(f"groups[{g}]: has no sources")
+        if not mics:
+            raise ConfigError(f"groups[{g}]: has no mics (its sources could never adapt)")
+        for m in mics:
+            if m in mic_owner:
+                raise ConfigError(f"groups overlap: mic {m} is in groups[{mic_owner[m]}] "
+                                  f"and groups[{g}]")
+            mic_owner[m] = g
+        for j in srcs:
+            if j in src_owner:
+                raise ConfigError(f"groups overlap: source {j} is in groups[{src_owner[j]}] "
+                                  f"and groups[{g}]")
+            src_owner[j] = g
+        out.append((mics, srcs))
+    missing = [j for j in range(n_src) if j not in src_owner]
+    if missing:
+        raise ConfigError(f"groups: source {missing[0]} is in no group "
+                          f"({len(missing)} source(s) unassigned)")
+    return out
+
+
+def _row_passes(n_mics):
+    """Rows streamed and passes over a weight row per sample in the update.
+
+    A fused 8/4/1-row first pass, then 8 rows a pass; a remainder of 2-7 rows
+    is padded to a 4- or 8-row pass (see ``axpy_rows``).
+    """
+    first = 8 if n_mics >= 8 else 4 if n_mics >= 4 else 1
+    full, rem = divmod(n_mics - first, 8)
+    last = 0 if rem == 0 else 1 if rem == 1 else 4 if rem <= 4 else 8
+    return first + 8 * full + last, 1 + full + (rem > 0)
+
+
+def _source_cost(n_mics, n_path, n_taps):
+    """Relative time of one source of a group of ``n_mics`` mics, per sample.
+
+    Filtered reference: ``n_mics * I``; update: the rows streamed plus the
+    weight row's loads and stores, twice per pass, and a fixed cost per sample.
+    """
+    rows, passes = _row_passes(n_mics)
+    return n_mics * n_path + (rows + 2 * passes + 4) * (n_taps + 8)
+
+
+def _partition(groups, n_threads, split_groups, n_path=1, n_taps=1):
+    """Split the work into tasks and give each thread a list of tasks.
+
+    A task is a contiguous range of one group's sources. With ``split_groups``
+    a group may be cut between threads (its sources' updates are independent),
+    at the source that best balances :func:`_source_cost`; otherwise whole
+    groups are dealt out, largest first.
+
+    Returns
+    -------
+    tasks : list of (group, first source position, number of sources)
+    order : list of lists of task indices, one per thread
+    """
+    if n_threads <= 1:
+        return [(g, 0, len(s)) for g, (_, s) in enumerate(groups)], [list(range(len(groups)))]
+    cost = [_source_cost(len(m), n_path, n_taps) for m, _ in groups]
+    if not split_groups:
+        order = [[] for _ in range(n_threads)]
+        load = [0] * n_threads
+        for g in sorted(range(len(groups)), key=lambda i: -cost[i] * len(groups[i][1])):
+            th = int(np.argmin(load))
+            order[th].append(g)
+            load[th] += cost[g] * len(groups[g][1])
+        return [(g, 0, len(s)) for g, (_, s) in enumerate(groups)], [o for o in order if o]
+    seq = [(g, p, cost[g]) for g, (m, s) in enumerate(groups) for p in range(len(s))]
+    total = sum(c for _, _, c in seq)
+    bounds, acc, th = [], 0, 1
+    for i, (_, _, c) in enumerate(seq):
+        before = acc
+        acc += c
+        if th < n_threads and acc >= total * th / n_threads:
+            # cut before or after this source, whichever is closer to the target
+            cut = i + 1 if acc - total * th / n_threads <= total * th / n_threads - before else i
+            if cut > (bounds[-1] if bounds else 0):
+                bounds.append(cut)
+                th += 1
+    edges = [0] + bounds + [len(seq)]
+    tasks, order = [], []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        mine = []
+        i = a
+        while i < b:
+            g = seq[i][0]
+            k = i
+            while k < b and seq[k][0] == g:
+                k += 1
+            mine.append(len(tasks))
+            tasks.append((g, seq[i][1], k - i))
+            i = k
+        if mine:
+            order.append(mine)
+    return tasks, order
+
+
+def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_block):
+    """Sizes of every array of the controller (no allocation)."""
+    it = np.dtype(dtype).itemsize
+    lanes = 64 // it
+    ip = _ceil(n_path, 8)
+    lp = _ceil(n_taps, 2 * lanes)
+    h0 = lp - 1 + _ceil(max(ip - lp, 0), lanes)
+    cols, c = [], 0
+    for g, _, ns in tasks:
+        cols.append(c)
+        c += _ceil(ns * len(groups[g][0]), lanes)
+    ncol = max(c, lanes)
+    # per-task blocks of the model and of the scratch, each starting on 64 bytes
+    gt0, r0 = [], []
+    for t in range(len(tasks)):
+        nc = (cols[t + 1] if t + 1 < len(cols) else c) - cols[t]
+        gt0.append(ip * cols[t])
+        r0.append(n_refs * max_block * cols[t])
+        assert nc % lanes == 0
+    tr = _ceil(lp + max_block + lanes, lanes)
+    mmax = max(len(m) for m, _ in groups)
+    shapes = {
+        "xh": (n_refs, _ceil(h0 + max_block + lanes, lanes)),
+        "gt": (ip * ncol,),
+        "rout": (n_refs * max_block * ncol,),
+        "rh": (ncol, n_refs, tr),
+        "w": (n_src, n_refs, lp + 2 * lanes),
+        "sh": (len(groups), tr),
+        "cbuf": (len(tasks), max_block * mmax),
+        "lamb": (len(tasks), max_block),
+    }
+    nbytes = {k: int(np.prod(v)) * it for k, v in shapes.items()}
+    return dict(ip=ip, lp=lp, h0=h0, lanes=lanes, cols=cols, gt0=gt0, rout0=r0,
+                shapes=shapes, nbytes=nbytes)
+
+
+def _l2_bytes():
+    try:
+        with open("/sys/devices/system/cpu/cpu0/cache/index2/size") as f:
+            s = f.read().strip()
+        mult = {"K": 1024, "M": 1024 ** 2}.get(s[-1], 1)
+        return int(s.rstrip("KM")) * mult
+    except (OSError, ValueError):
+        return 1 << 20
+
+
+def working_set_bytes(n_mics, n_sources, n_path, n_taps, *, groups=None, n_refs=1,
+                      dtype="float64", max_block=256):
+    """Bytes of the arrays a controller of this size touches per block.
+
+    Parameters
+    ----------
+    n_mics, n_sources, n_path, n_taps : int
+        M, J, I, L.
+    groups : list of (mic indices, source indices), optional
+    n_refs : int
+    dtype : {"float64", "float32"}
+    max_block : int
+
+    Returns
+    -------
+    nbytes : int
+    """
+    groups = _check_groups(groups, n_mics, n_sources)
+    tasks, _ = _partition(groups, 1, True)
+    lay = _layout(n_mics, n_sources, n_refs, n_path, n_taps, groups, tasks,
+                  _DTYPES[dtype], max_block)
+    return sum(lay["nbytes"].values())
+
+
+_PAUSE_NS = []
+
+
+def _pause_ns():
+    """Duration of one spin-loop ``pause``, measured once (ns)."""
+    if not _PAUSE_NS:
+        pause_loop(10)
+        n = 200_000
+        t = time.perf_counter()
+        pause_loop(n)
+        _PAUSE_NS.append(max((time.perf_counter() - t) / n * 1e9, 0.5))
+    return _PAUSE_NS[0]
+
+
+class _Pool:
+    """Worker threads of a parallel controller (no reference to the controller).
+
+    Each worker runs :func:`bpc_rt.kernels.worker_loop` (nogil): it spins on the
+    block sequence number for ``spin_s`` after its last block, then sleeps on
+    a condition until the caller wakes it (the slow path, taken only after an
+    idle spell). The caller's own wait is bounded too, so a sleeping worker is
+    always woken.
+    """
+
+    def __init__(self, n_workers, args, spin_s):
+        self.ctrl = np.zeros(8 * (n_workers + 1), np.int64)
+        self.args = args
+        self.n_workers = n_workers
+        per = _pause_ns()
+        self.spins = max(1000, int(spin_s * 1e9 / per))
+        self.wait_spins = max(1000, int(2e-3 * 1e9 / per))     # caller: 2 ms, then wake
+        self.cond = threading.Condition()
+        self.closing = False
+        self.ready = threading.Event()
+        self.n_ready = 0
+        self.threads = [threading.Thread(target=self._run, args=(w,), daemon=True,
+                                         name=f"bpc-fxlms-{w + 1}") for w in range(n_workers)]
+        for t in self.threads:
+            t.start()
+
+    def _run(self, w):
+        stop = self.ctrl.copy()
+        stop[0] = -1
+        worker_loop(w, stop, 1, *self.args)          # compile or load before the first block
+        with self.cond:
+            self.n_ready += 1
+            if self.n_ready == self.n_workers:
+                self.ready.set()
+        ctrl = self.ctrl
+        done = 8 * (w + 1)
+        while not self.closing:
+            if worker_loop(w, ctrl, self.spins, *self.args) == 0:
+                return
+            with self.cond:
+                while ctrl[0] == ctrl[done] and not self.closing:
+                    self.cond.wait(0.5)
+
+    def wake(self):
+        with self.cond:
+            self.cond.notify_all()
+
+    def finish(self, timeout=10.0):
+        """Slow path of a block: wake the workers and wait for them."""
+        deadline = time.monotonic() + timeout
+        while not par_wait(self.ctrl, self.n_workers, self.wait_spins):
+            self.wake()
+            if time.monotonic() > deadline or not all(t.is_alive() for t in self.threads):
+                raise BpcError("parallel FXLMS: a worker thread did not finish the block")
+
+    def close(self):
+        self.closing = True
+        self.ctrl[0] = -1
+        self.wake()
+        for t in self.threads:
+            if t is not threading.current_thread():
+                t.join(timeout=5.0)
+
+
+class FxlmsController:
+    """Leaky multichannel filtered-x LMS controller, block-diagonal by groups.
+
+    Parameters
+    ----------
+    g_hat : (M, J, I) array_like
+        Secondary-path model, time last.
+    n_taps : int
+        L, the length of each control filter.
+    step : float
+        alpha, the step size (``>= 0``); normalised, the step before division.
+    leakage : float
+        beta' (``>= 0``); per sample the weights leak by ``1 - step * leakage``.
+    groups : list of (mic indices, source indices), optional
+        Block-diagonal sub-controllers. ``None`` is one group of everything
+        (full coupling). Groups may not share mics or sources; every source must
+        be in a group; a mic in no group is ignored.
+    n_refs : int
+        K, the number of reference signals.
+    normalized : bool
+        Divide the step by ``eps +`` the group's filtered-reference power
+        ``sum_{(m,j) in g, k, l<L} R[m,j,k](n-l)**2`` at the current sample.
+    dtype : {"float64", "float32", "auto"}
+        State and arithmetic precision. ``"auto"`` takes float32 when the
+        float64 working set would not fit the per-core L2 cache.
+    variant : {"sample", "block"}, keyword-only
+        ``"sample"``: the paper's sample-by-sample update. ``"block"``: weights
+        frozen over the block and one summed update per block (a different,
+        cheaper algorithm for high sampling rates).
+    parallel : bool, keyword-only
+        Run the work on several cores: the calling thread and ``n_threads - 1``
+        spinning worker threads (see the module docstring). Groups, and within
+        a group ranges of sources, are independent but for the shared
+        reference; with ``normalized`` a group is never split (its power is one
+        sum).
+    max_block : int, keyword-only
+        Longest block :meth:`process` accepts (buffers are sized for it).
+    eps : float, keyword-only
+        Regulariser of the normalised step (``> 0``).
+    n_threads : int, optional, keyword-only
+        Threads for ``parallel`` (default: the CPUs this process may use).
+    spin_s : float, keyword-only
+        With ``parallel``: how long a worker thread keeps spinning for the next
+        block before it sleeps (a sleeping worker costs a wake-up, which can
+        take milliseconds in a VM). Keep it above the block period.
+
+    Attributes
+    ----------
+    dtype : numpy.dtype
+        float64 or float32 (also after ``dtype="auto"``).
+    n_mics, n_sources, n_refs, n_path, n_taps : int
+        M, J, K, I, L.
+    groups : list of (list of int, list of int)
+        The validated groups.
+    n_threads : int
+        Threads a block runs on (1 unless ``parallel``).
+    step, leakage, eps, variant, normalized, parallel, max_block, spin_s
+        As given.
+    """
+
+    def __init__(self, g_hat, n_taps, step, leakage, groups=None, n_refs=1, normalized=False,
+                 dtype="float64", *, variant="sample", parallel=False, max_block=256,
+                 eps=1e-6, n_threads=None, spin_s=0.25):
+        g = self._check_model(g_hat)
+        self.n_mics, self.n_sources, self.n_path = (int(s) for s in g.shape)
+        self.n_taps = self._check_int(n_taps, "n_taps", 1)
+        self.n_refs = self._check_int(n_refs, "n_refs", 1)
+        self.max_block = self._check_int(max_block, "max_block", 1)
+        self.step = self._check_float(step, "step", 0.0, False)
+        self.leakage = self._check_float(leakage, "leakage", 0.0, False)
+        self.eps = self._check_float(eps, "eps", 0.0, True)
+        if variant not in ("sample", "block"):
+            raise ConfigError(f"variant: expected 'sample' or 'block', got {variant!r}")
+        self.variant = variant
+        self.normalized = bool(normalized)
+        self.parallel = bool(parallel)
+        self.groups = _check_groups(groups, self.n_mics, self.n_sources)
+        if dtype == "auto":
+            big = working_set_bytes(self.n_mics, self.n_sources, self.n_path, self.n_taps,
+                                    groups=self.groups, n_refs=self.n_refs, dtype="float64",
+                                    max_block=self.max_block)
+            dtype = "float32" if big > _l2_bytes() else "float64"
+        try:
+            name = np.dtype(dtype).name
+        except TypeError:
+            name = None
+        if name not in _DTYPES:
+            raise ConfigError(f"dtype: expected 'float64', 'float32' or 'auto', got {dtype!r}")
+        self.dtype = np.dtype(_DTYPES[name])
+        self.spin_s = self._check_float(spin_s, "spin_s", 0.0, False)
+        if n_threads is None:
+            n_threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+                else (os.cpu_count() or 1)
+        self.n_threads = self._check_int(n_threads, "n_threads", 1) if self.parallel else 1
+        tasks, order = _partition(self.groups, self.n_threads, not self.normalized,
+                                  self.n_path, self.n_taps)
+        self._g64 = g
+        self._build(tasks, order)
+        self.n_threads = len(order)
+
+    # ---------------------------------------------------------------- checks
+    @staticmethod
+    def _check_model(g_hat):
+        if np.iscomplexobj(g_hat):
+            raise PathModelError("g_hat: complex values (expected a real impulse response)")
+        try:
+            g = np.asarray(g_hat, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise PathModelError("g_hat: not a numeric array") from None
+        if g.ndim != 3:
+            raise PathModelError(f"g_hat: expected shape (M, J, I), got {g.ndim} dimension(s) "
+                                 f"{g.shape}")
+        if min(g.shape) < 1:
+            raise PathModelError(f"g_hat: empty dimension in shape (M, J, I) = {g.shape}")
+        if not np.all(np.isfinite(g)):
+            bad = np.argwhere(~np.isfinite(g))[0]
+            raise PathModelError(f"g_hat: non-finite value {g[tuple(bad)]} at "
+                                 f"[m={bad[0]}, j={bad[1]}, i={bad[2]}]")
+        return np.ascontiguousarray(g)
+
+    @staticmethod
+    def _check_int(v, name, lo):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise ConfigError(f"{name}: expected an integer, got {v!r}")
+        if v < lo:
+            raise ConfigError(f"{name}: must be >= {lo}, got {v}")
+        return int(v)
+
+    @staticmethod
+    def _check_float(v, name, lo, strict):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}: expected a number, got {v!r}") from None
+        if not np.isfinite(f) or f < lo or (strict and f == lo):
+            rel = ">" if strict else ">="
+            raise ConfigError(f"{name}: must be finite and {rel} {lo:g}, got {v!r}")
+        return f
+
+    # ---------------------------------------------------------------- layout
+    def _build(self, tasks, order):
+        dt = self.dtype
+        lay = _layout(self.n_mics, self.n_sources, self.n_refs, self.n_path, self.n_taps,
+                      self.groups, tasks, dt, self.max_block)
+        self._lay = lay
+        self._ip, self._lp, self._h0 = lay["ip"], lay["lp"], lay["h0"]
+        a = {k: _aligned_zeros(s, dt) for k, s in lay["shapes"].items()}
+        srcs, mics, mic_off, trows = [], [], [], []
+        for mg, _ in self.groups:
+            mic_off.append(len(mics))
+            mics.extend(mg)
+        for t, (g, first, ns) in enumerate(tasks):
+            mg, sg = self.groups[g]
+            nc = _ceil(ns * len(mg), 64 // dt.itemsize)
+            trows.append([g, len(srcs), ns, mic_off[g], len(mg), lay["cols"][t], nc,
+                          lay["gt0"][t], lay["rout0"][t], 0])
+            gtt = a["gt"][lay["gt0"][t]:lay["gt0"][t] + self._ip * nc].reshape(self._ip, nc)
+            for jl in range(ns):
+                j = sg[first + jl]
+                srcs.append(j)
+                for ml, m in enumerate(mg):
+                    gtt[self._ip - self.n_path:, jl * len(mg) + ml] = self._g64[m, j, ::-1]
+        self._tasks = np.array(trows, np.int64).reshape(len(tasks), 10)
+        self._srcs = np.array(srcs, np.int64)
+        self._mics = np.array(mics, np.int64)
+        nslot = max(len(o) for o in order)
+        self._order = np.full((len(order), nslot), -1, np.int64)
+        for th, o in enumerate(order):
+            self._order[th, :len(o)] = o
+        self._par = np.array([self.step, self.leakage, self.eps, 0.0, 1.0], dt)
+        self._ipar = np.array([self.n_taps, int(self.normalized), int(self.variant == "block"),
+                               self._h0, self._ip], np.int64)
+        self._a = a
+        self._stage_x = np.zeros(self.n_refs * self.max_block, dt)
+        self._stage_e = np.zeros(self.n_mics * self.max_block, dt)
+        self._stage_y = np.zeros(self.n_sources * self.max_block, dt)
+        self._args = (a["xh"], a["gt"], a["rout"], a["rh"], a["w"], a["sh"], a["cbuf"],
+                      a["lamb"], self._tasks, self._srcs, self._mics, self._par, self._ipar)
+        self._pool = None
+        if self._order.shape[0] > 1:
+            # the threads' staging: rows padded to 64 bytes so no two threads share a line
+            bp = _ceil(self.max_block, 64 // dt.itemsize)
+            self._sx = _aligned_zeros((self.n_refs, bp), dt)
+            self._se = _aligned_zeros((self.n_mics, bp), dt)
+            self._sy = _aligned_zeros((self.n_sources, bp), dt)
+            self._pargs = (self._sx, self._se, self._sy) + self._args[:11] + (
+                self._order, self._par, self._ipar)
+            self._pool = _Pool(self._order.shape[0] - 1, self._pargs, self.spin_s)
+            self._finalizer = weakref.finalize(self, self._pool.close)
+            # compile (or load) the slow-path kernels now, not in the first slow block
+            par_wait(self._pool.ctrl, self._pool.n_workers, 0)
+            par_end(0, self._sy, self._sy, a["xh"], self._ipar)
+
+    # ---------------------------------------------------------------- public
+    @property
+    def state_bytes(self):
+        """Bytes of every array the per-block path touches (state, model, scratch).
+
+        See :attr:`memory` for the split; the adaptive state proper is
+        ``memory["state"]``.
+        """
+        return int(sum(self._lay["nbytes"].values()))
+
+    @property
+    def memory(self):
+        """Bytes by role: ``state`` (histories, weights), ``model`` (G_hat), ``scratch``."""
+        nb = self._lay["nbytes"]
+        return {"state": nb["xh"] + nb["rh"] + nb["w"] + nb["sh"], "model": nb["gt"],
+                "scratch": nb["rout"] + nb["cbuf"] + nb["lamb"]}
+
+    @property
+    def tasks(self):
+        """The work split: per thread, a list of (group, first source, n sources)."""
+        t = self._tasks
+        return [[(int(t[i, 0]), [int(s) for s in self._srcs[t[i, 1]:t[i, 1] + t[i, 2]]])
+                 for i in row if i >= 0] for row in self._order]
+
+    @property
+    def weights(self):
+        """(J, K, L) ndarray: a copy of the control filters ``W[j, k, l]``."""
+        a, L = self._lay["lanes"] + self._lp, self.n_taps
+        return self._a["w"][:, :, a - L:a][:, :, ::-1].copy()
+
+    def set_weights(self, weights):
+        """Set the control filters (e.g. from a checkpoint).
+
+        Parameters
+        ----------
+        weights : (J, K, L) array_like
+            Finite values; cast to the controller's dtype.
+        """
+        w = np.asarray(weights, dtype=np.float64)
+        want = (self.n_sources, self.n_refs, self.n_taps)
+        if w.shape != want:
+            raise ConfigError(f"set_weights: expected shape (J, K, L) = {want}, got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ConfigError("set_weights: weights contain NaN or infinity")
+        a, L = self._lay["lanes"] + self._lp, self.n_taps
+        self._a["w"][:] = 0
+        self._a["w"][:, :, a - L:a] = w[:, :, ::-1]
+
+    def reset(self):
+        """Zero the weights and every history (the model is kept)."""
+        for k in ("xh", "rh", "w", "sh", "rout", "cbuf", "lamb"):
+            self._a[k][:] = 0
+
+    def warm_up(self):
+        """Compile the kernel this controller uses (no effect on its state)."""
+        warm_up(dtypes=(self.dtype.name,), variants=(self.variant,),
+                parallel=(self.parallel,))
+
+    def _block_arg(self, a, rows, name, stage):
+        if not isinstance(a, np.ndarray):
+            raise BlockError(f"{name}: expected a numpy array, got {type(a).__name__}")
+        if a.dtype != self.dtype:
+            raise BlockError(f"{name}: dtype {a.dtype} does not match the controller's "
+                             f"{self.dtype} (convert once, outside the real-time path)")
+        if a.ndim != 2 or a.shape[0] != rows:
+            raise BlockError(f"{name}: expected shape ({rows}, B), got {a.shape}")
+        if not (a.flags.c_contiguous and a.flags.aligned and a.flags.writeable):
+            v = stage[:a.size].reshape(a.shape)
+            v[...] = a
+            return v
+        return a
+
+    def process(self, x, e, out=None):
+        """Run one block: output with the current weights, then adapt.
+
+        Parameters
+        ----------
+        x : (K, B) ndarray
+            Reference block, in the controller's dtype.
+        e : (M, B) ndarray
+            Error-mic block, measured during the same samples.
+        out : (J, B) ndarray, optional
+            Caller-owned output; with it nothing is allocated (C-contiguous
+            arrays avoid a staging copy).
+
+        Returns
+        -------
+        y : (J, B) ndarray
+            The secondary-source signals (``out`` if given).
+        """
+        x = self._block_arg(x, self.n_refs, "x", self._stage_x)
+        nb = x.shape[1]
+        if nb < 1 or nb > self.max_block:
+            raise BlockError(f"x: block length {nb} not in 1..max_block={self.max_block}")
+        e = self._block_arg(e, self.n_mics, "e", self._stage_e)
+        if e.shape[1] != nb:
+            raise BlockError(f"e: block length {e.shape[1]} differs from x's {nb}")
+        if out is None:
+            y = np.empty((self.n_sources, nb), self.dtype)
+            target = y
+        else:
+            if not isinstance(out, np.ndarray) or out.dtype != self.dtype:
+                raise BlockError(f"out: expected a {self.dtype} ndarray, got "
+                                 f"{getattr(out, 'dtype', type(out).__name__)}")
+            if out.shape != (self.n_sources, nb):
+                raise BlockError(f"out: expected shape (J, B) = {(self.n_sources, nb)}, "
+                                 f"got {out.shape}")
+            if not out.flags.writeable:
+                raise BlockError("out: array is read-only")
+            y = out
+            target = out if (out.flags.c_contiguous and out.flags.aligned) else \
+                self._stage_y[:out.size].reshape(out.shape)
+        pool = self._pool
+        if pool is None:
+            fxlms_block(x, e, target, *self._args)
+        else:
+            if not pool.ready.is_set():
+                pool.ready.wait()
+            if not par_block(x, e, target, *self._pargs, pool.ctrl, pool.wait_spins):
+                pool.finish()
+                par_end(nb, target, self._sy, self._a["xh"], self._ipar)
+        if target is not y:
+            y[...] = target
+        return y
+
+    def close(self):
+        """Stop the worker threads of a parallel controller (also done when it is collected)."""
+        if self._pool is not None:
+            self._finalizer()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def warm_up(dtypes=("float64", "float32"), variants=("sample", "block"),
+            parallel=(False, True), normalized=(False, True)):
+    """Compile (or load from numba's disk cache) every kernel signature in use.
+
+    Runs one tiny block through each combination; the compiled code depends
+    only on the dtype and on ``parallel`` (variants and normalisation are
+    run-time switches of the same kernels), so this covers controllers of any
+    size. Call it before opening a stream. (A parallel controller's worker
+    threads also load their kernel when it is built.)
+
+    Parameters
+    ----------
+    dtypes : sequence of {"float64", "float32"}
+    variants : sequence of {"sample", "block"}
+    parallel : sequence of bool
+    normalized : sequence of bool
+
+    Returns
+    -------
+    n : int
+        Number of combinations run.
+    """
+    n = 0
+    g = np.full((2, 2, 3), 0.1)
+    for dt in dtypes:
+        for par in parallel:
+            for var in variants:
+                for norm in normalized:
+                    ctl = FxlmsController(g, n_taps=3, step=1e-3, leakage=1e-3,
+                                          groups=[([0], [0]), ([1], [1])], dtype=dt,
+                                          normalized=norm, variant=var, parallel=bool(par),
+                                          max_block=4, n_threads=2 if par else None)
+                    x = np.ones((1, 4), ctl.dtype)
+                    e = np.ones((2, 4), ctl.dtype)
+                    ctl.process(x, e, out=np.empty((2, 4), ctl.dtype))
+                    ctl.close()
+                    n += 1
+    return n

@@ -1,0 +1,713 @@
+"""Leaky multichannel filtered-x LMS: one block of ``B`` samples per call.
+
+Notation (Epain & Friot): reference ``x_k(n)``, ``k < K``; error mics
+``e_m(n)``, ``m < M``; sources ``y_j(n)``, ``j < J``; control filters
+``W[j, k, l]``, ``l < L``; secondary-path model ``G[m, j, i]``, ``i < I``;
+filtered reference ``R[m, j, k](n) = sum_i G[m, j, i] x_k(n - i)``.
+
+Per sample ``n`` (variant ``sample``, the paper's algorithm)::
+
+    y_j(n)        = sum_k sum_l W[j,k,l] x_k(n-l)                 (with W(n))
+    W[j,k,l]     <- W[j,k,l] - mu * (sum_{m in group(j)} R[m,j,k](n-l) e_m(n)
+                                      + beta' * W[j,k,l])
+
+with ``mu = alpha``, or, normalised, ``mu(n) = alpha / (eps + P_g(n))`` where
+``P_g(n) = sum_{(m,j) in group g} sum_k sum_{l<L} R[m,j,k](n-l)**2`` is the
+power of the group's filtered reference over the filter length at the current
+sample (computed exactly each sample from a per-sample power history, no
+running estimate, so no drift).
+
+Variant ``block`` (a different algorithm, for high sampling rates): the
+weights are frozen over the block; the output uses ``W(n0)`` for every sample
+and, at the end of the block, ``W <- W - mu * (sum_b grad(n0+b) + B beta' W)``,
+i.e. the sum of the per-sample updates taken at the frozen weights. Normalised,
+``mu = alpha / (eps + mean_b P_g(n0+b))``.
+
+These functions are the per-block path: they only read and write the arrays
+they are given (compiled without numba's runtime, so they cannot allocate),
+release the GIL and take float64 or float32 state (``par`` and every state
+array share one dtype). Every inner loop runs over a contiguous range with an
+unsigned index, so that numba emits no negative-index wrap-around code and
+LLVM vectorises it; ``fastmath`` allows re-association and fused
+multiply-adds but keeps NaN/infinity semantics (a diverging filter still
+shows as NaN). Helpers take element offsets into flat views of the arrays.
+
+Everything jitted for the FXLMS lives in this one module on purpose: numba's
+on-disk cache is invalidated per source file, so a helper kept in another
+file could leave its callers' cached machine code stale after an edit.
+
+Parallel path: :func:`par_block` runs the caller's share of the tasks and
+:func:`worker_loop` the others on worker threads, synchronised by spinning on
+a sequence number (release/acquire atomics); see :mod:`bpc_rt.controller`.
+
+Internal layouts (set up by :class:`bpc_rt.controller.FxlmsController`)
+-----------------------------------------------------------------------
+``U`` is the number of elements in 64 bytes (8 or 16). ``Ip`` is ``I``
+rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
+
+* ``xh`` (K, HX): reference history; ``xh[k, H0 + b]`` is block sample ``b``,
+  ``xh[k, H0 - d]`` is ``d`` samples before the block; ``H0 >= max(Ip, Lp) - 1``
+  with ``H0 - Lp + 1`` a multiple of ``U``.
+* Work is split in *tasks*, each a contiguous range of one group's sources;
+  task ``t`` owns the pairs ``c0 + jl * nm + ml`` (mic ``ml``, source ``jl``
+  of the task), ``nc`` columns once rounded up to ``U``.
+* ``gt`` flat; task ``t``'s block at ``gt0`` is (Ip, nc):
+  ``gt[q, c] = G[m, j, Ip - 1 - q]`` (zero beyond ``I``) for its pair ``c``.
+* ``rout`` flat; task ``t``'s block at ``rout0`` is (K, Bmax, nc): scratch, the
+  filtered reference of the block. Per-task blocks keep the threads' written
+  memory apart (no false sharing, not even through the prefetchers).
+* ``rh`` (P, K, TR): filtered-reference history; ``rh[p, k, Lp - 1 + b]`` is
+  block sample ``b`` (``TR >= Lp + Bmax + U``).
+* ``w`` (J, K, Lp + 2U): weights, taps reversed behind ``U`` guard entries:
+  ``w[j, k, U + q] = W[j, k, Lp-1-q]``; the guards and the ``Lp - L`` padding
+  taps ``q < Lp - L`` are kept at zero.
+* ``sh`` (G, TS): per-group power history (normalised variant),
+  ``sh[g, Lp - 1 + b] = sum_{p in g, k} R_p,k(n0+b)**2``.
+* ``cbuf`` (T, Bmax * Mmax), ``lamb`` (T, Bmax): per-task scratch.
+* ``tasks`` (T, 10) int64: ``group, src_off, n_src, mic_off, n_mic, c0, nc,
+  gt0, rout0, 0``; ``srcs``/``mics`` list global source/mic indices.
+* ``order`` (n_threads, n_slots) int64: tasks per thread, ``-1`` = none.
+* ``par`` (5,): ``alpha, beta', eps, 0, 1`` (in the state dtype); ``ipar`` (5,)
+  int64: ``L, normalised, block_variant, H0, Ip``.
+"""
+
+import platform
+
+from llvmlite import ir
+from numba import njit, types, uint64
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+FASTMATH = {"reassoc", "contract", "nsz"}
+JIT = dict(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy", _nrt=False)
+#: Small loops called per (source, sample): inlined at numba IR level, so that the
+#: call costs no argument marshalling and no reference counting.
+JIT_INLINE = dict(JIT, inline="always")
+
+u = uint64
+
+#: Columns of the filtered-reference product done per pass (keeps rows in L1/L2).
+GEMM_TILE = 512
+
+
+@njit(**JIT)
+def fr_gemm(gt, xf, xo, nb, rk, p0, p1):
+    """Filtered reference of one block: a product with a sliding window.
+
+    ``rk[b, p] = sum_q gt[q, p] * xf[xo + b + q]`` for ``b < nb``,
+    ``p0 <= p < p1``; ``gt`` (Ip, P) holds the model taps reversed, ``Ip`` a
+    multiple of 8; ``rk`` (Bmax, P). Eight taps and two output rows per pass
+    over a column range: the model rows are loaded aligned, the reference
+    values are broadcast scalars.
+    """
+    ip = gt.shape[0]
+    for t0 in range(p0, p1, GEMM_TILE):
+        a = u(t0)
+        z = u(min(p1, t0 + GEMM_TILE))
+        for b in range(nb):
+            o = rk[b]
+            for p in range(a, z):
+                o[p] = 0
+        for q0 in range(0, ip, 8):
+            g0, g1, g2, g3 = gt[q0], gt[q0 + 1], gt[q0 + 2], gt[q0 + 3]
+            g4, g5, g6, g7 = gt[q0 + 4], gt[q0 + 5], gt[q0 + 6], gt[q0 + 7]
+            b = 0
+            while b + 1 < nb:
+                s = u(xo + b + q0)
+                x0, x1, x2, x3 = xf[s], xf[s + u(1)], xf[s + u(2)], xf[s + u(3)]
+                x4, x5, x6, x7 = xf[s + u(4)], xf[s + u(5)], xf[s + u(6)], xf[s + u(7)]
+                x8 = xf[s + u(8)]
+                o0 = rk[b]
+                o1 = rk[b + 1]
+                for p in range(a, z):
+                    v0, v1, v2, v3 = g0[p], g1[p], g2[p], g3[p]
+                    v4, v5, v6, v7 = g4[p], g5[p], g6[p], g7[p]
+                    o0[p] += (v0 * x0 + v1 * x1 + v2 * x2 + v3 * x3
+                              + v4 * x4 + v5 * x5 + v6 * x6 + v7 * x7)
+                    o1[p] += (v0 * x1 + v1 * x2 + v2 * x3 + v3 * x4
+                              + v4 * x5 + v5 * x6 + v6 * x7 + v7 * x8)
+                b += 2
+            if b < nb:
+                s = u(xo + b + q0)
+                x0, x1, x2, x3 = xf[s], xf[s + u(1)], xf[s + u(2)], xf[s + u(3)]
+                x4, x5, x6, x7 = xf[s + u(4)], xf[s + u(5)], xf[s + u(6)], xf[s + u(7)]
+                o0 = rk[b]
+                for p in range(a, z):
+                    o0[p] += (g0[p] * x0 + g1[p] * x1 + g2[p] * x2 + g3[p] * x3
+                              + g4[p] * x4 + g5[p] * x5 + g6[p] * x6 + g7[p] * x7)
+
+
+@njit(**JIT_INLINE)
+def _axpy8(wf, w, n, rf, s0, s1, s2, s3, s4, s5, s6, s7, a0, a1, a2, a3, a4, a5, a6, a7):
+    for q in range(u(0), u(n)):
+        wf[w + q] += (a0 * rf[s0 + q] + a1 * rf[s1 + q] + a2 * rf[s2 + q]
+                      + a3 * rf[s3 + q] + a4 * rf[s4 + q] + a5 * rf[s5 + q]
+                      + a6 * rf[s6 + q] + a7 * rf[s7 + q])
+
+
+@njit(**JIT_INLINE)
+def _axpy4(wf, w, n, rf, s0, s1, s2, s3, a0, a1, a2, a3):
+    for q in range(u(0), u(n)):
+        wf[w + q] += a0 * rf[s0 + q] + a1 * rf[s1 + q] + a2 * rf[s2 + q] + a3 * rf[s3 + q]
+
+
+@njit(**JIT_INLINE)
+def axpy_rows(wf, wo, n, rf, r0, rs, cf, c0, cnt, zero):
+    """``wf[wo+q] += sum_i cf[c0+i] * rf[r0 + i*rs + q]``, ``q < n``, ``i < cnt``.
+
+    Rows are taken eight at a time (one pass over the weight row each); a
+    remainder of 2 to 7 rows is one 4- or 8-row pass whose missing rows have a
+    zero coefficient (re-reading a row already in L1 is cheaper than another
+    pass). ``wf``, ``rf``, ``cf`` are flat arrays, the other arguments element
+    offsets, lengths and strides; ``zero`` is a zero of the state dtype.
+    """
+    w = u(wo)
+    i = 0
+    while i + 8 <= cnt:
+        c = c0 + i
+        r = r0 + i * rs
+        _axpy8(wf, w, n, rf, u(r), u(r + rs), u(r + 2 * rs), u(r + 3 * rs), u(r + 4 * rs),
+               u(r + 5 * rs), u(r + 6 * rs), u(r + 7 * rs), cf[c], cf[c + 1], cf[c + 2],
+               cf[c + 3], cf[c + 4], cf[c + 5], cf[c + 6], cf[c + 7])
+        i += 8
+    rest = cnt - i
+    if rest == 0:
+        return
+    if rest == 1:
+        a0 = cf[c0 + i]
+        s0 = u(r0 + i * rs)
+        for q in range(u(0), u(n)):
+            wf[w + q] += a0 * rf[s0 + q]
+        return
+    # 2..7 rows: pad with zero-coefficient copies of the first row
+    r = r0 + i * rs
+    c = c0 + i
+    s0, s1 = u(r), u(r + rs)
+    s2 = u(r + 2 * rs) if rest > 2 else s0
+    s3 = u(r + 3 * rs) if rest > 3 else s0
+    a0, a1 = cf[c], cf[c + 1]
+    a2 = cf[c + 2] if rest > 2 else zero
+    a3 = cf[c + 3] if rest > 3 else zero
+    if rest <= 4:
+        _axpy4(wf, w, n, rf, s0, s1, s2, s3, a0, a1, a2, a3)
+        return
+    s4 = u(r + 4 * rs)
+    s5 = u(r + 5 * rs) if rest > 5 else s0
+    s6 = u(r + 6 * rs) if rest > 6 else s0
+    a4 = cf[c + 4]
+    a5 = cf[c + 5] if rest > 5 else zero
+    a6 = cf[c + 6] if rest > 6 else zero
+    _axpy8(wf, w, n, rf, s0, s1, s2, s3, s4, s5, s6, s0, a0, a1, a2, a3, a4, a5, a6, zero)
+
+
+@njit(**JIT_INLINE)
+def out_leak_axpy(wf, wo, n, xf, xo, lam, rf, r0, rs, cf, c0, cnt, zero):
+    """Output sample, leak and the first rows of the update, in one pass.
+
+    Returns ``(acc, done)``: ``acc = sum_q wf[wo+q] * xf[xo+q]`` with the
+    weights as on entry, after which ``wf[wo+q] = lam * wf[wo+q] + sum_i
+    cf[c0+i] * rf[r0 + i*rs + q]`` for the first ``done`` rows (8, 4, 1 or 0,
+    as ``cnt`` allows); :func:`axpy_rows` adds the rest. ``lam`` is the leak
+    factor ``1 - mu beta'``; ``zero`` a zero of the state dtype.
+    """
+    w = u(wo)
+    x = u(xo)
+    acc = zero
+    if cnt >= 8:
+        a0, a1, a2, a3 = cf[c0], cf[c0 + 1], cf[c0 + 2], cf[c0 + 3]
+        a4, a5, a6, a7 = cf[c0 + 4], cf[c0 + 5], cf[c0 + 6], cf[c0 + 7]
+        s0, s1, s2, s3 = u(r0), u(r0 + rs), u(r0 + 2 * rs), u(r0 + 3 * rs)
+        s4, s5, s6, s7 = u(r0 + 4 * rs), u(r0 + 5 * rs), u(r0 + 6 * rs), u(r0 + 7 * rs)
+        for q in range(u(0), u(n)):
+            wq = wf[w + q]
+            acc += wq * xf[x + q]
+            wf[w + q] = (lam * wq + a0 * rf[s0 + q] + a1 * rf[s1 + q]
+                         + a2 * rf[s2 + q] + a3 * rf[s3 + q] + a4 * rf[s4 + q]
+                         + a5 * rf[s5 + q] + a6 * rf[s6 + q] + a7 * rf[s7 + q])
+        return acc, 8
+    if cnt >= 4:
+        a0, a1, a2, a3 = cf[c0], cf[c0 + 1], cf[c0 + 2], cf[c0 + 3]
+        s0, s1, s2, s3 = u(r0), u(r0 + rs), u(r0 + 2 * rs), u(r0 + 3 * rs)
+        for q in range(u(0), u(n)):
+            wq = wf[w + q]
+            acc += wq * xf[x + q]
+            wf[w + q] = (lam * wq + a0 * rf[s0 + q] + a1 * rf[s1 + q]
+                         + a2 * rf[s2 + q] + a3 * rf[s3 + q])
+        return acc, 4
+    if cnt >= 1:
+        a0 = cf[c0]
+        s0 = u(r0)
+        for q in range(u(0), u(n)):
+            wq = wf[w + q]
+            acc += wq * xf[x + q]
+            wf[w + q] = lam * wq + a0 * rf[s0 + q]
+        return acc, 1
+    for q in range(u(0), u(n)):
+        wq = wf[w + q]
+        acc += wq * xf[x + q]
+        wf[w + q] = lam * wq
+    return acc, 0
+
+
+@njit(**JIT_INLINE)
+def dot(wf, wo, n, xf, xo, zero):
+    """``sum_q wf[wo+q] * xf[xo+q]`` for ``q < n``."""
+    w = u(wo)
+    x = u(xo)
+    acc = zero
+    for q in range(u(0), u(n)):
+        acc += wf[w + q] * xf[x + q]
+    return acc
+
+
+@njit(**JIT_INLINE)
+def scale(wf, wo, n, lam):
+    """``wf[wo+q] *= lam`` for ``q < n``."""
+    w = u(wo)
+    for q in range(u(0), u(n)):
+        wf[w + q] *= lam
+
+
+@njit(**JIT_INLINE)
+def fill(wf, wo, n, value):
+    """``wf[wo+q] = value`` for ``q < n``."""
+    w = u(wo)
+    for q in range(u(0), u(n)):
+        wf[w + q] = value
+
+
+@njit(**JIT_INLINE)
+def shift_left(f, o, n, by):
+    """``f[o+i] = f[o+by+i]`` for ``i < n`` (forward copy, ``by >= 0``)."""
+    a = u(o)
+    s = u(o + by)
+    for i in range(u(0), u(n)):
+        f[a + i] = f[s + i]
+
+
+# ipar slots
+I_L, I_NORM, I_BLOCK, I_H0, I_IP = 0, 1, 2, 3, 4
+# tasks columns
+T_GROUP, T_SRC0, T_NSRC, T_MIC0, T_NMIC, T_COL0, T_NCOL, T_GT0, T_ROUT0 = range(9)
+# par slots
+P_ALPHA, P_BETA, P_EPS, P_ZERO, P_ONE = 0, 1, 2, 3, 4
+
+
+@njit(**JIT)
+def _task_views(t, gt, rout, tasks, ipar, kk, bmax):
+    """The task's model block (Ip, nc) and filtered-reference scratch (K, Bmax, nc)."""
+    ip = ipar[I_IP]
+    nc = tasks[t, T_NCOL]
+    g0 = tasks[t, T_GT0]
+    r0 = tasks[t, T_ROUT0]
+    gtt = gt[g0:g0 + ip * nc].reshape((ip, nc))
+    rt = rout[r0:r0 + kk * bmax * nc].reshape((kk, bmax, nc))
+    return gtt, rt
+
+
+@njit(**JIT)
+def _filtered_reference(nb, xh, gtt, rt, h0):
+    """Compute the task's filtered reference for the block into ``rt``."""
+    kk = xh.shape[0]
+    hx = xh.shape[1]
+    ip = gtt.shape[0]
+    xf = xh.reshape(xh.size)
+    for k in range(kk):
+        fr_gemm(gtt, xf, k * hx + h0 - (ip - 1), nb, rt[k], 0, gtt.shape[1])
+
+
+@njit(**JIT)
+def _append_history(t, nb, lp, rt, rh, tasks):
+    """``rh[c0 + c, k, lp - 1 + b] = rt[k, b, c]`` for the task's real pairs."""
+    kk = rt.shape[0]
+    tr = rh.shape[2]
+    c0 = tasks[t, T_COL0]
+    npairs = tasks[t, T_NSRC] * tasks[t, T_NMIC]
+    rf = rh.reshape(rh.size)
+    for c in range(npairs):
+        for k in range(kk):
+            o = ((c0 + c) * kk + k) * tr + lp - 1
+            rk = rt[k]
+            for b in range(nb):
+                rf[o + b] = rk[b, c]
+
+
+@njit(**JIT)
+def _shift_history(t, nb, lp, rh, sh, tasks, normalized):
+    """Drop the block's oldest ``nb`` samples from the task's histories."""
+    kk = rh.shape[1]
+    tr = rh.shape[2]
+    c0 = tasks[t, T_COL0]
+    npairs = tasks[t, T_NSRC] * tasks[t, T_NMIC]
+    rf = rh.reshape(rh.size)
+    for p in range(c0, c0 + npairs):
+        for k in range(kk):
+            shift_left(rf, (p * kk + k) * tr, lp - 1, nb)
+    if normalized:
+        g = tasks[t, T_GROUP]
+        shift_left(sh[g], 0, lp - 1, nb)
+
+
+@njit(**JIT)
+def _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar):
+    """Per-sample step sizes, leak factors and scaled errors of one task.
+
+    Sample variant: ``lamb[t, b] = 1 - mu_b beta'`` and ``cbuf[t, b*Mmax + ml]
+    = -mu_b e_m(b)``. Block variant: ``lamb[t, 0] = 1 - mu B beta'`` and
+    ``cbuf[t, ml*Bmax + b] = -mu e_m(b)``.
+    """
+    zero = par[P_ZERO]
+    one = par[P_ONE]
+    alpha = par[P_ALPHA]
+    beta = par[P_BETA]
+    eps = par[P_EPS]
+    ll = ipar[I_L]
+    normalized = ipar[I_NORM] != 0
+    block = ipar[I_BLOCK] != 0
+    mo = tasks[t, T_MIC0]
+    nm = tasks[t, T_NMIC]
+    nc = tasks[t, T_NCOL]
+    g = tasks[t, T_GROUP]
+    kk = rt.shape[0]
+    bmax = lamb.shape[1]
+    mmax = cbuf.shape[1] // bmax
+    pwb = lamb[t]  # holds the power P_g(n0+b), then the leak factors
+    if normalized:
+        s = sh[g]
+        for b in range(nb):
+            acc = zero
+            for k in range(kk):
+                rk = rt[k, b]
+                for c in range(nc):
+                    acc += rk[c] * rk[c]
+            s[lp - 1 + b] = acc
+        for b in range(nb):
+            pw = zero
+            for i in range(lp - ll + b, lp + b):
+                pw += s[i]
+            pwb[b] = pw
+    cf = cbuf[t]
+    if block:
+        mu = alpha
+        nbt = zero
+        for _ in range(nb):
+            nbt += one
+        if normalized:
+            pw = zero
+            for b in range(nb):
+                pw += pwb[b]
+            mu = alpha / (eps + pw / nbt)
+        for ml in range(nm):
+            m = mics[mo + ml]
+            for b in range(nb):
+                cf[ml * bmax + b] = -mu * e[m, b]
+        lamb[t, 0] = one - mu * nbt * beta
+    else:
+        for b in range(nb):
+            mu = alpha / (eps + pwb[b]) if normalized else alpha
+            for ml in range(nm):
+                cf[b * mmax + ml] = -mu * e[mics[mo + ml], b]
+            pwb[b] = one - mu * beta
+
+
+@njit(**JIT)
+def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
+    """Sample-exact output and update for the task's sources.
+
+    At sample ``b`` the loop runs over the ``Lp + U`` history entries starting
+    at the 64-byte boundary at or before ``b``, so that the many history loads
+    are aligned and only the weight row is accessed unaligned; the ``U``
+    guard taps on each side of the weight row absorb the overhang and are
+    zeroed again after each sample (they are zero whenever an output is
+    computed).
+    """
+    zero = par[P_ZERO]
+    ll = ipar[I_L]
+    h0 = ipar[I_H0]
+    kk = xh.shape[0]
+    hx = xh.shape[1]
+    tr = rh.shape[2]
+    wl = w.shape[2]
+    lanes = 64 // w.itemsize
+    lp = wl - 2 * lanes
+    so = tasks[t, T_SRC0]
+    nj = tasks[t, T_NSRC]
+    nm = tasks[t, T_NMIC]
+    c0 = tasks[t, T_COL0]
+    bmax = lamb.shape[1]
+    mmax = cbuf.shape[1] // bmax
+    xf = xh.reshape(xh.size)
+    rf = rh.reshape(rh.size)
+    wf = w.reshape(w.size)
+    cf = cbuf[t]
+    lam = lamb[t]
+    rs = kk * tr
+    n = lp + lanes
+    for jl in range(nj):
+        j = srcs[so + jl]
+        yj = y[j]
+        for b in range(nb):
+            yj[b] = zero
+        pb = c0 + jl * nm
+        for k in range(kk):
+            base = (j * kk + k) * wl
+            xo = k * hx + h0 - (lp - 1)
+            ro = (pb * kk + k) * tr
+            for b in range(nb):
+                s = b % lanes
+                ba = b - s
+                wo = base + lanes - s
+                co = b * mmax
+                acc, done = out_leak_axpy(wf, wo, n, xf, xo + ba, lam[b], rf, ro + ba, rs,
+                                          cf, co, nm, zero)
+                axpy_rows(wf, wo, n, rf, ro + ba + done * rs, rs, cf, co + done, nm - done,
+                          zero)
+                fill(wf, base, lanes + lp - ll, zero)
+                fill(wf, base + lanes + lp, lanes, zero)
+                yj[b] += acc
+
+
+@njit(**JIT)
+def _update_block(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
+    """Block-update variant: output with frozen weights, one update per block."""
+    zero = par[P_ZERO]
+    ll = ipar[I_L]
+    h0 = ipar[I_H0]
+    kk = xh.shape[0]
+    hx = xh.shape[1]
+    tr = rh.shape[2]
+    wl = w.shape[2]
+    lanes = 64 // w.itemsize
+    lp = wl - 2 * lanes
+    npad = lp - ll
+    so = tasks[t, T_SRC0]
+    nj = tasks[t, T_NSRC]
+    nm = tasks[t, T_NMIC]
+    c0 = tasks[t, T_COL0]
+    bmax = lamb.shape[1]
+    xf = xh.reshape(xh.size)
+    rf = rh.reshape(rh.size)
+    wf = w.reshape(w.size)
+    cf = cbuf[t]
+    lam = lamb[t, 0]
+    for jl in range(nj):
+        j = srcs[so + jl]
+        yj = y[j]
+        for b in range(nb):
+            yj[b] = zero
+        pb = c0 + jl * nm
+        for k in range(kk):
+            wo = (j * kk + k) * wl + lanes
+            xo = k * hx + h0 - (lp - 1)
+            for b in range(nb):
+                yj[b] += dot(wf, wo, lp, xf, xo + b, zero)
+            scale(wf, wo, lp, lam)
+            for ml in range(nm):
+                ro = ((pb + ml) * kk + k) * tr
+                axpy_rows(wf, wo, lp, rf, ro, 1, cf, ml * bmax, nb, zero)
+            fill(wf, wo, npad, zero)
+
+
+@njit(**JIT)
+def run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, par,
+             ipar):
+    """Process one task (a contiguous range of one group's sources) for one block."""
+    lp = w.shape[2] - 2 * (64 // w.itemsize)
+    h0 = ipar[I_H0]
+    gtt, rt = _task_views(t, gt, rout, tasks, ipar, xh.shape[0], lamb.shape[1])
+    _filtered_reference(nb, xh, gtt, rt, h0)
+    _append_history(t, nb, lp, rt, rh, tasks)
+    _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar)
+    if ipar[I_BLOCK] != 0:
+        _update_block(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar)
+    else:
+        _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar)
+    _shift_history(t, nb, lp, rh, sh, tasks, ipar[I_NORM] != 0)
+
+
+@njit(**JIT)
+def _x_append(nb, x, xh, h0):
+    for k in range(xh.shape[0]):
+        for b in range(nb):
+            xh[k, h0 + b] = x[k, b]
+
+
+@njit(**JIT)
+def _x_shift(xh, h0, nb):
+    for k in range(xh.shape[0]):
+        shift_left(xh[k], 0, h0, nb)
+
+
+@njit(**JIT)
+def fxlms_block(x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, par, ipar):
+    """Run one block through every task, one after the other.
+
+    Parameters
+    ----------
+    x : (K, B) ndarray
+        Reference block.
+    e : (M, B) ndarray
+        Measured error block.
+    y : (J, B) ndarray
+        Output, overwritten: the secondary-source signals of the block.
+    xh, gt, rout, rh, w, sh, cbuf, lamb : ndarray
+        State, model and scratch arrays (see the module docstring).
+    tasks, srcs, mics : ndarray of int64
+        Work description.
+    par : (5,) ndarray
+        ``alpha, beta', eps, 0, 1`` in the state dtype.
+    ipar : (5,) ndarray of int64
+        ``L, normalised, block_variant, H0, Ip``.
+    """
+    nb = x.shape[1]
+    h0 = ipar[I_H0]
+    _x_append(nb, x, xh, h0)
+    for t in range(tasks.shape[0]):
+        run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, par,
+                 ipar)
+    _x_shift(xh, h0, nb)
+
+
+# ---------------------------------------------------------------- threads
+# The parallel path: the calling thread runs the tasks of row 0 of ``order``,
+# one worker thread per other row spins (nogil) on a sequence number.
+# ``ctrl`` (int64, 8 per worker + 8): [0] block sequence number (-1: stop),
+# [1] block length, both written by the caller; [8 (w + 1)] the last sequence
+# number worker ``w`` finished. Release/acquire ordering on the sequence
+# numbers publishes the staged block and the results.
+C_SEQ, C_NB, C_DONE = 0, 1, 8
+
+
+def _ctrl_ptr(context, builder, sig, args):
+    aryty = sig.args[0]
+    ary = context.make_array(aryty)(context, builder, args[0])
+    return cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+
+
+@intrinsic
+def _load_acquire(typingctx, arr, idx):
+    """``arr[idx]`` (int64) with acquire ordering."""
+    def codegen(context, builder, sig, args):
+        return builder.load_atomic(_ctrl_ptr(context, builder, sig, args), "acquire", 8)
+    return types.int64(arr, types.intp), codegen
+
+
+@intrinsic
+def _store_release(typingctx, arr, idx, val):
+    """``arr[idx] = val`` (int64) with release ordering."""
+    def codegen(context, builder, sig, args):
+        v = context.cast(builder, args[2], sig.args[2], types.int64)
+        builder.store_atomic(v, _ctrl_ptr(context, builder, sig, args), "release", 8)
+        return context.get_dummy_value()
+    return types.void(arr, types.intp, val), codegen
+
+
+_X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
+
+
+@intrinsic
+def _pause(typingctx):
+    """The x86 ``pause`` spin-loop hint (nothing elsewhere)."""
+    def codegen(context, builder, sig, args):
+        if _X86:
+            fn = cgutils.get_or_insert_function(
+                builder.module, ir.FunctionType(ir.VoidType(), []), "llvm.x86.sse2.pause")
+            builder.call(fn, [])
+        return context.get_dummy_value()
+    return types.void(), codegen
+
+
+@njit(**JIT)
+def pause_loop(n):
+    """Spin ``n`` pause instructions (used to calibrate spin limits)."""
+    for _ in range(n):
+        _pause()
+
+
+@njit(**JIT)
+def _run_row(th, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
+             par, ipar):
+    for s in range(order.shape[1]):
+        t = order[th, s]
+        if t >= 0:
+            run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
+                     par, ipar)
+
+
+@njit(**JIT)
+def par_wait(ctrl, n_workers, spins):
+    """Spin until every worker finished the current block; False after ``spins`` pauses."""
+    seq = ctrl[C_SEQ]
+    for wk in range(n_workers):
+        n = 0
+        while _load_acquire(ctrl, C_DONE * (wk + 1)) != seq:
+            _pause()
+            n += 1
+            if n > spins:
+                return False
+    return True
+
+
+@njit(**JIT)
+def par_end(nb, y, sy, xh, ipar):
+    """Finish a parallel block: shift the reference history, copy the output out."""
+    _x_shift(xh, ipar[I_H0], nb)
+    for j in range(y.shape[0]):
+        for b in range(nb):
+            y[j, b] = sy[j, b]
+
+
+@njit(**JIT)
+def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
+              order, par, ipar, ctrl, spins):
+    """One block on several threads (the caller's share, then a bounded wait).
+
+    Stages ``x`` and ``e`` into ``sx``/``se`` (K|M, Bmax), publishes the block
+    to the workers, runs row 0 of ``order`` and waits for the workers. Returns
+    True when the block is complete (``y`` written); False if the workers did
+    not finish within ``spins`` pauses, in which case the caller must wake
+    them, :func:`par_wait` again and then call :func:`par_end`.
+    """
+    nb = x.shape[1]
+    for k in range(x.shape[0]):
+        for b in range(nb):
+            sx[k, b] = x[k, b]
+    for m in range(e.shape[0]):
+        for b in range(nb):
+            se[m, b] = e[m, b]
+    _x_append(nb, sx, xh, ipar[I_H0])
+    ctrl[C_NB] = nb
+    _store_release(ctrl, C_SEQ, ctrl[C_SEQ] + 1)
+    _run_row(0, nb, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
+             par, ipar)
+    if not par_wait(ctrl, order.shape[0] - 1, spins):
+        return False
+    par_end(nb, y, sy, xh, ipar)
+    return True
+
+
+@njit(**JIT)
+def worker_loop(wk, ctrl, spins, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs,
+                mics, order, par, ipar):
+    """Worker ``wk``: run row ``wk + 1`` of ``order`` for each published block.
+
+    Returns 0 when told to stop (sequence number -1), 1 after ``spins``
+    pauses without a new block (the caller then sleeps until woken).
+    """
+    done = C_DONE * (wk + 1)
+    last = ctrl[done]
+    while True:
+        n = 0
+        seq = _load_acquire(ctrl, C_SEQ)
+        while seq == last:
+            _pause()
+            n += 1
+            if n > spins:
+                return 1
+            seq = _load_acquire(ctrl, C_SEQ)
+        if seq < 0:
+            return 0
+        _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks,
+                 srcs, mics, order, par, ipar)
+        _store_release(ctrl, done, seq)
+        last = seq

@@ -1,0 +1,282 @@
+#!/usr/bin/env python
+"""Benchmark the FXLMS kernel on the paper's scenarios.
+
+Usage: ``python tools/bench_kernel.py [--json FILE] [--quick] [--only NAME ...]``
+
+One row per scenario: ``macs_per_sample`` counts the algorithm's work
+(filtered reference ``sum_g Mg Jg K I``, output ``J K L``, update
+``sum_g Mg Jg K L``; padding and bookkeeping are not counted),
+``rtf_median`` is the median compute time of one block over the block period,
+``gmacs`` the MAC rate that median implies, ``peak_gflops`` a single-thread
+BLAS matrix product (float64 or float32, as the row) measured in the same run,
+``efficiency = 2 gmacs / peak_gflops`` (for parallel rows still against the
+one-thread peak), and ``numpy_rtf`` the real-time factor of a straightforward
+vectorised numpy per-sample implementation, timed on a shorter signal.
+Blocks are timed back to back (``rtf_median``, ``rtf_p99``) and then paced at
+the block period with the CPU idle in between, as a stream would deliver them
+(``rtf_paced_median``, ``rtf_paced_p99``).
+
+The process limits BLAS to one thread (threadpoolctl if installed, else
+``OPENBLAS_NUM_THREADS=1``/``OMP_NUM_THREADS=1`` before numpy is imported),
+and drops ``OPENBLAS_CORETYPE``/``OPENBLAS_L2_SIZE`` from its own environment
+before numpy is imported, so that OpenBLAS picks its kernel for the CPU it
+actually runs on: the peak is then the real one, not a throttled one.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE"):
+    os.environ.pop(_v, None)
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from contextlib import nullcontext  # noqa: E402
+
+import bpc_rt.kernels  # noqa: E402,F401  (first: numba vector width, see kernels._simd)
+import numpy as np  # noqa: E402
+from bpc_rt.controller import FxlmsController  # noqa: E402
+from bpc_rt.kernels import simd_status  # noqa: E402
+
+try:
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover
+    threadpool_limits = None
+
+TWO = ([list(range(16)), list(range(16))], [list(range(16, 30)), list(range(16, 30))])
+
+SCENARIOS = [
+    dict(name="paper-tonal", fs=2048, block=32, M=30, J=30, K=1, I=200, L=10, groups=TWO,
+         dtype="float64", variant="sample", parallel=False),
+    dict(name="paper-broadband", fs=2048, block=32, M=30, J=30, K=1, I=90, L=90, groups=TWO,
+         dtype="float64", variant="sample", parallel=False),
+    dict(name="paper-broadband-par", fs=2048, block=32, M=30, J=30, K=1, I=90, L=90,
+         groups=TWO, dtype="float64", variant="sample", parallel=True),
+    dict(name="paper-broadband-nlms", fs=2048, block=32, M=30, J=30, K=1, I=90, L=90,
+         groups=TWO, dtype="float64", variant="sample", parallel=False, normalized=True),
+    dict(name="full-8k", fs=8192, block=64, M=30, J=30, K=1, I=256, L=90, groups=None,
+         dtype="float32", variant="sample", parallel=False),
+    dict(name="48k", fs=48000, block=256, M=30, J=30, K=1, I=256, L=256, groups=TWO,
+         dtype="float32", variant="block", parallel=False),
+    dict(name="48k-par", fs=48000, block=256, M=30, J=30, K=1, I=256, L=256, groups=TWO,
+         dtype="float32", variant="block", parallel=True),
+]
+
+
+def macs_per_sample(sc):
+    """Multiply-accumulates per sample of the algorithm (not of the implementation)."""
+    groups = sc["groups"] or [(range(sc["M"]), range(sc["J"]))]
+    pairs = sum(len(m) * len(s) for m, s in groups)
+    K = sc["K"]
+    return pairs * K * sc["I"] + sc["J"] * K * sc["L"] + pairs * K * sc["L"]
+
+
+def numpy_per_sample(g_hat, x, e, n_taps, step, leakage, groups=None):
+    """A straightforward vectorised numpy per-sample leaky FXLMS (the baseline).
+
+    Shift-register histories, one numpy expression per step and per group.
+
+    Parameters
+    ----------
+    g_hat : (M, J, I) ndarray
+    x : (K, N) ndarray
+    e : (M, N) ndarray
+    n_taps : int
+    step, leakage : float
+    groups : list of (mics, sources), optional
+
+    Returns
+    -------
+    y : (J, N) ndarray
+    W : (J, K, L) ndarray
+    """
+    M, J, n_path = g_hat.shape
+    K, N = x.shape
+    L = n_taps
+    dt = g_hat.dtype
+    if groups is None:
+        groups = [(range(M), range(J))]
+    grp = [(np.array(list(m)), np.array(list(s))) for m, s in groups]
+    gs = [np.ascontiguousarray(g_hat[np.ix_(m, s)]) for m, s in grp]   # (Mg, Jg, I)
+    W = np.zeros((J, K, L), dt)
+    xh = np.zeros((K, max(n_path, L)), dt)                           # x(n - i), newest first
+    rh = [np.zeros((len(m), len(s), K, L), dt) for m, s in grp]      # R(n - l), newest first
+    y = np.zeros((J, N), dt)
+    for n in range(N):
+        xh[:, 1:] = xh[:, :-1]
+        xh[:, 0] = x[:, n]
+        y[:, n] = np.einsum("jkl,kl->j", W, xh[:, :L])
+        for (m, s), g, r in zip(grp, gs, rh, strict=True):
+            r[..., 1:] = r[..., :-1]
+            r[..., 0] = np.einsum("mji,ki->mjk", g, xh[:, :n_path])
+            grad = np.einsum("mjkl,m->jkl", r, e[m, n])
+            W[s] -= step * (grad + leakage * W[s])
+    return y, W
+
+
+def peak_gflops(dtype, n=1536, repeat=5):
+    """Single-thread BLAS matrix-product rate (best of ``repeat``), GFLOP/s."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n)).astype(dtype)
+    b = rng.standard_normal((n, n)).astype(dtype)
+    c = np.empty((n, n), dtype)
+    lim = threadpool_limits(1) if threadpool_limits else nullcontext()
+    with lim:
+        np.matmul(a, b, out=c)
+        best = np.inf
+        for _ in range(repeat):
+            t = time.perf_counter()
+            np.matmul(a, b, out=c)
+            best = min(best, time.perf_counter() - t)
+    return 2.0 * n ** 3 / best / 1e9
+
+
+def _data(sc, n_blocks, seed=0):
+    rng = np.random.default_rng(seed)
+    M, J, n_path, K, B = sc["M"], sc["J"], sc["I"], sc["K"], sc["block"]
+    g = rng.standard_normal((M, J, n_path)) * np.exp(-np.arange(n_path) / (n_path / 4)) * 0.1
+    x = rng.standard_normal((n_blocks, K, B))
+    e = rng.standard_normal((n_blocks, M, B)) * 0.1
+    return g, x, e
+
+
+def bench(sc, n_blocks, n_paced, serial_median=None):
+    """Time one scenario; returns its JSON row."""
+    B, fs = sc["block"], sc["fs"]
+    pool = 16
+    g, x, e = _data(sc, pool)
+    dt = np.dtype(sc["dtype"])
+    ctl = FxlmsController(g, n_taps=sc["L"], step=1e-4, leakage=1e-3, groups=sc["groups"],
+                          n_refs=sc["K"], normalized=sc.get("normalized", False),
+                          dtype=sc["dtype"], variant=sc["variant"], parallel=sc["parallel"],
+                          max_block=B)
+    ctl.warm_up()
+    xs = [np.ascontiguousarray(v, dt) for v in x]
+    es = [np.ascontiguousarray(v, dt) for v in e]
+    y = np.empty((sc["J"], B), dt)
+    for i in range(min(50, n_blocks)):
+        ctl.process(xs[i % pool], es[i % pool], out=y)
+    times = np.empty(n_blocks)
+    clock = time.perf_counter
+    for i in range(n_blocks):
+        t0 = clock()
+        ctl.process(xs[i % pool], es[i % pool], out=y)
+        times[i] = clock() - t0
+    med = float(np.median(times))
+    period = B / fs
+    # paced: one block per block period, as a stream delivers them (the CPU idles between)
+    paced = np.empty(n_paced)
+    t_next = clock()
+    for i in range(n_paced):
+        t_next += period
+        time.sleep(max(0.0, t_next - clock()))
+        t0 = clock()
+        ctl.process(xs[i % pool], es[i % pool], out=y)
+        paced[i] = clock() - t0
+    ctl.close()
+    macs = macs_per_sample(sc)
+    gmacs = macs * B / med / 1e9
+    # numpy baseline on a shorter signal
+    n_np = max(B, min(4 * B, 256))
+    g_np = g.astype(dt)
+    xn = np.concatenate(list(x), axis=1)[:, :n_np].astype(dt)
+    en = np.concatenate(list(e), axis=1)[:, :n_np].astype(dt)
+    np_per_sample = np.inf
+    for _ in range(2):                                   # best of two: kind to numpy
+        t0 = time.perf_counter()
+        numpy_per_sample(g_np, xn, en, sc["L"], 1e-4, 1e-3, sc["groups"])
+        np_per_sample = min(np_per_sample, (time.perf_counter() - t0) / n_np)
+    row = {k: sc[k] for k in ("name", "fs", "block", "M", "J", "K", "I", "L", "dtype",
+                              "variant", "parallel")}
+    row["block"] = B
+    row["groups"] = ([len(m) for m, _ in sc["groups"]] if sc["groups"] else [sc["M"]])
+    row["normalized"] = bool(sc.get("normalized", False))
+    row["macs_per_sample"] = macs
+    row["rtf_median"] = med / period
+    row["rtf_p99"] = float(np.percentile(times, 99)) / period
+    row["rtf_paced_median"] = float(np.median(paced)) / period
+    row["rtf_paced_p99"] = float(np.percentile(paced, 99)) / period
+    row["block_us_median"] = med * 1e6
+    row["gmacs"] = gmacs
+    row["numpy_rtf"] = np_per_sample * B / period
+    row["speedup_vs_numpy"] = row["numpy_rtf"] / row["rtf_median"]
+    row["state_bytes"] = ctl.state_bytes
+    row["memory"] = ctl.memory
+    row["n_blocks"] = n_blocks
+    row["threads"] = ctl.n_threads
+    if serial_median is not None:
+        row["speedup_vs_serial"] = serial_median / med
+    return row, med
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")
+    ap.add_argument("--quick", action="store_true", help="fewer blocks (a rough look)")
+    ap.add_argument("--only", nargs="*", help="scenario names to run")
+    args = ap.parse_args(argv)
+    peaks = {d: peak_gflops(np.dtype(d)) for d in ("float64", "float32")}
+    rows, serial = [], {}
+    for sc in SCENARIOS:
+        if args.only and sc["name"] not in args.only:
+            continue
+        period = sc["block"] / sc["fs"]
+        budget = 1.0 if args.quick else 4.0          # seconds of compute, roughly
+        n_blocks = int(np.clip(budget / (period * 0.05), 200, 4000 if args.quick else 20000))
+        key = (sc["fs"], sc["block"], sc["I"], sc["L"], sc["variant"], sc["dtype"],
+               sc.get("normalized", False), str(sc["groups"]))
+        n_paced = int(np.clip((0.5 if args.quick else 3.0) / period, 20, 1000))
+        row, med = bench(sc, n_blocks, n_paced, serial.get(key) if sc["parallel"] else None)
+        if not sc["parallel"]:
+            serial[key] = med
+        row["peak_gflops"] = peaks[sc["dtype"]]
+        row["efficiency"] = 2 * row["gmacs"] / row["peak_gflops"]
+        rows.append(row)
+        _print_row(row, header=len(rows) == 1)
+    info = {"python": sys.version.split()[0], "machine": platform.machine(),
+            "processor": platform.processor(), "cpus": os.cpu_count(), "simd": simd_status(),
+            "blas_threads": "threadpoolctl" if threadpool_limits else "env",
+            "peak_gflops": peaks}
+    print(f"\npeak (1-thread BLAS matmul): float64 {peaks['float64']:.1f} GFLOP/s, "
+          f"float32 {peaks['float32']:.1f} GFLOP/s; simd: {simd_status()['reason']}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"info": info, "rows": rows}, f, indent=1)
+        print(f"wrote {args.json}")
+    return 0
+
+
+_COLS = [("name", "name", 21, "{}"), ("fs", "fs", 6, "{}"), ("block", "B", 4, "{}"),
+         ("groups", "groups", 7, "{}"), ("I", "I", 4, "{}"), ("L", "L", 4, "{}"),
+         ("dtype", "dtype", 7, "{}"), ("variant", "variant", 7, "{}"),
+         ("parallel", "par", 4, "{}"), ("macs_per_sample", "MAC/smp", 7, "{}"),
+         ("rtf_median", "rtf_med", 7, "{:.4f}"), ("rtf_paced_median", "rtf_pace", 8, "{:.4f}"),
+         ("gmacs", "GMAC/s", 6, "{:.2f}"),
+         ("peak_gflops", "peak", 5, "{:.1f}"), ("efficiency", "eff", 5, "{:.3f}"),
+         ("numpy_rtf", "np_rtf", 7, "{:.2f}"), ("speedup_vs_numpy", "x_numpy", 7, "{:.0f}"),
+         ("state_bytes", "state_B", 8, "{}"), ("speedup_vs_serial", "x_ser", 5, "{:.2f}")]
+
+
+def _print_row(r, header):
+    if header:
+        print(" ".join(f"{h:>{w}}" if i else f"{h:<{w}}" for i, (_, h, w, _) in enumerate(_COLS)))
+    out = []
+    for i, (c, _, w, fmt) in enumerate(_COLS):
+        v = r.get(c)
+        if c == "groups":
+            v = "+".join(str(n) for n in v)
+        elif c == "parallel":
+            v = "yes" if v else "no"
+        s = "-" if v is None else fmt.format(v)
+        out.append(f"{s:<{w}}" if i == 0 else f"{s:>{w}}")
+    print(" ".join(out), flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
