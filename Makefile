@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= out
 
-.PHONY: run test bench clean
+.PHONY: run test freq bench clean
 
 $(BIN)/.installed-run: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,9 @@ $(BIN)/.installed-test: pyproject.toml
 	touch $@ $(BIN)/.installed-run
 
 run: $(BIN)/.installed-run
+	$(BIN)/bpc-rt control --report $(OUT)/control.json
+
+freq: $(BIN)/.installed-run
 	$(BIN)/bpc-rt simulate freq --config configs/paper-sim.yaml --out $(OUT)/freq
 
 test: $(BIN)/.installed-test

@@ -43,6 +43,37 @@ def _cmd_simulate_freq(args) -> int:
     return 0
 
 
+def _default_config() -> Path:
+    return PACKAGE_CONFIGS / "loopback.yaml"
+
+
+def _cmd_control(args) -> int:
+    from .config import load_config
+    from .modes.control import run_control
+    path = Path(args.config) if args.config else _default_config()
+    cfg = load_config(path)
+    if args.duration is not None and not args.duration > 0:
+        from .errors import ConfigError
+        raise ConfigError([f"--duration: must be > 0, got {args.duration}"])
+    run_control(cfg, paths=args.paths, duration=args.duration, report=args.report)
+    return 0
+
+
+def _cmd_devices(args) -> int:
+    from .audio.device import list_devices
+    devs = list_devices()
+    if args.json:
+        import json
+        print(json.dumps(devs, indent=1))
+        return 0
+    if not devs:
+        print("no audio devices (PortAudio sees none)")
+    for d in devs:
+        print(f"{d['index']:3d}  {d['name']:<40.40s} {d['host_api']:<12.12s} "
+              f"{d['inputs']:3d} in {d['outputs']:3d} out  {d['default_samplerate']:g} Hz")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="bpc-rt",
@@ -67,6 +98,18 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--fstep", type=float, help="Hz")
     pf.add_argument("--out", required=True, help="output folder for freq.json and freq.png")
     pf.set_defaults(func=_cmd_simulate_freq)
+
+    pk = sub.add_parser("control", help="run the FXLMS control loop (default: the loopback "
+                                         "simulation, configs/loopback.yaml)")
+    pk.add_argument("--config", help="YAML configuration (default: the embedded loopback)")
+    pk.add_argument("--paths", help="secondary-path file (overrides control.paths)")
+    pk.add_argument("--duration", type=float, help="seconds (overrides control.duration_s)")
+    pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
+    pk.set_defaults(func=_cmd_control)
+
+    pd = sub.add_parser("devices", help="list audio devices and their channel counts")
+    pd.add_argument("--json", action="store_true")
+    pd.set_defaults(func=_cmd_devices)
     return p
 
 

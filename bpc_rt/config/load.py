@@ -58,6 +58,7 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
         if missing and len(errors) == 0:
             shown = ", ".join(str(s) for s in missing[:8]) + (" ..." if len(missing) > 8 else "")
             errors.append(f"geometry.groups: sources {shown} are in no group")
+    _audio_checks(cfg, errors)
     f = cfg.simulate.freq
     if f.fmax < f.fmin:
         errors.append(f"simulate.freq.fmax: must be >= simulate.freq.fmin ({f.fmin}), "
@@ -65,6 +66,78 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
     if cfg.acoustics.ir_taps > cfg.acoustics.ir_fft_size:
         errors.append(f"acoustics.ir_taps: must be <= acoustics.ir_fft_size "
                       f"({cfg.acoustics.ir_fft_size}), got {cfg.acoustics.ir_taps}")
+
+
+def _audio_checks(cfg: Config, errors: list[str]) -> None:
+    g, a, sig, ctl = cfg.geometry, cfg.audio, cfg.signal, cfg.control
+    n_int = len(g.interior_mics)
+    ins, outs = a.inputs, a.outputs
+    if ins.error_mics and len(ins.error_mics) != g.n_mics:
+        errors.append(f"audio.inputs.error_mics: {len(ins.error_mics)} channels for "
+                      f"geometry.n_mics = {g.n_mics} mics")
+    if ins.interior_mics and len(ins.interior_mics) != n_int:
+        errors.append(f"audio.inputs.interior_mics: {len(ins.interior_mics)} channels for "
+                      f"{n_int} geometry.interior_mics")
+    if outs.sources and len(outs.sources) != g.n_mics:
+        errors.append(f"audio.outputs.sources: {len(outs.sources)} channels for "
+                      f"{g.n_mics} secondary sources")
+    for side, roles in (("inputs", (("reference", (ins.reference,)),
+                                    ("error_mics", ins.error_mics),
+                                    ("interior_mics", ins.interior_mics))),
+                        ("outputs", (("sources", outs.sources), ("primary", (outs.primary,))))):
+        used: dict[int, str] = {}
+        for role, chans in roles:
+            for ch in chans:
+                if ch is None:
+                    continue
+                if ch in used:
+                    errors.append(f"audio.{side}.{role}: channel {ch + 1} is already "
+                                  f"audio.{side}.{used[ch]}")
+                else:
+                    used[ch] = role
+        count = "channels_in" if side == "inputs" else "channels_out"
+        limit = getattr(a, count)
+        if limit is not None and used and max(used) >= limit:
+            ch = max(used)
+            errors.append(f"audio.{side}.{used[ch]}: channel {ch + 1} is beyond "
+                          f"audio.{count} = {limit}")
+    nyq = cfg.fs / 2.0
+    if sig.kind == "tone" and sig.frequency_hz >= nyq:
+        errors.append(f"signal.frequency_hz: must be below fs/2 = {nyq:g} Hz, "
+                      f"got {sig.frequency_hz}")
+    if sig.kind == "noise":
+        lo, hi = sig.band_hz
+        if not (0.0 <= lo < hi):
+            errors.append(f"signal.band_hz: must be [low, high] with 0 <= low < high, "
+                          f"got {[lo, hi]}")
+        elif hi > nyq:
+            errors.append(f"signal.band_hz: upper edge {hi:g} Hz is above fs/2 = {nyq:g} Hz")
+    if sig.kind == "wav":
+        if sig.wav is None:
+            errors.append("signal.wav: required when signal.kind is 'wav'")
+        elif not Path(sig.wav).is_file():
+            errors.append(f"signal.wav: no such file: {sig.wav}")
+    if sig.reference == "input" and ins.reference is None and ins.error_mics:
+        errors.append("signal.reference: 'input' needs audio.inputs.reference (a channel)")
+    fl = cfg.loopback.faults
+    for name in ("swap_mics", "swap_sources", "dead_mics", "dead_sources", "flip_mics",
+                 "flip_sources"):
+        chans = getattr(fl, name)
+        if name.startswith("swap") and len(chans) not in (0, 2):
+            errors.append(f"loopback.faults.{name}: name two channels, got {len(chans)}")
+        bad = [c + 1 for c in chans if c >= g.n_mics]
+        if bad:
+            errors.append(f"loopback.faults.{name}: channel {bad[0]} does not exist "
+                          f"(there are {g.n_mics})")
+    idf = cfg.identify
+    if idf.excitation == "sweep" and not (0 < idf.sweep_band_hz[0] < idf.sweep_band_hz[1]
+                                          <= cfg.fs / 2):
+        errors.append(f"identify.sweep_band_hz: must be 0 < start < end <= fs/2, "
+                      f"got {list(idf.sweep_band_hz)}")
+    if ctl.off_s + ctl.fade_s + ctl.measure_s > ctl.duration_s:
+        errors.append(f"control.duration_s: {ctl.duration_s:g} s is shorter than "
+                      f"off_s + fade_s + measure_s = "
+                      f"{ctl.off_s + ctl.fade_s + ctl.measure_s:g} s")
 
 
 def validate_data(data, source: str | None = None) -> Config:

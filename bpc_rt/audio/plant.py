@@ -1,0 +1,129 @@
+"""The simulated acoustic plant between a card's outputs and its inputs.
+
+Built from the geometry with the paper's impulse responses (free-field point
+monopoles, ``acoustics.ir_taps`` taps): every secondary source and the
+primary source to every error mic and interior mic, and the primary
+source's command looped back electrically to the reference input. Every path
+also carries the card's converter delay (``loopback.converter_delay``
+samples), computed inside the IFFT so that the precursor of each fractional
+delay survives the truncation (see ``impulse_responses``). The same
+plant runs in-process (the loopback backend) and in ``tools/jack_plant.py``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..acoustics import impulse_responses
+from ..geometry import Geometry
+from ..modes.plan import Plan
+from ..signals import PrimarySignal, render
+
+__all__ = ["PlantModel", "build_plant", "model_paths"]
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """h[in, out, t]: the response of physical input ``in`` to physical output ``out``.
+
+    noise_rms : (n_in,) ndarray, sensor noise per input channel (0: none).
+    speed_of_sound : the plant's own c (may differ from the model's).
+    """
+    h: np.ndarray
+    noise_rms: np.ndarray
+    speed_of_sound: float
+
+    @property
+    def n_in(self) -> int:
+        return self.h.shape[0]
+
+    @property
+    def n_out(self) -> int:
+        return self.h.shape[1]
+
+
+def _paths(geo: Geometry, fs, c, taps, fft_size, pre):
+    kw = {"fs": fs, "c": c, "n_taps": taps, "fft_size": fft_size, "delay_samples": pre}
+    sec = impulse_responses(geo.mics, geo.sources, **kw)
+    pri = impulse_responses(geo.mics, geo.primary, **kw)
+    if len(geo.interior):
+        isec = impulse_responses(geo.interior, geo.sources, **kw)
+        ipri = impulse_responses(geo.interior, geo.primary, **kw)
+    else:
+        isec = np.zeros((0, geo.n_sources, taps))
+        ipri = np.zeros((0, len(geo.primary), taps))
+    return sec, pri, isec, ipri
+
+
+def build_plant(cfg, geo: Geometry, plan: Plan, primary: PrimarySignal | None = None
+                ) -> PlantModel:
+    """The true plant of the loopback card for this config.
+
+    Sensor noise (``loopback.snr_db``) is white, the same on every mic
+    (error and interior), at the SNR against the mean rms of the primary
+    field at the error mics for the configured primary signal.
+    """
+    ac, lb = cfg.acoustics, cfg.loopback
+    c = lb.plant_speed_of_sound or ac.speed_of_sound
+    sec, pri, isec, ipri = _paths(geo, plan.fs, c, ac.ir_taps, ac.ir_fft_size,
+                                  lb.converter_delay)
+    h = np.zeros((plan.n_in, plan.n_out, ac.ir_taps))
+    for rows, s, p in ((plan.mic_in, sec, pri), (plan.int_in, isec, ipri)):
+        for a, ch in enumerate(rows):
+            h[ch, plan.src_out] = s[a]
+            if plan.pri_out >= 0:
+                h[ch, plan.pri_out] = p[a].sum(axis=0)
+    if plan.ref_in >= 0 and plan.pri_out >= 0 and lb.converter_delay < ac.ir_taps:
+        h[plan.ref_in, plan.pri_out, lb.converter_delay] = 1.0
+    _apply_faults(h, plan, lb.faults)
+    noise = np.zeros(plan.n_in)
+    if lb.snr_db is not None and primary is not None and plan.pri_out >= 0:
+        n = int(min(8.0 * plan.fs, 1 << 16))
+        cmd = render(primary, n + ac.ir_taps)
+        field = np.array([np.convolve(cmd, pri[m].sum(axis=0))[ac.ir_taps:n]
+                          for m in range(geo.n_mics)])
+        rms = float(np.mean(np.sqrt(np.mean(field ** 2, axis=1))))
+        level = rms * 10.0 ** (-lb.snr_db / 20.0)
+        noise[plan.mic_in] = level
+        noise[plan.int_in] = level
+    return PlantModel(h=h, noise_rms=noise, speed_of_sound=c)
+
+
+def _apply_faults(h: np.ndarray, plan: Plan, faults) -> None:
+    """Wiring faults, in place: swapped cables, dead channels, reversed polarity."""
+    if len(faults.swap_mics) == 2:
+        a, b = (plan.mic_in[i] for i in faults.swap_mics)
+        h[[a, b]] = h[[b, a]]
+    if len(faults.swap_sources) == 2:
+        a, b = (plan.src_out[i] for i in faults.swap_sources)
+        h[:, [a, b]] = h[:, [b, a]]
+    for i in faults.dead_mics:
+        h[plan.mic_in[i]] = 0.0
+    for i in faults.dead_sources:
+        h[:, plan.src_out[i]] = 0.0
+    for i in faults.flip_mics:
+        h[plan.mic_in[i]] *= -1.0
+    for i in faults.flip_sources:
+        h[:, plan.src_out[i]] *= -1.0
+
+
+def model_paths(cfg, geo: Geometry, plan: Plan) -> np.ndarray:
+    """The ``from-plant`` secondary-path model G_hat (M, J, I).
+
+    The plant's own impulse responses at the model's speed of sound
+    (``acoustics.speed_of_sound``), with the card's converter delay in them,
+    delayed by the card's block latency (``loopback.latency_blocks`` blocks),
+    truncated to I = ``control.path_taps``.
+    """
+    ac = cfg.acoustics
+    delay = cfg.loopback.latency_blocks * plan.block
+    taps = plan.path_taps
+    sec = impulse_responses(geo.mics, geo.sources, fs=plan.fs, c=ac.speed_of_sound,
+                            n_taps=max(taps, 1), fft_size=max(ac.ir_fft_size, taps),
+                            delay_samples=cfg.loopback.converter_delay)
+    g = np.zeros((geo.n_mics, geo.n_sources, taps))
+    if delay < taps:
+        g[:, :, delay:] = sec[:, :, :taps - delay]
+    return g

@@ -1,0 +1,131 @@
+"""The engine: one callback that every backend drives, and its preallocated state.
+
+The callback (:meth:`Engine.callback`) is the real-time path. Its contract:
+
+- it touches only arrays allocated here, before the stream starts;
+- it copies the card's input into the controller's arrays and the
+  controller's output into the card's buffer with explicit loops in jitted
+  kernels (no fancy indexing, which would copy), and writes every output
+  sample of every block;
+- it takes no lock, logs nothing, touches no file, and talks to the main
+  thread only through preallocated counters and ring buffers (one writer
+  per element: the callback writes ``counters``, ``rec``, ``blockstat`` and
+  ``timing``; the main thread writes the adapt flag and the gain target);
+- it does not raise: a bad block (wrong size) is silenced and counted.
+
+Honest limits: a Python callback holds the GIL while it runs, and Python
+itself creates small objects (floats for the clock); the numerical work is
+in jitted, nogil kernels that allocate nothing.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..kernels.engine_io import (C_ADAPT, C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS, io_in,
+                                 io_out)
+from ..signals import PrimarySignal
+from .plan import Plan
+
+__all__ = ["C_BADFRAMES", "C_XRUN", "Engine"]
+
+
+
+class Engine:
+    """Preallocated state of a run and the callback over it.
+
+    Parameters
+    ----------
+    plan : Plan
+    controller : FxlmsController
+        Its ``process(x, e, out=y)`` is called once per block while adapting.
+    primary : PrimarySignal
+    output_limit : float
+    ring_seconds : float
+        How much recorded signal the ring holds for the main thread.
+    max_blocks : int
+        Size of the callback-timing record.
+    """
+
+    def __init__(self, plan: Plan, controller, primary: PrimarySignal, *,
+                 output_limit: float = 1.0, ring_seconds: float = 4.0,
+                 max_blocks: int = 1 << 20):
+        B = plan.block
+        self.plan = plan
+        self.ctl = controller
+        self.primary = primary
+        dt = np.float64 if getattr(controller, "dtype", np.float64) == np.float64 else np.float32
+        self.x = np.zeros((1, B), dt)
+        self.e = np.zeros((plan.n_mics, B), dt)
+        self.y = np.zeros((plan.n_sources, B), dt)
+        self.cmd = np.zeros(B)
+        self.sig = np.zeros(2)
+        self.gain = np.zeros(3)
+        self.counters = np.zeros(N_COUNTERS, np.int64)
+        self.n_slots = max(8, int(np.ceil(ring_seconds * plan.fs / B)))
+        self.n_rec = 1 + plan.n_mics + plan.n_interior
+        self.rec = np.zeros((self.n_slots, self.n_rec, B), np.float32)
+        self.blockstat = np.zeros((self.n_slots, 2))
+        self.timing = np.zeros(int(max_blocks))
+        self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
+        self.limit = float(output_limit)
+        self._kind = np.int64(primary.kind)
+        self._table = np.ascontiguousarray(primary.table, dtype=np.float64)
+        self._fn = float(primary.freq_norm)
+        self._lvl = float(primary.level)
+        self._clock = time.perf_counter
+
+    def warm_up(self) -> None:
+        """Compile every kernel of the callback on this run's own arrays, then reset."""
+        indata = np.zeros((self.plan.block, self.plan.n_in), np.float32)
+        outdata = np.zeros((self.plan.block, self.plan.n_out), np.float32)
+        self.counters[C_ADAPT] = 1
+        self.callback(indata, outdata, self.plan.block, None, 0)
+        self.ctl.reset()
+        self.counters[:] = 0
+        self.sig[:] = 0.0
+        self.gain[:] = 0.0
+        self.rec[:] = 0.0
+        self.y[:] = 0.0
+
+    def callback(self, indata, outdata, frames, time_info, status) -> None:
+        """One block: the real-time path (see the module docstring for its contract)."""
+        t0 = self._clock()
+        c = self.counters
+        if status:
+            c[C_XRUN] += 1
+        if frames != self.plan.block:
+            outdata.fill(0.0)
+            c[C_BADFRAMES] += 1
+            return
+        p = self.plan
+        io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in, p.int_in,
+              self._kind, self._table, self.sig, self._fn, self._lvl)
+        active = c[C_ADAPT]
+        if active:
+            self.ctl.process(self.x, self.e, out=self.y)
+        io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out, p.pri_out,
+               self.limit, active)
+        k = c[C_BLOCKS] - 1
+        if k < self.timing.shape[0]:
+            self.timing[k] = self._clock() - t0
+
+    # --- main-thread controls -------------------------------------------------
+    def blocks_done(self) -> int:
+        return int(self.counters[C_BLOCKS])
+
+    def start_control(self, fade_s: float) -> None:
+        """Start adapting and fade the control outputs in over ``fade_s``."""
+        n = max(1.0, fade_s * self.plan.fs)
+        self.gain[2] = 1.0 / n
+        self.gain[1] = 1.0
+        self.counters[C_ADAPT] = 1
+
+    def fade_out(self, seconds: float = 0.05) -> None:
+        self.gain[2] = 1.0 / max(1.0, seconds * self.plan.fs)
+        self.gain[1] = 0.0
+
+    def stop_control(self) -> None:
+        self.counters[C_ADAPT] = 0

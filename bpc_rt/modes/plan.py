@@ -1,0 +1,105 @@
+"""The Plan: what a run needs, resolved once from the Config and the Geometry.
+
+Channel maps (physical channel -> role), counts, filter sizes and groups,
+all as 0-based int64 arrays ready for the jitted engine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import Geometry
+
+__all__ = ["Plan", "make_plan"]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Channel maps and sizes of a run (0-based physical channels; -1: none).
+
+    Attributes
+    ----------
+    fs : float
+    block : int
+    n_in, n_out : int
+        Physical channels opened on the card.
+    ref_in : int
+        Input channel of the reference, -1 if the reference is internal only.
+    mic_in : (M,) int64 ndarray
+    int_in : (Q,) int64 ndarray
+        Interior (measurement) mics, in the order of ``interior_names``.
+    src_out : (J,) int64 ndarray
+    pri_out : int
+        Output channel driving the primary source, -1 if none.
+    reference : str
+        ``internal`` (the command signal) or ``input`` (read from ``ref_in``).
+    groups : tuple of ((mics,), (sources,))
+    path_taps, filter_taps : int
+        I and L.
+    interior_names : tuple of str
+    """
+    fs: float
+    block: int
+    n_in: int
+    n_out: int
+    ref_in: int
+    mic_in: np.ndarray
+    int_in: np.ndarray
+    src_out: np.ndarray
+    pri_out: int
+    reference: str
+    groups: tuple
+    path_taps: int
+    filter_taps: int
+    interior_names: tuple
+
+    @property
+    def n_mics(self) -> int:
+        return len(self.mic_in)
+
+    @property
+    def n_sources(self) -> int:
+        return len(self.src_out)
+
+    @property
+    def n_interior(self) -> int:
+        return len(self.int_in)
+
+    def describe(self) -> dict:
+        """The channel maps as a user reads them (numbered from 1)."""
+        def one(v):
+            return None if v < 0 else int(v) + 1
+        return {"inputs": {"reference": one(self.ref_in),
+                           "error_mics": [int(v) + 1 for v in self.mic_in],
+                           "interior_mics": [int(v) + 1 for v in self.int_in]},
+                "outputs": {"sources": [int(v) + 1 for v in self.src_out],
+                            "primary": one(self.pri_out)},
+                "channels_in": self.n_in, "channels_out": self.n_out}
+
+
+def make_plan(cfg, geo: Geometry) -> Plan:
+    """Resolve channel maps; empty maps take the standard layout.
+
+    Standard layout: inputs 1 = reference, 2..M+1 = error mics, then the
+    interior mics; outputs 1..J = sources, J+1 = primary.
+    """
+    a = cfg.audio
+    M, J, Q = geo.n_mics, geo.n_sources, len(geo.interior)
+    ins, outs = a.inputs, a.outputs
+    ref = ins.reference if ins.reference is not None else (0 if not ins.error_mics else -1)
+    mic = ins.error_mics or tuple(range(1, M + 1))
+    inner = ins.interior_mics or (tuple(range(M + 1, M + 1 + Q)) if not ins.error_mics else ())
+    src = outs.sources or tuple(range(J))
+    pri = outs.primary if outs.primary is not None else (J if not outs.sources else -1)
+    used_in = [ref, *mic, *inner]
+    used_out = [*src, pri]
+    n_in = a.channels_in or (max(used_in) + 1)
+    n_out = a.channels_out or (max(used_out) + 1)
+    return Plan(fs=float(cfg.fs), block=int(a.block), n_in=int(n_in), n_out=int(n_out),
+                ref_in=int(ref), mic_in=np.array(mic, np.int64), int_in=np.array(inner, np.int64),
+                src_out=np.array(src, np.int64), pri_out=int(pri),
+                reference=cfg.signal.reference, groups=geo.groups,
+                path_taps=int(cfg.control.path_taps), filter_taps=int(cfg.control.filter_taps),
+                interior_names=tuple(geo.interior_names)[:len(inner)])

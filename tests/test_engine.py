@@ -1,0 +1,109 @@
+"""The real-time callback: NaN guard, limiter, fades, and no allocation per block."""
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+from bpc_rt.config import loads_config
+from bpc_rt.geometry import build_geometry
+from bpc_rt.kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
+from bpc_rt.modes.engine import Engine
+from bpc_rt.modes.plan import make_plan
+from bpc_rt.signals import make_primary
+
+
+class _Ctl:
+    """A stand-in controller for the engine's own test: writes a set value."""
+    dtype = np.float64
+
+    def __init__(self, value):
+        self.value = value
+
+    def process(self, x, e, out):
+        out[...] = self.value
+
+    def reset(self):
+        pass
+
+
+def _engine(value, limit=1.0):
+    cfg = loads_config("geometry: {n_mics: 4, mic_layout: fibonacci}\naudio: {block: 8}")
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    eng = Engine(plan, _Ctl(value), make_primary(cfg.signal, plan.fs), output_limit=limit)
+    ind = np.zeros((8, plan.n_in), np.float32)
+    outd = np.full((8, plan.n_out), 7.0, np.float32)
+    return eng, plan, ind, outd
+
+
+def test_off_then_fade_in_and_limit():
+    eng, plan, ind, outd = _engine(0.9, limit=0.5)
+    eng.callback(ind, outd, 8, None, 0)
+    assert np.all(outd[:, plan.src_out] == 0.0)          # control off: silent sources
+    assert outd[1, plan.pri_out] != 0.0                  # the primary plays
+    eng.start_control(fade_s=16 / plan.fs)               # 16-sample fade
+    eng.callback(ind, outd, 8, None, 0)
+    g = outd[:, plan.src_out[0]] / 0.9
+    np.testing.assert_allclose(g, np.arange(1, 9) / 16, rtol=1e-6)
+    for _ in range(3):
+        eng.callback(ind, outd, 8, None, 0)
+    assert np.all(outd[:, plan.src_out] == 0.5)          # clipped at the limit
+    assert eng.counters[C_CLIPPED] > 0
+
+
+def test_nan_guard_silences_sources():
+    eng, plan, ind, outd = _engine(np.nan)
+    eng.start_control(0.0)
+    eng.callback(ind, outd, 8, None, 0)
+    assert eng.counters[C_NAN] == 1 and eng.counters[C_TRIP] == 1
+    assert np.all(outd[:, plan.src_out] == 0.0) and np.isfinite(outd).all()
+
+
+def test_wrong_frame_count_is_counted_not_raised():
+    eng, plan, ind, outd = _engine(0.1)
+    eng.callback(ind[:4], outd[:4], 4, None, 0)
+    assert np.all(outd[:4] == 0.0)
+    assert eng.counters[6] == 1
+
+
+def test_io_kernels_allocate_nothing_per_block():
+    # Driven from a jitted loop, so that the count is the kernels' own: a call from
+    # Python also wraps each array argument in a meminfo (a small struct, no data),
+    # once per call and the same for every call, which this test does not count.
+    code = textwrap.dedent("""
+        import os
+        os.environ["NUMBA_NRT_STATS"] = "1"
+        import numpy as np
+        from numba.core.runtime import rtsys
+        from bpc_rt.kernels.engine_io import io_in, io_out
+        B, nin, nout, M, Q = 32, 34, 31, 30, 2
+        ind = np.zeros((B, nin), np.float32); outd = np.zeros((B, nout), np.float32)
+        cmd = np.zeros(B); x = np.zeros((1, B)); e = np.zeros((M, B)); y = np.ones((M, B))
+        rec = np.zeros((64, 1 + M + Q, B), np.float32); bs = np.zeros((64, 2))
+        c = np.zeros(8, np.int64); g = np.array([0.0, 1.0, 0.01]); sig = np.zeros(2)
+        mic = np.arange(1, 31, dtype=np.int64); inner = np.arange(31, 33, dtype=np.int64)
+        src = np.arange(30, dtype=np.int64); table = np.zeros(1)
+        from numba import njit
+
+        @njit
+        def blocks(n, ind, outd, cmd, x, e, y, rec, bs, c, g, sig, mic, inner, src, table):
+            for _ in range(n):
+                io_in(ind, cmd, x, e, rec, c, -1, mic, inner, 0, table, sig, 0.1, 0.5)
+                io_out(outd, y, cmd, bs, c, g, src, 30, 1.0, 1)
+        args = (ind, outd, cmd, x, e, y, rec, bs, c, g, sig, mic, inner, src, table)
+        blocks(1, *args)
+        s0 = rtsys.get_allocation_stats()
+        blocks(1, *args)
+        s1 = rtsys.get_allocation_stats()
+        blocks(1000, *args)
+        s2 = rtsys.get_allocation_stats()
+        assert c[0] == 1002
+        print(s1.alloc - s0.alloc, s2.alloc - s1.alloc)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    one, thousand = (int(v) for v in r.stdout.split())
+    assert thousand <= one

@@ -1,0 +1,59 @@
+"""`bpc-rt control` for real through sounddevice, PortAudio and a JACK server.
+
+jackd's dummy driver gives a real 34-in / 31-out audio device with no sound
+card; tools/jack_plant.py plays the simulated plant of the same config
+between the controller's PortAudio ports. Both get a server name of their
+own, so the test never meets a user's server.
+"""
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import CONFIGS, ROOT
+
+PLANT = ROOT / "tools" / "jack_plant.py"
+
+
+def test_control_on_jack_dummy_server(tmp_path):
+    if shutil.which("jackd") is None:
+        pytest.fail("jackd is missing: install jackd2 (tools/install-system-deps.sh)")
+    from bpc_rt.audio.jackd import JackServer, unique_server_name
+
+    cfg = CONFIGS / "jack-loopback.yaml"
+    ready = tmp_path / "plant.ready"
+    report = tmp_path / "report.json"
+    with JackServer(unique_server_name("bpcc"), fs=2048, period=32, n_capture=34,
+                    n_playback=31) as srv:
+        plant_log = open(tmp_path / "plant.log", "w")
+        plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name,
+                                  "--config", str(cfg), "--ready-file", str(ready)],
+                                 env=srv.env(), stdout=plant_log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 30
+            while not ready.exists():
+                assert plant.poll() is None, Path(tmp_path / "plant.log").read_text()
+                assert time.monotonic() < deadline, "the plant was not ready in 30 s"
+                time.sleep(0.05)
+            run = subprocess.run([sys.executable, "-m", "bpc_rt", "control", "--config",
+                                  str(cfg), "--duration", "30", "--report", str(report)],
+                                 env=srv.env(), capture_output=True, text=True, timeout=120)
+        finally:
+            plant.terminate()
+            plant.wait(10)
+            plant_log.close()
+    assert run.returncode == 0, run.stderr + run.stdout
+    rep = json.loads(report.read_text())
+    assert rep["backend"]["backend"] == "device"
+    assert "JACK" in rep["backend"]["host_api"]
+    assert rep["duration_s"] == pytest.approx(30.0, abs=0.05)
+    assert rep["xruns"] == 0
+    assert rep["recorder_lost_blocks"] == 0
+    assert rep["callback_ms"]["p999"] < 0.25 * rep["block_period_ms"]
+    assert rep["mean_attenuation_mics_db"] >= 20.0
+    assert run.stdout.count("adapt") >= 25

@@ -1,0 +1,107 @@
+"""The loopback card is a real backend: test it as one, with a plain callback."""
+
+import numpy as np
+import pytest
+
+from bpc_rt.audio.loopback import LoopbackBackend
+from bpc_rt.audio.plant import build_plant, model_paths
+from bpc_rt.config import loads_config
+from bpc_rt.geometry import build_geometry
+from bpc_rt.modes.plan import make_plan
+from bpc_rt.signals import band_noise, make_primary, render
+
+CFG = """
+geometry: {n_mics: 6, mic_layout: fibonacci, sphere_radius: 0.3, source_radius: 0.6}
+acoustics: {ir_taps: 128}
+loopback: {latency_blocks: LAT, snr_db: null}
+audio: {block: 16}
+control: {path_taps: 96}
+"""
+
+
+def _setup(lat=2, extra=""):
+    cfg = loads_config(CFG.replace("LAT", str(lat)) + extra)
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    return cfg, geo, plan
+
+
+def test_standard_layout():
+    _, _, plan = _setup()
+    assert plan.ref_in == 0
+    assert plan.mic_in.tolist() == [1, 2, 3, 4, 5, 6]
+    assert plan.int_in.tolist() == [7, 8]
+    assert plan.src_out.tolist() == [0, 1, 2, 3, 4, 5] and plan.pri_out == 6
+    assert (plan.n_in, plan.n_out) == (9, 7)
+    assert plan.describe()["inputs"]["error_mics"] == [2, 3, 4, 5, 6, 7]
+
+
+@pytest.mark.parametrize("lat", [1, 3])
+def test_impulse_through_card_is_latency_plus_plant(lat):
+    cfg, geo, plan = _setup(lat)
+    plant = build_plant(cfg, geo, plan)
+    card = LoopbackBackend(plant, fs=plan.fs, block=plan.block, latency_blocks=lat)
+    B, n_blocks = plan.block, 16
+    rec = np.zeros((n_blocks * B, plan.n_in))
+    k = [0]
+
+    def cb(indata, outdata, frames, time_info, status):
+        assert indata.dtype == np.float32 and indata.shape == (B, plan.n_in)
+        rec[k[0] * B:(k[0] + 1) * B] = indata
+        outdata[:] = 0.0
+        if k[0] == 0:
+            outdata[0, 2] = 1.0        # an impulse on source 3
+            outdata[0, plan.pri_out] = 0.5
+        k[0] += 1
+
+    card.start(cb)
+    card.advance(n_blocks)
+    assert k[0] == n_blocks
+    d = lat * B
+    got = rec[d:d + 96, plan.mic_in[4]]
+    want = plant.h[plan.mic_in[4], 2, :96] + 0.5 * plant.h[plan.mic_in[4], plan.pri_out, :96]
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert np.abs(rec[:d]).max() == 0.0
+    # the reference input is the primary command, looped back electrically
+    assert rec[d + cfg.loopback.converter_delay, plan.ref_in] == pytest.approx(0.5)
+    # and the from-plant model is the same response with the latency in it
+    g = model_paths(cfg, geo, plan)
+    np.testing.assert_allclose(g[4, 2, d:d + 40], plant.h[plan.mic_in[4], 2, :40], atol=1e-12)
+    assert np.abs(g[:, :, :d]).max() == 0.0
+
+
+def test_sensor_noise_at_snr_and_mismatch():
+    cfg, geo, plan = _setup(1, "loopback: {latency_blocks: 1, snr_db: 20, "
+                               "plant_speed_of_sound: 350.0}\n")
+    prim = make_primary(cfg.signal, plan.fs)
+    plant = build_plant(cfg, geo, plan, prim)
+    assert plant.speed_of_sound == 350.0
+    assert plant.noise_rms[plan.ref_in] == 0.0
+    field = np.array([np.convolve(render(prim, 4096), plant.h[ch, plan.pri_out])[256:4096]
+                      for ch in plan.mic_in])
+    mean_rms = np.mean(np.sqrt(np.mean(field ** 2, axis=1)))
+    assert plant.noise_rms[plan.mic_in[0]] == pytest.approx(mean_rms / 10.0, rel=0.02)
+    # the model keeps the model's c: it differs from the plant
+    g = model_paths(cfg, geo, plan)
+    assert np.abs(g[0, 0, 16:16 + 64] - plant.h[plan.mic_in[0], 0, :64]).max() > 1e-3
+
+
+def test_latency_zero_refused():
+    cfg, geo, plan = _setup()
+    with pytest.raises(ValueError, match="latency_blocks must be >= 1"):
+        LoopbackBackend(build_plant(cfg, geo, plan), fs=plan.fs, block=16, latency_blocks=0)
+
+
+def test_band_noise_periodic_and_band_limited():
+    x = band_noise(4096, 2048.0, (100.0, 500.0), 0.25, seed=3)
+    assert np.sqrt(np.mean(x ** 2)) == pytest.approx(0.25)
+    spec = np.abs(np.fft.rfft(x)) ** 2
+    f = np.fft.rfftfreq(4096, 1 / 2048)
+    assert spec[(f < 99) | (f > 501)].sum() < 1e-20 * spec.sum()
+
+
+def test_tone_render_phase():
+    cfg = loads_config("signal: {kind: tone, frequency_hz: 256, level: 0.3}")
+    p = make_primary(cfg.signal, 2048.0)
+    x = render(p, 16)
+    np.testing.assert_allclose(x, 0.3 * np.sin(2 * np.pi * 256 / 2048 * np.arange(16)))

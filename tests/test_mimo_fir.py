@@ -1,0 +1,154 @@
+"""MimoFir: exact streaming MIMO FIR, any block split, zero pairs skipped."""
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from bpc_rt.audio.mimo_fir import MimoFir
+
+
+def reference(h, x):
+    """out[o] = sum_i lfilter(h[o, i], 1, x[i])."""
+    n_out, n_in, _ = h.shape
+    y = np.zeros((n_out, x.shape[1]))
+    for o in range(n_out):
+        for i in range(n_in):
+            y[o] += lfilter(h[o, i], [1.0], x[i])
+    return y
+
+
+def random_splits(rng, total, max_block):
+    sizes = []
+    while sum(sizes) < total:
+        sizes.append(int(rng.integers(1, max_block + 1)))
+    sizes[-1] -= sum(sizes) - total
+    return [s for s in sizes if s > 0]
+
+
+def run_blocks(fir, x, sizes, out_dtype=np.float64):
+    y = np.zeros((fir.n_out, x.shape[1]), out_dtype)
+    pos = 0
+    for nb in sizes:
+        fir.process(x[:, pos:pos + nb], y[:, pos:pos + nb])
+        pos += nb
+    assert pos == x.shape[1]
+    return y
+
+
+def relerr(y, yref):
+    return np.abs(y - yref).max() / max(np.abs(yref).max(), 1e-300)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_matches_lfilter_random_shapes_and_splits(seed):
+    rng = np.random.default_rng(seed)
+    n_out = int(rng.integers(1, 7))
+    n_in = int(rng.integers(1, 6))
+    n_taps = int(rng.integers(1, 70))
+    max_block = int(rng.integers(1, 40))
+    h = rng.standard_normal((n_out, n_in, n_taps))
+    x = rng.standard_normal((n_in, int(rng.integers(50, 400))))
+    fir = MimoFir(h, max_block)
+    y = run_blocks(fir, x, random_splits(rng, x.shape[1], max_block))
+    assert relerr(y, reference(h, x)) < 1e-10
+
+
+def test_block_split_changes_nothing():
+    rng = np.random.default_rng(10)
+    h = rng.standard_normal((5, 4, 33))
+    x = rng.standard_normal((4, 640))
+    y_one = run_blocks(MimoFir(h, 640), x, [640])
+    y_32 = run_blocks(MimoFir(h, 32), x, [32] * 20)
+    y_rand = run_blocks(MimoFir(h, 32), x, random_splits(rng, 640, 32))
+    y_ones = run_blocks(MimoFir(h, 1), x, [1] * 640)
+    for y in (y_32, y_rand, y_ones):
+        assert relerr(y, y_one) < 1e-12
+
+
+def test_project_sizes_sparse_plant():
+    """34 x 31 x 256 at B=32, with the project's sparsity pattern."""
+    rng = np.random.default_rng(3)
+    n_out, n_in, n_taps = 34, 31, 256
+    h = np.zeros((n_out, n_in, n_taps))
+    h[:32, :30] = rng.standard_normal((32, 30, n_taps)) * np.exp(-np.arange(n_taps) / 40.0)
+    h[:30, 30] = rng.standard_normal((30, n_taps)) * 0.1   # primary reaches mics only
+    h[32, 30, 5] = 1.0                                     # reference loopbacks:
+    h[33, 30, 9] = -0.5                                    # one delayed impulse each
+    fir = MimoFir(h, 32)
+    assert fir.n_pairs == 32 * 30 + 30 + 2
+    x = rng.standard_normal((n_in, 32 * 24))
+    y = run_blocks(fir, x, [32] * 24)
+    assert relerr(y, reference(h, x)) < 1e-10
+    np.testing.assert_allclose(y[32, 5:], x[30, :-5], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(y[33, 9:], -0.5 * x[30, :-9], rtol=0, atol=1e-12)
+
+
+def test_zero_pair_skipping_is_identical():
+    rng = np.random.default_rng(4)
+    h = rng.standard_normal((6, 5, 40))
+    mask = rng.random((6, 5)) < 0.5
+    h[mask] = 0.0
+    h[2] = 0.0                                              # an all-zero output row
+    x = rng.standard_normal((5, 300))
+    sizes = random_splits(rng, 300, 25)
+    skip = MimoFir(h, 25)
+    full = MimoFir(h, 25, skip_zero_pairs=False)
+    assert skip.n_pairs == int((~mask).sum() - (~mask[2]).sum())
+    assert full.n_pairs == 30
+    y_skip = run_blocks(skip, x, sizes)
+    y_full = run_blocks(full, x, sizes)
+    assert np.array_equal(y_skip[2], np.zeros(300))
+    assert relerr(y_skip, y_full) < 1e-13
+    assert relerr(y_skip, reference(h, x)) < 1e-10
+
+
+def test_all_zero_h_gives_zero():
+    fir = MimoFir(np.zeros((3, 2, 8)), 16)
+    assert fir.n_pairs == 0
+    out = np.ones((3, 16))
+    fir.process(np.ones((2, 16)), out)
+    assert not out.any()
+
+
+def test_reset_forgets_history():
+    rng = np.random.default_rng(5)
+    h = rng.standard_normal((2, 3, 20))
+    x = rng.standard_normal((3, 64))
+    fir = MimoFir(h, 32)
+    run_blocks(fir, rng.standard_normal((3, 96)), [32] * 3)
+    fir.reset()
+    y = run_blocks(fir, x, [32, 32])
+    assert relerr(y, reference(h, x)) < 1e-10
+
+
+def test_strided_float32_io_and_float32_mode():
+    """Audio buffers are (B, channels) float32; their transposes are accepted."""
+    rng = np.random.default_rng(6)
+    h = rng.standard_normal((4, 3, 30))
+    x = rng.standard_normal((3, 32 * 8))
+    yref = reference(h, x)
+    for dtype, tol in ((np.float64, 1e-6), (np.float32, 1e-5)):
+        fir = MimoFir(h, 32, dtype=dtype)
+        y = np.zeros((4, x.shape[1]))
+        for b in range(8):
+            indata = np.ascontiguousarray(x[:, 32 * b:32 * (b + 1)].T, np.float32)  # (B, n_in)
+            outdata = np.zeros((32, 4), np.float32)
+            fir.process(indata.T, outdata.T)
+            y[:, 32 * b:32 * (b + 1)] = outdata.T
+        assert relerr(y, yref) < tol
+
+
+def test_bad_shapes_raise():
+    fir = MimoFir(np.ones((2, 3, 4)), 8)
+    with pytest.raises(ValueError):
+        fir.process(np.zeros((2, 8)), np.zeros((2, 8)))
+    with pytest.raises(ValueError):
+        fir.process(np.zeros((3, 8)), np.zeros((2, 7)))
+    with pytest.raises(ValueError):
+        fir.process(np.zeros((3, 9)), np.zeros((2, 9)))
+    with pytest.raises(ValueError):
+        MimoFir(np.ones((2, 3)), 8)
+    with pytest.raises(ValueError):
+        MimoFir(np.ones((2, 3, 4)), 0)
+    with pytest.raises(ValueError):
+        MimoFir(np.full((1, 1, 2), np.nan), 4)
