@@ -38,6 +38,13 @@ class PrimarySignal:
     is_tone: bool
     frequency_hz: float
 
+    @property
+    def power(self) -> float:
+        """Mean square of the command signal."""
+        if self.kind == KIND_TONE:
+            return 0.5 * self.level ** 2
+        return float(np.mean(self.table ** 2))
+
 
 def band_noise(n: int, fs: float, band, rms: float, seed: int) -> np.ndarray:
     """Periodic white noise of ``n`` samples, flat in ``band`` (Hz), scaled to ``rms``."""

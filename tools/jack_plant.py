@@ -408,8 +408,7 @@ def main(argv=None):
         raise SystemExit("jack_plant: noise_rms must be finite and >= 0")
     import jack
 
-    # the process callback needs the GIL: make the main thread hand it over sooner
-    sys.setswitchinterval(0.001)
+    from bpc_rt.modes.engine import audio_thread_first
 
     plant = Plant(jack, h, fs, args.server, args.client_name, args.connect_to,
                   noise_rms, args.latency_blocks, args.seed)
@@ -420,7 +419,10 @@ def main(argv=None):
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    plant.run(args.ready_file)
+    # the process callback needs the GIL: the main thread hands it over at once
+    # and, where allowed, is never descheduled while holding it (SCHED_FIFO 1)
+    with audio_thread_first(realtime=True):
+        plant.run(args.ready_file)
     print(json.dumps(plant.stats()), flush=True)
     if plant.server_gone:
         log("the JACK server shut down")

@@ -244,6 +244,8 @@ class ControlConfig:
                                            "power of the group)")
     leakage: float = spec(1e-3, range=(0.0, None), doc="beta', leakage")
     normalized: bool = spec(True, doc="divide the step by the filtered-reference power")
+    eps_rel: float = spec(0.01, gt=0.0, doc="normalised: floor of that power, relative to "
+                                           "its nominal value for the primary signal")
     variant: Literal["sample", "block"] = spec("sample")
     parallel: bool = spec(False, doc="run the groups on separate cores")
     dtype: Literal["float64", "float32"] = spec("float64")

@@ -22,7 +22,7 @@ from ..kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
 from ..signals import make_primary
 from ..store import atomic_write_json
-from .engine import C_BADFRAMES, C_XRUN, Engine
+from .engine import C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, audio_thread_first
 from .plan import Plan, make_plan
 
 __all__ = ["ControlResult", "run_control", "build_controller", "load_model"]
@@ -71,13 +71,32 @@ def load_model(cfg, geo, plan: Plan, paths_arg):
     return g, f"identified: {src}"
 
 
-def build_controller(cfg, g_hat, plan: Plan):
+def nominal_power(g_hat, plan: Plan, ref_power: float, n_taps: int) -> float:
+    """The normalised step's divisor for a steady reference of power ``ref_power``.
+
+    sum over a group's (m, j) and l < L of E[R^2] = L * ref_power * sum ||g_hat[m, j]||^2
+    (exact for white noise, the mean for a tone); the smallest over the groups.
+    """
+    per_group = [float(np.sum(g_hat[np.ix_(list(m), list(s))] ** 2)) for m, s in plan.groups]
+    return n_taps * ref_power * min(per_group)
+
+
+def build_controller(cfg, g_hat, plan: Plan, ref_power: float):
+    """The FxlmsController of a run.
+
+    Normalised, the divisor is floored at ``control.eps_rel`` of its nominal
+    value: when the filtered reference is tiny (the first samples after a
+    start, a quiet reference) the step stays bounded instead of dividing a
+    model's noise floor by almost nothing.
+    """
     from ..controller import FxlmsController
     c = cfg.control
     groups = [(list(m), list(s)) for m, s in plan.groups]
+    eps = max(c.eps_rel * nominal_power(g_hat, plan, ref_power, c.filter_taps), 1e-12)
     return FxlmsController(g_hat, n_taps=c.filter_taps, step=c.step, leakage=c.leakage,
                            groups=groups, n_refs=1, normalized=c.normalized, dtype=c.dtype,
-                           variant=c.variant, parallel=c.parallel, max_block=plan.block)
+                           variant=c.variant, parallel=c.parallel, max_block=plan.block,
+                           eps=eps)
 
 
 def _pct(v: np.ndarray) -> dict:
@@ -101,7 +120,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
     plan = make_plan(cfg, geo)
     primary = make_primary(cfg.signal, plan.fs)
     g_hat, model_label = load_model(cfg, geo, plan, paths)
-    ctl = build_controller(cfg, g_hat, plan)
+    ctl = build_controller(cfg, g_hat, plan, primary.power)
     fs, B = plan.fs, plan.block
     per_s = max(1, int(round(fs / B)))
     n_total = int(np.ceil(duration * fs / B))
@@ -152,6 +171,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
             on_win.push(blk_on)
         sec_win.push(blk)
 
+    rt = audio_thread_first(realtime=cfg.audio.backend == "device")
+    rt.__enter__()
     be.start(engine.callback)
     t_run = time.perf_counter()
     try:
@@ -196,6 +217,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
                 break
     finally:
         be.stop()
+        rt.__exit__(None, None, None)
     wall = time.perf_counter() - t_run
     drain()
     rep = _report(cfg, plan, engine, primary, off_win.get(), on_win.get(), model_label,
@@ -267,6 +289,10 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         "attenuation_interior_db": att[int_sl],
         "interior_mic_names": list(plan.interior_names),
         "xruns": int(engine.counters[C_XRUN]),
+        "first_xrun": None if not engine.counters[C_XRUN] else {
+            "block": int(engine.counters[C_FIRST_XRUN]),
+            "t_s": float(engine.counters[C_FIRST_XRUN] * B / fs),
+            "flags": str(engine.first_status)},
         "bad_frames": int(engine.counters[C_BADFRAMES]),
         "recorder_lost_blocks": int(lost),
         "nan_trips": int(engine.counters[C_NAN]),

@@ -20,6 +20,10 @@ in jitted, nogil kernels that allocate nothing.
 
 from __future__ import annotations
 
+import contextlib
+import gc
+import os
+import sys
 import time
 
 import numpy as np
@@ -29,8 +33,52 @@ from ..kernels.engine_io import (C_ADAPT, C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNT
 from ..signals import PrimarySignal
 from .plan import Plan
 
-__all__ = ["C_BADFRAMES", "C_XRUN", "Engine"]
+__all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "audio_thread_first"]
 
+C_FIRST_XRUN = 7  # block of the first status flag
+
+
+
+def _main_thread_fifo(priority: int = 1):
+    """Put the calling thread in SCHED_FIFO at ``priority``; return how to undo it, or None."""
+    if not hasattr(os, "sched_setscheduler"):
+        return None
+    try:
+        old_policy = os.sched_getscheduler(0)
+        old_param = os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, PermissionError):
+        return None
+    return lambda: os.sched_setscheduler(0, old_policy, old_param)
+
+
+@contextlib.contextmanager
+def audio_thread_first(switch_s: float = 0.0005, realtime: bool = False):
+    """While a stream runs: let the audio thread have the GIL as soon as it asks.
+
+    A Python callback needs the GIL. The main thread holds it for up to the
+    interpreter's switch interval (5 ms by default, a third of a 2048 Hz,
+    32-frame period), so that interval is cut; the cyclic garbage collector
+    is paused (collected once before); and with ``realtime`` the main thread
+    goes to SCHED_FIFO priority 1 (below any audio thread, above every normal
+    process), so that it is never descheduled while it holds the GIL that the
+    real-time callback waits for (priority inversion: seen here as JACK
+    xruns with "client = PortAudio was not finished"). Without the right to
+    real-time scheduling that last step is skipped.
+    """
+    old = sys.getswitchinterval()
+    gc.collect()
+    gc.disable()
+    sys.setswitchinterval(switch_s)
+    undo = _main_thread_fifo() if realtime else None
+    try:
+        yield undo is not None
+    finally:
+        if undo is not None:
+            with contextlib.suppress(OSError):
+                undo()
+        sys.setswitchinterval(old)
+        gc.enable()
 
 
 class Engine:
@@ -40,7 +88,8 @@ class Engine:
     ----------
     plan : Plan
     controller : FxlmsController
-        Its ``process(x, e, out=y)`` is called once per block while adapting.
+        Its ``process(x, e, out=y)`` is called once per block (with a zero
+        error while control is off, so that it adapts only when on).
     primary : PrimarySignal
     output_limit : float
     ring_seconds : float
@@ -59,6 +108,7 @@ class Engine:
         dt = np.float64 if getattr(controller, "dtype", np.float64) == np.float64 else np.float32
         self.x = np.zeros((1, B), dt)
         self.e = np.zeros((plan.n_mics, B), dt)
+        self._e0 = np.zeros((plan.n_mics, B), dt)
         self.y = np.zeros((plan.n_sources, B), dt)
         self.cmd = np.zeros(B)
         self.sig = np.zeros(2)
@@ -76,6 +126,7 @@ class Engine:
         self._fn = float(primary.freq_norm)
         self._lvl = float(primary.level)
         self._clock = time.perf_counter
+        self.first_status = None
 
     def warm_up(self) -> None:
         """Compile every kernel of the callback on this run's own arrays, then reset."""
@@ -95,6 +146,9 @@ class Engine:
         t0 = self._clock()
         c = self.counters
         if status:
+            if c[C_XRUN] == 0:
+                c[C_FIRST_XRUN] = c[C_BLOCKS]
+                self.first_status = status
             c[C_XRUN] += 1
         if frames != self.plan.block:
             outdata.fill(0.0)
@@ -104,8 +158,9 @@ class Engine:
         io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in, p.int_in,
               self._kind, self._table, self.sig, self._fn, self._lvl)
         active = c[C_ADAPT]
-        if active:
-            self.ctl.process(self.x, self.e, out=self.y)
+        # off, the controller still runs on a zero error: its reference and
+        # filtered-reference histories are full when adaptation starts
+        self.ctl.process(self.x, self.e if active else self._e0, out=self.y)
         io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out, p.pri_out,
                self.limit, active)
         k = c[C_BLOCKS] - 1
