@@ -19,7 +19,8 @@ $(BIN)/.installed-test: pyproject.toml
 	touch $@ $(BIN)/.installed-run
 
 run: $(BIN)/.installed-run
-	$(BIN)/bpc-rt control --report $(OUT)/control.json
+	$(BIN)/bpc-rt identify --out $(OUT)/paths.npz --report $(OUT)/identify.json
+	$(BIN)/bpc-rt control --paths $(OUT)/paths.npz --report $(OUT)/control.json
 
 freq: $(BIN)/.installed-run
 	$(BIN)/bpc-rt simulate freq --config configs/paper-sim.yaml --out $(OUT)/freq

@@ -59,6 +59,16 @@ def _cmd_control(args) -> int:
     return 0
 
 
+def _cmd_identify(args) -> int:
+    from .config import load_config
+    from .modes.identify import run_identify
+    path = Path(args.config) if args.config else _default_config()
+    cfg = load_config(path)
+    run_identify(cfg, out=args.out, report=args.report, strict=args.strict,
+                 sofa=args.sofa or None)
+    return 0
+
+
 def _cmd_devices(args) -> int:
     from .audio.device import list_devices
     devs = list_devices()
@@ -106,6 +116,17 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--duration", type=float, help="seconds (overrides control.duration_s)")
     pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
     pk.set_defaults(func=_cmd_control)
+
+    pi = sub.add_parser("identify", help="measure the secondary paths into FIR filters")
+    pi.add_argument("--config", help="YAML configuration (default: the embedded loopback)")
+    pi.add_argument("--out", help="paths file (.npz; default identify.out)")
+    pi.add_argument("--report", help="write the quality report JSON here")
+    pi.add_argument("--strict", action="store_true",
+                    help="a path below its gate or a wiring fault is an error (exit 1, "
+                         "no paths file)")
+    pi.add_argument("--sofa", action="store_true",
+                    help="also write the paths as a SOFA file (AES69, GeneralFIR-E)")
+    pi.set_defaults(func=_cmd_identify)
 
     pd = sub.add_parser("devices", help="list audio devices and their channel counts")
     pd.add_argument("--json", action="store_true")

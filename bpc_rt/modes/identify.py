@@ -1,0 +1,282 @@
+"""``bpc-rt identify``: measure every secondary path into an FIR filter, and say
+loudly when a measurement is bad, and where.
+
+Silence first (each mic's background), then the excitation; least squares
+separates simultaneous sources; per-path quality against gates; wiring
+checks against the geometry; the model saved atomically with its metadata.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..audio.factory import make_backend
+from ..errors import PathModelError
+from ..geometry import build_geometry
+from ..identification import (condition_over_frequency, make_excitation, path_quality,
+                              solve_paths, wiring_checks)
+from ..kernels.engine_io import C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS, io_play_record
+from ..progress import Progress
+from ..signals import make_primary
+from ..store import atomic_write_json, save_paths
+from .engine import audio_thread_first
+from .plan import make_plan
+
+__all__ = ["IdentifyEngine", "run_identify"]
+
+
+class IdentifyEngine:
+    """Plays the excitation table on the sources and records the error mics.
+
+    The callback's contract is the control engine's (see ``modes.engine``):
+    preallocated arrays, one jitted call, every output sample written.
+    """
+
+    def __init__(self, plan, table: np.ndarray, ring_seconds: float = 4.0):
+        B = plan.block
+        self.plan = plan
+        self.table = np.ascontiguousarray(table, dtype=np.float64)
+        self.counters = np.zeros(N_COUNTERS, np.int64)
+        self.n_slots = max(8, int(np.ceil(ring_seconds * plan.fs / B)))
+        self.rec_in = np.ascontiguousarray(plan.mic_in, dtype=np.int64)
+        self.rec = np.zeros((self.n_slots, len(self.rec_in), B), np.float32)
+
+    def callback(self, indata, outdata, frames, time_info, status) -> None:
+        c = self.counters
+        if status:
+            c[C_XRUN] += 1
+        if frames != self.plan.block:
+            outdata.fill(0.0)
+            c[C_BADFRAMES] += 1
+            return
+        io_play_record(indata, outdata, self.table, c, self.plan.src_out, self.rec_in, self.rec)
+
+    def blocks_done(self) -> int:
+        return int(self.counters[C_BLOCKS])
+
+    def warm_up(self) -> None:
+        ind = np.zeros((self.plan.block, self.plan.n_in), np.float32)
+        outd = np.zeros((self.plan.block, self.plan.n_out), np.float32)
+        self.callback(ind, outd, self.plan.block, None, 0)
+        self.counters[:] = 0
+
+
+def _record(cfg, geo, plan, exc, out, backend=None):
+    """Run the excitation through the backend; return the recordings (M, N)."""
+    B = plan.block
+    n_blocks = int(np.ceil(exc.table.shape[1] / B))
+    eng = IdentifyEngine(plan, exc.table)
+    eng.warm_up()
+    be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    y = np.zeros((plan.n_mics, n_blocks * B))
+    last = 0
+    lost = 0
+    per_s = max(1, int(round(plan.fs / B)))
+    bar = Progress("identify: measuring", n_blocks * B / plan.fs, " s")
+    rt = audio_thread_first(realtime=cfg.audio.backend == "device")
+    rt.__enter__()
+    be.start(eng.callback)
+    try:
+        k = 0
+        while k < n_blocks:
+            step = min(per_s, n_blocks - k)
+            be.advance(step, eng.blocks_done)
+            k += step
+            done = eng.blocks_done()
+            if done - last > eng.n_slots:
+                lost += done - last - eng.n_slots
+                last = done - eng.n_slots
+            for b in range(last, min(done, n_blocks)):
+                y[:, b * B:(b + 1) * B] = eng.rec[b % eng.n_slots]
+            last = done
+            bar.update(k * B / plan.fs)
+    finally:
+        be.stop()
+        rt.__exit__(None, None, None)
+        bar.close()
+    return y[:, :exc.table.shape[1]], be.describe(), int(eng.counters[C_XRUN]), lost
+
+
+def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None, log=None,
+                 backend=None) -> dict:
+    """Identify G_hat (M, J, I) on the configured backend; save it; return the report."""
+    log = log or (lambda s: print(s, flush=True))
+    icfg = cfg.identify
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    I = plan.path_taps
+    out = Path(out or icfg.out)
+    try:
+        exc = make_excitation(icfg, plan.n_sources, plan.fs, I, plan.block)
+    except ValueError as exc_err:
+        from ..errors import ConfigError
+        raise ConfigError([str(exc_err)]) from None
+    log(f"identify: {plan.n_sources} sources x {plan.n_mics} mics, I={I}, fs={plan.fs:g} Hz, "
+        f"backend {cfg.audio.backend}; {exc.description}")
+    t0 = time.perf_counter()
+    y, be_info, xruns, lost = _record(cfg, geo, plan, exc, out, backend)
+    t_rec = time.perf_counter() - t0
+    s0, s1 = exc.silence
+    skip = min(s1 - s0 - 1, 4 * plan.block + I)  # let the card settle
+    bg = np.mean(y[:, s0 + skip:s1] ** 2, axis=1)
+    bar = Progress("identify: solving", 1.0)
+    g, per_rep, residual, power = solve_paths(exc.table, y, exc.segments, I, plan.n_sources,
+                                       reg=icfg.regularisation,
+                                       progress=lambda a, b: bar.update(a / b))
+    bar.close()
+    t_solve = time.perf_counter() - t0 - t_rec
+    x_rms = np.array([np.sqrt(np.mean(np.concatenate(
+        [exc.table[j, sg.start:sg.stop] for sg in exc.segments if j in sg.sources]) ** 2))
+        for j in range(plan.n_sources)])
+    q = path_quality(g, per_rep, x_rms, bg, residual, power)
+    fl = cfg.loopback.faults
+    if cfg.audio.backend == "loopback" and not any(
+            getattr(fl, f) for f in ("swap_mics", "swap_sources", "dead_mics", "dead_sources",
+                                     "flip_mics", "flip_sources")):
+        # the simulated card knows its true paths: say how close the estimate came
+        from ..audio.plant import model_paths
+        from ..identification import misalignment_db
+        truth = model_paths(cfg, geo, plan)
+        if cfg.loopback.plant_speed_of_sound in (None, cfg.acoustics.speed_of_sound):
+            q["misalignment_vs_plant_db"] = misalignment_db(g, truth)
+    freq, cond = condition_over_frequency(g, plan.fs)
+    findings = wiring_checks(g, geo, c=cfg.acoustics.speed_of_sound, dead_db=icfg.dead_db)
+    dead = {(f["kind"], c) for f in findings if f["kind"].startswith("dead")
+            for c in f["channels"]}
+    gates = _gates(q, icfg, dead)
+    meta = {
+        "bpc_rt_version": __version__,
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "fs": plan.fs, "block": plan.block, "path_taps": I,
+        "channels": plan.describe(),
+        "groups": [[[int(v) + 1 for v in m], [int(v) + 1 for v in s]] for m, s in plan.groups],
+        "mic_positions_m": geo.mics, "source_positions_m": geo.sources,
+        "primary_positions_m": geo.primary,
+        "excitation": {"kind": icfg.excitation, "level": icfg.level,
+                       "duration_s": icfg.duration_s, "repetitions": icfg.repetitions,
+                       "silence_s": icfg.silence_s, "description": exc.description},
+        "backend": be_info,
+        "quality": {k: v for k, v in q.items()},
+        "background_power": bg,
+        "xruns": xruns,
+    }
+    rep = {**meta, "paths_file": str(out), "findings": findings, "gates": gates,
+           "condition": {"frequency_hz": freq, "cond": cond},
+           "recorder_lost_blocks": lost, "measure_s": t_rec, "solve_s": t_solve,
+           "strict": strict}
+    _print_summary(log, q, gates, findings, cond, freq, xruns)
+    bad = bool(gates["failures"] or findings or lost)
+    if report:
+        atomic_write_json(report, rep)
+    if strict and bad:
+        raise PathModelError(f"identification failed its checks ({len(gates['failures'])} "
+                             f"path gate(s), {len(findings)} wiring finding(s)); "
+                             f"{out} not written" + (f"; see {report}" if report else ""))
+    save_paths(out, g, fs=plan.fs, block=plan.block, meta=meta)
+    written = [str(out)]
+    png = out.with_suffix(".png")
+    if _plot(g, q, freq, cond, png, plan):
+        written.append(str(png))
+    if icfg.sofa if sofa is None else sofa:
+        from ..sofa import write_sofa
+        sofa = out.with_suffix(".sofa")
+        write_sofa(sofa, g, fs=plan.fs, mics=geo.mics, sources=geo.sources,
+                   title="bpc-rt secondary paths",
+                   comment=exc.description)
+        written.append(str(sofa))
+    if report:
+        written.append(str(report))
+    log("wrote " + ", ".join(written))
+    rep["written"] = written
+    return rep
+
+
+def _gates(q, icfg, dead) -> dict:
+    fails = []
+    M, J = q["snr_db"].shape
+    dead_m = {c - 1 for k, c in dead if k == "dead mic"}
+    dead_s = {c - 1 for k, c in dead if k == "dead source"}
+    for m in range(M):
+        for j in range(J):
+            if m in dead_m or j in dead_s:
+                continue
+            why = []
+            if q["snr_db"][m, j] < icfg.min_snr_db:
+                why.append(f"SNR {q['snr_db'][m, j]:.1f} dB < {icfg.min_snr_db:g}")
+            rp = q["repeat_db"][m, j]
+            if np.isfinite(rp) and rp > icfg.max_repeat_db:
+                why.append(f"repeatability {rp:.1f} dB > {icfg.max_repeat_db:g}")
+            if why:
+                fails.append({"mic": m + 1, "source": j + 1, "why": "; ".join(why)})
+    for m in range(M):
+        if q["residual_db"][m] > icfg.max_residual_db and m not in dead_m:
+            fails.append({"mic": m + 1, "source": None,
+                          "why": f"model leaves {q['residual_db'][m]:.1f} dB of the recording "
+                                 f"unexplained > {icfg.max_residual_db:g} (nonlinear, "
+                                 f"time-varying, or longer than I taps)"})
+    return {"min_snr_db": icfg.min_snr_db, "max_repeat_db": icfg.max_repeat_db,
+            "max_residual_db": icfg.max_residual_db, "failures": fails}
+
+
+def _print_summary(log, q, gates, findings, cond, freq, xruns):
+    snr = q["snr_db"]
+    rp = q["repeat_db"]
+    if "misalignment_vs_plant_db" in q:
+        mis = q["misalignment_vs_plant_db"]
+        log(f"loopback: misalignment against the plant's true paths: worst {mis.max():.1f} dB, "
+            f"median {np.median(mis):.1f} dB")
+    rep_txt = (f"repeatability worst {np.nanmax(rp):.1f} dB" if np.isfinite(rp).any()
+               else "repeatability n/a (one repetition)")
+    log(f"paths: SNR min {np.nanmin(snr):.1f} dB, median {np.nanmedian(snr):.1f} dB; "
+        f"{rep_txt}; main-peak delay "
+        f"{int(q['delay'].min())}-{int(q['delay'].max())} samples; "
+        f"unexplained residual max {np.max(q['residual_db']):.1f} dB; "
+        f"condition of G_hat max {np.max(cond):.3g} ({freq[np.argmax(cond)]:.0f} Hz); "
+        f"xruns {xruns}")
+    for f in findings:
+        log(f"WIRING: {f['message']}. Likely fix: {f['fix']}.")
+    fails = gates["failures"]
+    if fails:
+        shown = "; ".join(f"mic {f['mic']}" + (f" <- source {f['source']}" if f["source"]
+                                               else "") + f": {f['why']}" for f in fails[:10])
+        log(f"GATES: {len(fails)} path(s) below their gates: {shown}"
+            + (" ..." if len(fails) > 10 else ""))
+    if not fails and not findings:
+        log("all paths pass their gates; wiring matches the geometry")
+
+
+def _plot(g, q, freq, cond, path: Path, plan) -> bool:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.6), dpi=100)
+    M, J = q["energy_db"].shape
+    ext = (0.5, J + 0.5, M + 0.5, 0.5)
+    im = ax[0].imshow(q["energy_db"], cmap="viridis", extent=ext, aspect="auto")
+    ax[0].set_title("path energy (dB)")
+    fig.colorbar(im, ax=ax[0])
+    im = ax[1].imshow(q["delay"], cmap="magma", extent=ext, aspect="auto")
+    ax[1].set_title("main-peak delay (samples)")
+    fig.colorbar(im, ax=ax[1])
+    for a in ax[:2]:
+        a.set_xlabel("source")
+        a.set_ylabel("error mic")
+    ax[2].semilogy(freq, cond)
+    ax[2].set_xlabel("frequency (Hz)")
+    ax[2].set_title("condition number of G_hat(f)")
+    ax[2].grid(True, alpha=0.3)
+    fig.suptitle(f"secondary paths: {M} mics x {J} sources, I = {g.shape[-1]}, "
+                 f"fs = {plan.fs:g} Hz")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+    return True
