@@ -77,7 +77,8 @@ def test_io_kernels_allocate_nothing_per_block():
         os.environ["NUMBA_NRT_STATS"] = "1"
         import numpy as np
         from numba.core.runtime import rtsys
-        from bpc_rt.kernels.engine_io import io_in, io_out
+        from bpc_rt.kernels.engine_io import control_block, io_in, io_out
+        from bpc_rt.controller import FxlmsController
         B, nin, nout, M, Q = 32, 34, 31, 30, 2
         ind = np.zeros((B, nin), np.float32); outd = np.zeros((B, nout), np.float32)
         cmd = np.zeros(B); x = np.zeros((1, B)); e = np.zeros((M, B)); y = np.ones((M, B))
@@ -100,6 +101,30 @@ def test_io_kernels_allocate_nothing_per_block():
         blocks(1000, *args)
         s2 = rtsys.get_allocation_stats()
         assert c[0] == 1002
+        # and the engine's one call, with a serial FXLMS controller inside
+        ctl = FxlmsController(np.random.default_rng(0).standard_normal((M, M, 20)) * 0.1,
+                              n_taps=4, step=1e-4, leakage=1e-3, max_block=B,
+                              groups=[(list(range(15)), list(range(15))),
+                                      (list(range(15, 30)), list(range(15, 30)))])
+        e0 = np.zeros((M, B))
+        c[3] = 1
+
+        @njit
+        def fused(n, ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
+                  kargs):
+            for _ in range(n):
+                control_block(ind, outd, cmd, x, e, e0, y, rec, bs, c, g, -1, mic, inner, src,
+                              30, 0, table, sig, 0.1, 0.5, 1.0, kargs)
+        fargs = (ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
+                 ctl._args)
+        fused(1, *fargs)
+        f0 = rtsys.get_allocation_stats()
+        fused(1, *fargs)
+        f1 = rtsys.get_allocation_stats()
+        fused(1000, *fargs)
+        f2 = rtsys.get_allocation_stats()
+        assert f2.alloc - f1.alloc <= f1.alloc - f0.alloc, (f1.alloc - f0.alloc,
+                                                             f2.alloc - f1.alloc)
         print(s1.alloc - s0.alloc, s2.alloc - s1.alloc)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -107,3 +132,32 @@ def test_io_kernels_allocate_nothing_per_block():
     assert r.returncode == 0, r.stderr
     one, thousand = (int(v) for v in r.stdout.split())
     assert thousand <= one
+
+
+def test_fused_block_equals_controller_process():
+    """The one-call path (serial controller inside control_block) is the same loop."""
+    from bpc_rt.controller import FxlmsController
+    cfg = loads_config("geometry: {n_mics: 6, mic_layout: fibonacci}\naudio: {block: 16}")
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    rng = np.random.default_rng(3)
+    g = rng.standard_normal((6, 6, 12)) * 0.3
+    ind = rng.standard_normal((16, plan.n_in)).astype(np.float32)
+    outs = []
+    for fused in (True, False):
+        ctl = FxlmsController(g, n_taps=4, step=1e-3, leakage=1e-3, max_block=16)
+        eng = Engine(plan, ctl, make_primary(cfg.signal, plan.fs))
+        if not fused:
+            eng._kargs = None
+        else:
+            assert eng._kargs is not None
+        eng.start_control(0.0)
+        outd = np.zeros((16, plan.n_out), np.float32)
+        rec = []
+        for _ in range(20):
+            eng.callback(ind, outd, 16, None, 0)
+            rec.append(outd.copy())
+        outs.append((np.array(rec), ctl.weights))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+    assert np.abs(outs[0][1]).max() > 0

@@ -163,3 +163,31 @@ def io_play_record(indata, outdata, table, counters, src_out, rec_in, rec):
         for n in range(nb):
             rec[slot, q, n] = indata[n, ch]
     counters[C_BLOCKS] += 1
+
+
+def _make_control_block():
+    # imported here: the kernels package's set-up runs before this module is imported
+    from .fxlms import fxlms_block
+
+    @njit(cache=True, nogil=True)
+    def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
+                      ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig, freq_norm,
+                      level, limit, kargs):
+        """One whole block of the control loop in one call: inputs, controller, outputs.
+
+        ``kargs`` is the serial FXLMS kernel's state tuple (FxlmsController._args).
+        While control is off the controller runs on the zero error ``e0``.
+        """
+        io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table, sig,
+              freq_norm, level)
+        active = counters[C_ADAPT]
+        if active:
+            fxlms_block(x, e, y, *kargs)
+        else:
+            fxlms_block(x, e0, y, *kargs)
+        io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, active)
+
+    return control_block
+
+
+control_block = _make_control_block()

@@ -3,10 +3,11 @@
 The callback (:meth:`Engine.callback`) is the real-time path. Its contract:
 
 - it touches only arrays allocated here, before the stream starts;
-- it copies the card's input into the controller's arrays and the
-  controller's output into the card's buffer with explicit loops in jitted
-  kernels (no fancy indexing, which would copy), and writes every output
-  sample of every block;
+- it makes one jitted call (``control_block``: the card's input into the
+  controller's arrays, the FXLMS kernel, the output into the card's buffer,
+  with explicit loops and no fancy indexing, which would copy) and writes
+  every output sample of every block; a parallel controller instead runs
+  between two I/O kernels through its own thread hand-off;
 - it takes no lock, logs nothing, touches no file, and talks to the main
   thread only through preallocated counters and ring buffers (one writer
   per element: the callback writes ``counters``, ``rec``, ``blockstat`` and
@@ -28,8 +29,8 @@ import time
 
 import numpy as np
 
-from ..kernels.engine_io import (C_ADAPT, C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS, io_in,
-                                 io_out)
+from ..kernels.engine_io import (C_ADAPT, C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS,
+                                 control_block, io_in, io_out)
 from ..signals import PrimarySignal
 from .plan import Plan
 
@@ -127,6 +128,12 @@ class Engine:
         self._lvl = float(primary.level)
         self._clock = time.perf_counter
         self.first_status = None
+        # a serial FxlmsController runs inside the engine's one jitted call; others
+        # (parallel, or a stand-in) through their process() between two kernel calls
+        kargs = getattr(controller, "_args", None)
+        fused = (getattr(controller, "_pool", "x") is None and kargs is not None
+                 and getattr(controller, "max_block", 0) >= B and dt == controller.dtype)
+        self._kargs = kargs if fused else None
 
     def warm_up(self) -> None:
         """Compile every kernel of the callback on this run's own arrays, then reset."""
@@ -155,14 +162,20 @@ class Engine:
             c[C_BADFRAMES] += 1
             return
         p = self.plan
-        io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in, p.int_in,
-              self._kind, self._table, self.sig, self._fn, self._lvl)
-        active = c[C_ADAPT]
         # off, the controller still runs on a zero error: its reference and
         # filtered-reference histories are full when adaptation starts
-        self.ctl.process(self.x, self.e if active else self._e0, out=self.y)
-        io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out, p.pri_out,
-               self.limit, active)
+        if self._kargs is not None:
+            control_block(indata, outdata, self.cmd, self.x, self.e, self._e0, self.y,
+                          self.rec, self.blockstat, c, self.gain, self.ref_in, p.mic_in,
+                          p.int_in, p.src_out, p.pri_out, self._kind, self._table, self.sig,
+                          self._fn, self._lvl, self.limit, self._kargs)
+        else:
+            io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in,
+                  p.int_in, self._kind, self._table, self.sig, self._fn, self._lvl)
+            active = c[C_ADAPT]
+            self.ctl.process(self.x, self.e if active else self._e0, out=self.y)
+            io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out,
+                   p.pri_out, self.limit, active)
         k = c[C_BLOCKS] - 1
         if k < self.timing.shape[0]:
             self.timing[k] = self._clock() - t0
