@@ -59,6 +59,15 @@ def test_broadband_and_dirichlet_dip():
     assert abs(f[near][np.argmin(centre[near])] - F0) < 0.06 * F0
 
 
+def test_reference_read_back_from_its_input_channel():
+    # the command looped back electrically to input 1, latency and all
+    cfg = _cfg(signal={"kind": "tone", "frequency_hz": 300, "level": 0.5,
+                       "reference": "input"})
+    rep = run_control(cfg, out=lambda s: None).report
+    assert rep["mean_attenuation_mics_db"] >= 30.0
+    assert min(rep["attenuation_interior_db"]) >= 25.0
+
+
 def test_model_mismatch_still_controls():
     # the plant at 350 m/s, the model at 340 m/s (a temperature change)
     cfg = _cfg(loopback={"latency_blocks": 1, "converter_delay": 16, "snr_db": 40,

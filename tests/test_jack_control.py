@@ -27,6 +27,7 @@ def test_control_on_jack_dummy_server(tmp_path):
     cfg = CONFIGS / "jack-loopback.yaml"
     ready = tmp_path / "plant.ready"
     report = tmp_path / "report.json"
+    paths = tmp_path / "paths.npz"
     with JackServer(unique_server_name("bpcc"), fs=2048, period=32, n_capture=34,
                     n_playback=31) as srv:
         plant_log = open(tmp_path / "plant.log", "w")
@@ -40,15 +41,32 @@ def test_control_on_jack_dummy_server(tmp_path):
                 assert plant.poll() is None, Path(tmp_path / "plant.log").read_text()
                 assert time.monotonic() < deadline, "the plant was not ready in 30 s"
                 time.sleep(0.05)
-            run = subprocess.run([sys.executable, "-m", "bpc_rt", "control", "--config",
-                                  str(cfg), "--duration", "30", "--report", str(report)],
-                                 env=srv.env(), capture_output=True, text=True, timeout=120)
+            # identify through the real stream first (the JACK loop's own latency
+            # goes into the paths), then control with what it identified
+            ident = subprocess.run([sys.executable, "-m", "bpc_rt", "identify", "--config",
+                                    str(cfg), "--out", str(paths), "--report",
+                                    str(tmp_path / "identify.json"), "--strict"],
+                                   env=srv.env(), capture_output=True, text=True, timeout=180)
+            run = None
+            if ident.returncode == 0:
+                run = subprocess.run([sys.executable, "-m", "bpc_rt", "control", "--config",
+                                      str(cfg), "--paths", str(paths), "--duration", "30",
+                                      "--report", str(report)],
+                                     env=srv.env(), capture_output=True, text=True,
+                                     timeout=120)
         finally:
             plant.terminate()
             plant.wait(10)
             plant_log.close()
             jack_log = srv.log_tail(40)
     plant_tail = (tmp_path / "plant.log").read_text()[-2000:]
+    assert ident.returncode == 0, ident.stderr[-3000:] + ident.stdout
+    idr = json.loads((tmp_path / "identify.json").read_text())
+    assert idr["backend"]["backend"] == "device" and idr["findings"] == []
+    # the loop through PortAudio and JACK is 64 samples, plus 16 of converter
+    # delay and the flight time: the main peaks sit at 80 + 2..5 samples
+    delay = idr["quality"]["delay"]
+    assert 80 <= min(map(min, delay)) and max(map(max, delay)) <= 90
     assert run.returncode == 0, run.stderr + run.stdout
     rep = json.loads(report.read_text())
     assert rep["backend"]["backend"] == "device"
