@@ -7,7 +7,6 @@ for divergence, and at the end writes the report JSON.
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -309,7 +308,3 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
                            "attenuation_interior_db": a[int_sl]}
     return rep
 
-
-def print_summary(rep: dict, file=sys.stdout) -> None:
-    print(f"mean attenuation at the error mics: {rep['mean_attenuation_mics_db']:.1f} dB",
-          file=file)
