@@ -242,7 +242,7 @@ def _assignment(score: np.ndarray):
     return match
 
 
-def wiring_checks(g, geo, *, c: float, dead_db: float = -30.0):
+def wiring_checks(g, geo, *, dead_db: float = -30.0):
     """Dead, flipped and swapped channels, from the identified paths and the geometry.
 
     Returns a list of findings, each a dict with ``kind``, ``channels`` (numbered

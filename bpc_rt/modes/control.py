@@ -21,7 +21,8 @@ from ..kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
 from ..signals import make_primary
 from ..store import atomic_write_json
-from .engine import C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, audio_thread_first
+from .engine import (C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, RingReader,
+                     audio_thread_first)
 from .plan import Plan, make_plan
 
 __all__ = ["ControlResult", "run_control", "build_controller", "load_model"]
@@ -140,8 +141,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
     off_win = _Window(np.zeros((n_ch, n_off * B)))
     on_win = _Window(np.zeros((n_ch, max(measure_n, B))), rolling=True)
     sec_win = _Window(np.zeros((n_ch, per_s * B)), rolling=True)
-    last = 0
-    lost = 0
+    ring = RingReader(engine.rec, engine.blocks_done)
     lines = []
     off_power = None
     tripped = None
@@ -149,78 +149,65 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
     int_sl = slice(1 + plan.n_mics, n_ch)
 
     def drain():
-        nonlocal last, lost
-        done = engine.blocks_done()
-        if done - last > engine.n_slots:
-            lost += done - last - engine.n_slots
-            last = done - engine.n_slots
-        if done == last:
+        first, blk = ring.read()
+        if blk.shape[1] == 0:
             return
-        idx = np.arange(last, done) % engine.n_slots
-        blk = engine.rec[idx].transpose(1, 0, 2).reshape(n_ch, -1).astype(np.float64)
-        first = last
-        last = done
-        if first < n_off:
-            take = min(done, n_off) - first
+        take = max(0, min(n_off - first, blk.shape[1] // B))
+        if take:
             off_win.push(blk[:, :take * B])
-            blk_on = blk[:, take * B:]
-        else:
-            blk_on = blk
-        if blk_on.size and done > n_off:
-            on_win.push(blk_on)
+        if blk.shape[1] > take * B:
+            on_win.push(blk[:, take * B:])
         sec_win.push(blk)
 
-    rt = audio_thread_first(realtime=cfg.audio.backend == "device")
-    rt.__enter__()
-    be.start(engine.callback)
-    t_run = time.perf_counter()
-    try:
-        k = 0
-        while k < n_total:
-            step = min(per_s, n_total - k)
-            if k < n_off < k + step:
-                step = n_off - k
-            be.advance(step, engine.blocks_done)
-            k += step
-            drain()
-            if k == n_off:
-                off_power = np.maximum(rms(off_win.get()[mic_sl]) ** 2, 1e-30)
-                engine.start_control(c.fade_s)
-            if engine.counters[C_TRIP]:
-                tripped = "non-finite controller output (NaN guard)"
-            now = sec_win.get()
-            t = k * B / fs
-            if off_power is not None and k > n_off and now.shape[1]:
-                p_now = rms(now[mic_sl]) ** 2
-                a_mics = float(np.mean(10 * np.log10(off_power / np.maximum(p_now, 1e-30))))
-                off_int = rms(off_win.get()[int_sl])
-                a_int = db_ratio(off_int, rms(now[int_sl]))
-                if np.mean(10 * np.log10(p_now / off_power)) > c.divergence_db:
-                    tripped = (f"divergence: error power {-a_mics:.1f} dB above control off "
-                               f"(limit {c.divergence_db:g} dB)")
-                state = "adapt"
-            else:
-                a_mics, a_int, state = 0.0, np.zeros(plan.n_interior), "off  "
-            if k % per_s == 0 or k == n_total:
-                peak = float(engine.blockstat[:, 0].max())
-                parts = "  ".join(f"{nm} {a:5.1f} dB" for nm, a in zip(names, a_int,
-                                                                        strict=True))
-                line = (f"t={t:6.1f} s  {state}  mics {a_mics:5.1f} dB  {parts}  "
-                        f"out peak {peak:.3f}  xruns {int(engine.counters[C_XRUN])}")
-                lines.append(line)
-                out(line)
-            if tripped:
-                engine.fade_out(0.05)
-                be.advance(max(2, int(0.1 * fs / B)), engine.blocks_done)
-                engine.stop_control()
-                break
-    finally:
-        be.stop()
-        rt.__exit__(None, None, None)
+    with audio_thread_first(realtime=cfg.audio.backend == "device"):
+        be.start(engine.callback)
+        t_run = time.perf_counter()
+        try:
+            k = 0
+            while k < n_total:
+                step = min(per_s, n_total - k)
+                if k < n_off < k + step:
+                    step = n_off - k
+                be.advance(step, engine.blocks_done)
+                k += step
+                drain()
+                if k == n_off:
+                    off_power = np.maximum(rms(off_win.get()[mic_sl]) ** 2, 1e-30)
+                    engine.start_control(c.fade_s)
+                if engine.counters[C_TRIP]:
+                    tripped = "non-finite controller output (NaN guard)"
+                now = sec_win.get()
+                t = k * B / fs
+                if off_power is not None and k > n_off and now.shape[1]:
+                    p_now = rms(now[mic_sl]) ** 2
+                    a_mics = float(np.mean(10 * np.log10(off_power / np.maximum(p_now, 1e-30))))
+                    off_int = rms(off_win.get()[int_sl])
+                    a_int = db_ratio(off_int, rms(now[int_sl]))
+                    if np.mean(10 * np.log10(p_now / off_power)) > c.divergence_db:
+                        tripped = (f"divergence: error power {-a_mics:.1f} dB above control off "
+                                   f"(limit {c.divergence_db:g} dB)")
+                    state = "adapt"
+                else:
+                    a_mics, a_int, state = 0.0, np.zeros(plan.n_interior), "off  "
+                if k % per_s == 0 or k == n_total:
+                    peak = float(engine.blockstat[:, 0].max())
+                    parts = "  ".join(f"{nm} {a:5.1f} dB" for nm, a in zip(names, a_int,
+                                                                            strict=True))
+                    line = (f"t={t:6.1f} s  {state}  mics {a_mics:5.1f} dB  {parts}  "
+                            f"out peak {peak:.3f}  xruns {int(engine.counters[C_XRUN])}")
+                    lines.append(line)
+                    out(line)
+                if tripped:
+                    engine.fade_out(0.05)
+                    be.advance(max(2, int(0.1 * fs / B)), engine.blocks_done)
+                    engine.stop_control()
+                    break
+        finally:
+            be.stop()
     wall = time.perf_counter() - t_run
     drain()
     rep = _report(cfg, plan, engine, primary, off_win.get(), on_win.get(), model_label,
-                  duration_done=k * B / fs, wall=wall, warm_s=warm_s, lost=lost,
+                  duration_done=k * B / fs, wall=wall, warm_s=warm_s, lost=ring.lost,
                   backend=be.describe(), tripped=tripped, g_hat=g_hat)
     if report:
         atomic_write_json(Path(report), rep)

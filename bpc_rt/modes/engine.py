@@ -34,7 +34,8 @@ from ..kernels.engine_io import (C_ADAPT, C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNT
 from ..signals import PrimarySignal
 from .plan import Plan
 
-__all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "audio_thread_first"]
+__all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "RingReader",
+           "audio_thread_first"]
 
 C_FIRST_XRUN = 7  # block of the first status flag
 
@@ -80,6 +81,35 @@ def audio_thread_first(switch_s: float = 0.0005, realtime: bool = False):
                 undo()
         sys.setswitchinterval(old)
         gc.enable()
+
+
+class RingReader:
+    """The main thread's side of a callback's ring of recorded blocks.
+
+    ``rec`` (n_slots, C, B) is written by the callback, block k into slot
+    k % n_slots, and ``blocks_done()`` counts the blocks written. Each
+    :meth:`read` returns the blocks since the last one, oldest first; blocks
+    overwritten before they were read are counted in ``lost``.
+    """
+
+    def __init__(self, rec: np.ndarray, blocks_done):
+        self.rec = rec
+        self.blocks_done = blocks_done
+        self.next = 0
+        self.lost = 0
+
+    def read(self):
+        """(index of the first block returned, (C, n * B) float64 array)."""
+        done = self.blocks_done()
+        n_slots = self.rec.shape[0]
+        if done - self.next > n_slots:
+            self.lost += done - self.next - n_slots
+            self.next = done - n_slots
+        first = self.next
+        idx = np.arange(first, done) % n_slots
+        self.next = done
+        C, B = self.rec.shape[1:]
+        return first, self.rec[idx].transpose(1, 0, 2).reshape(C, -1).astype(np.float64)
 
 
 class Engine:

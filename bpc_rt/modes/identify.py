@@ -23,7 +23,7 @@ from ..kernels.engine_io import C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS, io_pl
 from ..progress import Progress
 from ..signals import make_primary
 from ..store import atomic_write_json, save_paths
-from .engine import audio_thread_first
+from .engine import RingReader, audio_thread_first
 from .plan import make_plan
 
 __all__ = ["IdentifyEngine", "run_identify"]
@@ -65,7 +65,7 @@ class IdentifyEngine:
         self.counters[:] = 0
 
 
-def _record(cfg, geo, plan, exc, out, backend=None):
+def _record(cfg, geo, plan, exc, backend=None):
     """Run the excitation through the backend; return the recordings (M, N)."""
     B = plan.block
     n_blocks = int(np.ceil(exc.table.shape[1] / B))
@@ -73,32 +73,25 @@ def _record(cfg, geo, plan, exc, out, backend=None):
     eng.warm_up()
     be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
     y = np.zeros((plan.n_mics, n_blocks * B))
-    last = 0
-    lost = 0
+    ring = RingReader(eng.rec, eng.blocks_done)
     per_s = max(1, int(round(plan.fs / B)))
     bar = Progress("identify: measuring", n_blocks * B / plan.fs, " s")
-    rt = audio_thread_first(realtime=cfg.audio.backend == "device")
-    rt.__enter__()
-    be.start(eng.callback)
-    try:
-        k = 0
-        while k < n_blocks:
-            step = min(per_s, n_blocks - k)
-            be.advance(step, eng.blocks_done)
-            k += step
-            done = eng.blocks_done()
-            if done - last > eng.n_slots:
-                lost += done - last - eng.n_slots
-                last = done - eng.n_slots
-            for b in range(last, min(done, n_blocks)):
-                y[:, b * B:(b + 1) * B] = eng.rec[b % eng.n_slots]
-            last = done
-            bar.update(k * B / plan.fs)
-    finally:
-        be.stop()
-        rt.__exit__(None, None, None)
-        bar.close()
-    return y[:, :exc.table.shape[1]], be.describe(), int(eng.counters[C_XRUN]), lost
+    with audio_thread_first(realtime=cfg.audio.backend == "device"):
+        be.start(eng.callback)
+        try:
+            k = 0
+            while k < n_blocks:
+                step = min(per_s, n_blocks - k)
+                be.advance(step, eng.blocks_done)
+                k += step
+                first, blk = ring.read()
+                n = min(blk.shape[1], y.shape[1] - first * B)
+                y[:, first * B:first * B + n] = blk[:, :n]
+                bar.update(k * B / plan.fs)
+        finally:
+            be.stop()
+            bar.close()
+    return y[:, :exc.table.shape[1]], be.describe(), int(eng.counters[C_XRUN]), ring.lost
 
 
 def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None, log=None,
@@ -118,7 +111,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     log(f"identify: {plan.n_sources} sources x {plan.n_mics} mics, I={I}, fs={plan.fs:g} Hz, "
         f"backend {cfg.audio.backend}; {exc.description}")
     t0 = time.perf_counter()
-    y, be_info, xruns, lost = _record(cfg, geo, plan, exc, out, backend)
+    y, be_info, xruns, lost = _record(cfg, geo, plan, exc, backend)
     t_rec = time.perf_counter() - t0
     s0, s1 = exc.silence
     skip = min(s1 - s0 - 1, 4 * plan.block + I)  # let the card settle
@@ -144,7 +137,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
         if cfg.loopback.plant_speed_of_sound in (None, cfg.acoustics.speed_of_sound):
             q["misalignment_vs_plant_db"] = misalignment_db(g, truth)
     freq, cond = condition_over_frequency(g, plan.fs)
-    findings = wiring_checks(g, geo, c=cfg.acoustics.speed_of_sound, dead_db=icfg.dead_db)
+    findings = wiring_checks(g, geo, dead_db=icfg.dead_db)
     dead = {(f["kind"], c) for f in findings if f["kind"].startswith("dead")
             for c in f["channels"]}
     gates = _gates(q, icfg, dead)
