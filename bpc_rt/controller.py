@@ -555,6 +555,15 @@ class FxlmsController:
                  for i in row if i >= 0] for row in self._order]
 
     @property
+    def serial_kernel_args(self):
+        """The state tuple of the serial kernel, for a caller that runs
+        ``fxlms_block(x, e, y, *args)`` inside its own jitted code (the engine's
+        one call per block); None for a parallel controller, which needs its
+        thread hand-off. The caller owns the shape, dtype and contiguity checks
+        that :meth:`process` would make."""
+        return self._args if self._pool is None else None
+
+    @property
     def weights(self):
         """(J, K, L) ndarray: a copy of the control filters ``W[j, k, l]``."""
         a, L = self._lay["lanes"] + self._lp, self.n_taps

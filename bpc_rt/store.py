@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_writer", "to_jsonable"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_writer", "save_figure",
+           "to_jsonable"]
 
 
 class atomic_writer:
@@ -39,6 +40,12 @@ class atomic_writer:
             if os.path.exists(self.tmp):
                 os.unlink(self.tmp)
         return False
+
+
+def save_figure(fig, path) -> None:
+    """Save a matplotlib figure as PNG, atomically."""
+    with atomic_writer(path, "wb") as f:
+        fig.savefig(f, format="png")
 
 
 def atomic_write_bytes(path, data: bytes) -> None:

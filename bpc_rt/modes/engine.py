@@ -160,9 +160,9 @@ class Engine:
         self.first_status = None
         # a serial FxlmsController runs inside the engine's one jitted call; others
         # (parallel, or a stand-in) through their process() between two kernel calls
-        kargs = getattr(controller, "_args", None)
-        fused = (getattr(controller, "_pool", "x") is None and kargs is not None
-                 and getattr(controller, "max_block", 0) >= B and dt == controller.dtype)
+        kargs = getattr(controller, "serial_kernel_args", None)
+        fused = (kargs is not None and getattr(controller, "max_block", 0) >= B
+                 and dt == controller.dtype and controller.n_refs == 1)
         self._kargs = kargs if fused else None
 
     def warm_up(self) -> None:

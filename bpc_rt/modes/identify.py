@@ -22,7 +22,7 @@ from ..identification import (condition_over_frequency, make_excitation, path_qu
 from ..kernels.engine_io import C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS, io_play_record
 from ..progress import Progress
 from ..signals import make_primary
-from ..store import atomic_write_json, save_paths
+from ..store import atomic_write_json, save_figure, save_paths
 from .engine import RingReader, audio_thread_first
 from .plan import make_plan
 
@@ -268,8 +268,6 @@ def _plot(g, q, freq, cond, path: Path, plan) -> bool:
     fig.suptitle(f"secondary paths: {M} mics x {J} sources, I = {g.shape[-1]}, "
                  f"fs = {plan.fs:g} Hz")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
+    save_figure(fig, path)
     plt.close(fig)
-    tmp.replace(path)
     return True

@@ -19,7 +19,7 @@ from ..acoustics import (mean_attenuation_db, optimal_command, sphere_eigenfrequ
                          total_pressure, transfer_matrix)
 from ..errors import ConfigError
 from ..geometry import Geometry, build_geometry
-from ..store import atomic_write_json
+from ..store import atomic_write_json, save_figure
 
 __all__ = ["FreqResult", "frequency_grid", "plot_freq", "run_freq_study", "summary_table",
            "write_freq_outputs"]
@@ -167,11 +167,8 @@ def plot_freq(res: FreqResult, path: Path) -> bool:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower left", fontsize=9)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
+    save_figure(fig, path)
     plt.close(fig)
-    tmp.replace(path)
     return True
 
 
