@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "atomic_writer", "save_figure",
-           "to_jsonable"]
+__all__ = ["atomic_savez", "atomic_write_bytes", "atomic_write_json", "atomic_writer",
+           "load_paths", "read_paths", "save_figure", "save_paths", "to_jsonable"]
 
 
 class atomic_writer:
@@ -46,6 +46,12 @@ def save_figure(fig, path) -> None:
     """Save a matplotlib figure as PNG, atomically."""
     with atomic_writer(path, "wb") as f:
         fig.savefig(f, format="png")
+
+
+def atomic_savez(path, **arrays) -> None:
+    """``numpy.savez`` into ``path``, atomically."""
+    with atomic_writer(path, "wb") as f:
+        np.savez(f, **arrays)
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
@@ -83,11 +89,8 @@ PATHS_FORMAT = "bpc-rt-paths/1"
 
 def save_paths(path, g_hat: np.ndarray, *, fs: float, block: int, meta: dict) -> None:
     """Write a secondary-path model G_hat (M, J, I) and its metadata as .npz, atomically."""
-    import io
-    buf = io.BytesIO()
-    np.savez(buf, g_hat=np.asarray(g_hat, dtype=np.float64), fs=float(fs), block=int(block),
-             format=PATHS_FORMAT, meta=json.dumps(to_jsonable(meta)))
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_savez(path, g_hat=np.asarray(g_hat, dtype=np.float64), fs=float(fs),
+                 block=int(block), format=PATHS_FORMAT, meta=json.dumps(to_jsonable(meta)))
 
 
 def read_paths(path) -> tuple[np.ndarray, dict]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from .schema import spec
+from .schema import _MISSING, spec
 
 
 def parse_indices(value, path: str, errors: list[str]):
@@ -36,33 +36,28 @@ def parse_indices(value, path: str, errors: list[str]):
             except ValueError:
                 errors.append(f"{path}: cannot read channel range {part!r} "
                               f"(write e.g. \"1-16\" or [1, 2, 3])")
-                return _bad()
+                return _MISSING
     elif isinstance(value, (list, tuple)):
         for i, v in enumerate(value):
             if isinstance(v, bool) or not isinstance(v, int):
                 errors.append(f"{path}[{i}]: channel numbers are integers, got {v!r}")
-                return _bad()
+                return _MISSING
             items.append(v)
     else:
         errors.append(f"{path}: must be a list of channel numbers or a range like \"1-16\", "
                       f"got {value!r}")
-        return _bad()
+        return _MISSING
     if not items:
         errors.append(f"{path}: empty")
-        return _bad()
+        return _MISSING
     low = [v for v in items if v < 1]
     if low:
         errors.append(f"{path}: channel numbers count from 1, got {low[0]}")
-        return _bad()
+        return _MISSING
     if len(set(items)) != len(items):
         errors.append(f"{path}: channel listed twice")
-        return _bad()
+        return _MISSING
     return tuple(v - 1 for v in items)
-
-
-def _bad():
-    from .schema import _MISSING
-    return _MISSING
 
 
 @dataclass(frozen=True)
@@ -142,10 +137,10 @@ def parse_channel(value, path: str, errors: list[str]):
         return None
     if isinstance(value, bool) or not isinstance(value, int):
         errors.append(f"{path}: must be a channel number (from 1) or null, got {value!r}")
-        return _bad()
+        return _MISSING
     if value < 1:
         errors.append(f"{path}: channel numbers count from 1, got {value}")
-        return _bad()
+        return _MISSING
     return value - 1
 
 

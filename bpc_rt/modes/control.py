@@ -226,12 +226,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
 
 
 def _save_weights(path: Path, ctl, rep) -> None:
-    import io
-
-    from ..store import atomic_write_bytes
-    buf = io.BytesIO()
-    np.savez(buf, weights=ctl.weights, fs=rep["fs"], bpc_rt_version=__version__)
-    atomic_write_bytes(path, buf.getvalue())
+    from ..store import atomic_savez
+    atomic_savez(path, weights=ctl.weights, fs=rep["fs"], bpc_rt_version=__version__)
 
 
 def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, wall, warm_s,
