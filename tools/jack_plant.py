@@ -179,6 +179,7 @@ class Plant:
         self.n_calls = 0
         self.n_bad_blocks = 0
         self.n_xruns = 0
+        self.xruns_at_wired = 0   # xruns until the wiring last changed (graph changes)
         self.wake = threading.Event()
         self.stop = threading.Event()
         self.server_gone = False
@@ -298,6 +299,7 @@ class Plant:
             log(f"wired {cname}: {n_fwd} outputs -> plant in_1..in_{n_fwd}, plant "
                 f"out_1..out_{n_back} -> {n_back} inputs ({changes} changes)")
             self.wired = True
+            self.xruns_at_wired = self.n_xruns
             self._update_ready()
 
     def _update_ready(self):
@@ -352,6 +354,7 @@ class Plant:
         n = min(self.n_calls, self.times.size)
         t = self.times[:n] * 1e3
         return {"callbacks": self.n_calls, "xruns": self.n_xruns,
+                "xruns_since_wired": self.n_xruns - self.xruns_at_wired,
                 "bad_blocks": self.n_bad_blocks, "server_gone": self.server_gone,
                 "callback_ms_median": float(np.median(t)) if n else None,
                 "callback_ms_max": float(t.max()) if n else None,
