@@ -47,16 +47,30 @@ def _default_config() -> Path:
     return PACKAGE_CONFIGS / "loopback.yaml"
 
 
+def _duration_arg(v):
+    from .errors import ConfigError
+    if v is None:
+        return None
+    if not (v >= 0) or v == float("inf"):
+        raise ConfigError([f"--duration: must be >= 0 seconds (0: until stopped), got {v}"])
+    return v
+
+
 def _cmd_control(args) -> int:
     from .config import load_config
     from .modes.control import run_control
     path = Path(args.config) if args.config else _default_config()
     cfg = load_config(path)
-    if args.duration is not None and not args.duration > 0:
-        from .errors import ConfigError
-        raise ConfigError([f"--duration: must be > 0, got {args.duration}"])
-    run_control(cfg, paths=args.paths, duration=args.duration, report=args.report)
+    run_control(cfg, paths=args.paths, duration=_duration_arg(args.duration),
+                report=args.report, state_dir=args.state_dir,
+                warm_start=True if args.warm_start else None,
+                config_path=path if args.config else None)
     return 0
+
+
+def _identify_service(cfg, state_dir, config_path):
+    from .modes.control import service_for
+    return service_for(cfg, state_dir=state_dir, config_path=config_path)
 
 
 def _cmd_identify(args) -> int:
@@ -65,7 +79,60 @@ def _cmd_identify(args) -> int:
     path = Path(args.config) if args.config else _default_config()
     cfg = load_config(path)
     run_identify(cfg, out=args.out, report=args.report, strict=args.strict,
-                 sofa=args.sofa or None)
+                 sofa=args.sofa or None,
+                 service=_identify_service(cfg, args.state_dir, path if args.config else None))
+    return 0
+
+
+def _cmd_run(args) -> int:
+    """The service's ExecStart: the mode the config names."""
+    from .config import load_config
+    from .errors import PathModelError
+    path = Path(args.config)
+    cfg = load_config(path)
+    if cfg.mode == "identify":
+        from .modes.identify import run_identify
+        run_identify(cfg, report=args.report, strict=False,
+                     service=_identify_service(cfg, args.state_dir, path))
+        return 0
+    src = cfg.control.paths
+    if src == "from-plant" and cfg.audio.backend != "loopback":
+        raise PathModelError("control.paths: from-plant exists only on the loopback card; "
+                             "run identification first (mode: identify) and name its file "
+                             "here")
+    if src != "from-plant" and not Path(src).is_file():
+        raise PathModelError(f"control.paths: no secondary-path file {src}; run "
+                             f"identification first (mode: identify, identify.out: {src})")
+    from .modes.control import run_control
+    run_control(cfg, report=args.report, state_dir=args.state_dir,
+                warm_start=True if args.warm_start else None, config_path=path)
+    return 0
+
+
+def _cmd_status(args) -> int:
+    import json
+    import os
+
+    from .service.state import read_status
+    from .service.status import format_status, judge
+    sd = args.state_dir
+    if sd is None and args.config:
+        from .config import load_config
+        sd = load_config(args.config).service.state_dir
+    sd = sd or os.environ.get("STATE_DIRECTORY")
+    if not sd:
+        from .errors import ConfigError
+        raise ConfigError(["--state-dir: which state directory? (or --config with "
+                           "service.state_dir, or $STATE_DIRECTORY)"])
+    st, age = read_status(sd)
+    running, why = judge(st, age)
+    if args.json:
+        print(json.dumps(dict(st, age_s=age, running=running, state_dir=str(sd)), indent=1))
+    else:
+        print(format_status(st, age, sd))
+    if not running:
+        print(f"bpc-rt status: {why}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -82,6 +149,14 @@ def _cmd_devices(args) -> int:
         print(f"{d['index']:3d}  {d['name']:<40.40s} {d['host_api']:<12.12s} "
               f"{d['inputs']:3d} in {d['outputs']:3d} out  {d['default_samplerate']:g} Hz")
     return 0
+
+
+def _service_args(p) -> None:
+    p.add_argument("--state-dir", help="checkpoints and the status file go here (overrides "
+                                       "service.state_dir)")
+    p.add_argument("--warm-start", action="store_true",
+                   help="start from the newest checkpoint in the state directory that "
+                        "matches this config and paths file")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,9 +188,26 @@ def build_parser() -> argparse.ArgumentParser:
                                          "simulation, configs/loopback.yaml)")
     pk.add_argument("--config", help="YAML configuration (default: the embedded loopback)")
     pk.add_argument("--paths", help="secondary-path file (overrides control.paths)")
-    pk.add_argument("--duration", type=float, help="seconds (overrides control.duration_s)")
+    pk.add_argument("--duration", type=float,
+                    help="seconds (overrides control.duration_s); 0: until SIGTERM/SIGINT")
     pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
+    _service_args(pk)
     pk.set_defaults(func=_cmd_control)
+
+    pr = sub.add_parser("run", help="run the mode the config names (mode: identify | control); "
+                                    "the service's ExecStart")
+    pr.add_argument("--config", required=True, help="YAML configuration")
+    pr.add_argument("--report", help="write the report JSON here")
+    _service_args(pr)
+    pr.set_defaults(func=_cmd_run)
+
+    pt = sub.add_parser("status", help="what a running controller is doing (its state "
+                                       "directory's status file)")
+    pt.add_argument("--state-dir", help="the controller's state directory (default: "
+                                        "service.state_dir of --config, or $STATE_DIRECTORY)")
+    pt.add_argument("--config", help="take the state directory from this config")
+    pt.add_argument("--json", action="store_true", help="the status as JSON")
+    pt.set_defaults(func=_cmd_status)
 
     pi = sub.add_parser("identify", help="measure the secondary paths into FIR filters")
     pi.add_argument("--config", help="YAML configuration (default: the embedded loopback)")
@@ -126,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "no paths file)")
     pi.add_argument("--sofa", action="store_true",
                     help="also write the paths as a SOFA file (AES69, GeneralFIR-E)")
+    pi.add_argument("--state-dir", help="keep a status file here (overrides "
+                                        "service.state_dir)")
     pi.set_defaults(func=_cmd_identify)
 
     pd = sub.add_parser("devices", help="list audio devices and their channel counts")

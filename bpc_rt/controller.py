@@ -587,6 +587,19 @@ class FxlmsController:
         self._a["w"][:] = 0
         self._a["w"][:, :, a - L:a] = w[:, :, ::-1]
 
+    def set_tunables(self, *, step=None, leakage=None):
+        """Change the step and the leakage live (the kernels read them every block).
+
+        Safe while a stream runs: two scalar writes in the kernel's parameter
+        array, which the main thread owns.
+        """
+        if step is not None:
+            self.step = self._check_float(step, "step", 0.0, False)
+            self._par[0] = self.step
+        if leakage is not None:
+            self.leakage = self._check_float(leakage, "leakage", 0.0, False)
+            self._par[1] = self.leakage
+
     def reset(self):
         """Zero the weights and every history (the model is kept)."""
         for k in ("xh", "rh", "w", "sh", "rout", "cbuf", "lamb"):

@@ -27,8 +27,12 @@ class AudioBackend(Protocol):
     def start(self, callback: Callback) -> None:
         """Open the stream and start calling ``callback`` once per block."""
 
-    def advance(self, n_blocks: int, blocks_done: Callable[[], int]) -> None:
-        """Return once ``n_blocks`` more blocks have run (``blocks_done`` counts them)."""
+    realtime: bool   # stream time is wall time (a device, a paced loopback)
+
+    def advance(self, n_blocks: int, blocks_done: Callable[[], int],
+                timeout_s: float | None = None) -> None:
+        """Return once ``n_blocks`` more blocks have run (``blocks_done`` counts them),
+        or once ``timeout_s`` of wall time has passed (a stalled stream)."""
 
     def stop(self) -> None:
         """Stop and close the stream (idempotent)."""

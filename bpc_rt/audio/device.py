@@ -105,13 +105,19 @@ class DeviceBackend:
                                      prime_output_buffers_using_stream_callback=False)
             self._stream.start()
 
-    def advance(self, n_blocks: int, blocks_done) -> None:
+    realtime = True
+
+    def advance(self, n_blocks: int, blocks_done, timeout_s: float | None = None) -> None:
+        """Wait until ``n_blocks`` more blocks have run, or ``timeout_s`` has passed."""
         target = blocks_done() + int(n_blocks)
         period = self.block / self.fs
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while blocks_done() < target:
             if self._stream is None or not self._stream.active:
                 raise DeviceError("the audio stream stopped (device lost, or the "
                                   "callback aborted)")
+            if deadline is not None and time.monotonic() >= deadline:
+                return
             time.sleep(min(period, 0.02))
 
     def stop(self) -> None:

@@ -10,10 +10,13 @@ def make_backend(cfg, geo, plan, primary):
     if cfg.audio.backend == "loopback":
         from .loopback import LoopbackBackend
         from .plant import build_plant
+        from .faults import FaultInjector, schedule
         plant = build_plant(cfg, geo, plan, primary)
+        events = schedule(cfg.loopback.faults.events, fs=plan.fs, block=plan.block, plan=plan)
         return LoopbackBackend(plant, fs=plan.fs, block=plan.block,
                                latency_blocks=cfg.loopback.latency_blocks,
-                               paced=cfg.loopback.paced, seed=cfg.loopback.seed)
+                               paced=cfg.loopback.paced, seed=cfg.loopback.seed,
+                               faults=FaultInjector(events, plant.n_out))
     from .device import DeviceBackend
     a = cfg.audio
     return DeviceBackend(fs=plan.fs, block=plan.block, n_in=plan.n_in, n_out=plan.n_out,

@@ -5,11 +5,15 @@ duplex card: float32 ``(frames, channels)`` buffers, every ``block`` frames.
 What the engine writes at callback k first reaches the inputs at callback
 k + ``latency_blocks`` (so an identified path includes the I/O latency, as on
 real hardware); the inputs are the plant's response plus white sensor noise.
-Unpaced it runs as fast as the CPU allows (CI); paced, in real time.
+Unpaced it runs as fast as the CPU allows (CI), in the caller's thread, inside
+:meth:`advance`; paced, it is a card of its own: a thread calls the callback
+at the block rate in real time, as PortAudio's audio thread would, and
+:meth:`advance` only waits.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -28,7 +32,7 @@ class LoopbackBackend:
     name = "loopback"
 
     def __init__(self, plant: PlantModel, *, fs: float, block: int, latency_blocks: int = 1,
-                 paced: bool = False, seed: int = 1):
+                 paced: bool = False, seed: int = 1, faults=None):
         if latency_blocks < 1:
             raise ValueError("latency_blocks must be >= 1: an output cannot reach the "
                              "input of the same callback")
@@ -53,33 +57,80 @@ class LoopbackBackend:
         self._k = 0
         self._callback = None
         self._t0 = None
+        self._thread = None
+        self._running = False
+        self.faults = faults if faults is not None and faults.any else None
+        self._status = 0
+
+    @property
+    def realtime(self) -> bool:
+        """Stream time is wall time (paced)."""
+        return self.paced
 
     def start(self, callback) -> None:
         self._callback = callback
         self._t0 = time.perf_counter()
+        if self.paced:
+            self._running = True
+            self._thread = threading.Thread(target=self._card, name="bpc-loopback-card",
+                                            daemon=True)
+            self._thread.start()
+
+    def _card(self) -> None:
+        """The paced card's audio thread: one block per period, on the wall clock."""
+        period = self.block / self.fs
+        while self._running:
+            due = self._t0 + self._k * period
+            wait = due - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            if not self._running:
+                break
+            self._one_block()
 
     def _one_block(self) -> None:
         slot = self._k % self.latency_blocks
+        fl = self.faults
+        if fl is not None:
+            stall = fl.stall_s(self._k)
+            if stall > 0:
+                time.sleep(stall)
+                if self.paced:     # the card resumes at its own rate, after an xrun
+                    self._t0 += stall
+                self._status = 1
+            fl.before_plant(self._k, self._fifo[slot])
         self._fir.process(self._fifo[slot], self._field)
         np.copyto(self._indata, self._field.T, casting="same_kind")
         if self._noise is not None:
             self._indata += self._noise[self._k % _NOISE_BLOCKS]
-        self._callback(self._indata, self._outdata, self.block, None, 0)
+        if fl is not None:
+            fl.after_plant(self._k, self._indata)
+        status, self._status = self._status, 0
+        self._callback(self._indata, self._outdata, self.block, None, status)
         self._fifo[slot] = self._outdata.T
         self._k += 1
 
-    def advance(self, n_blocks: int, blocks_done=None) -> None:
+    def advance(self, n_blocks: int, blocks_done=None, timeout_s: float | None = None) -> None:
+        """Run ``n_blocks`` blocks (unpaced), or wait for them (paced; at most ``timeout_s``)."""
         if self._callback is None:
             raise RuntimeError("start() first")
-        for _ in range(int(n_blocks)):
-            self._one_block()
-            if self.paced:
-                due = self._t0 + self._k * self.block / self.fs
-                wait = due - time.perf_counter()
-                if wait > 0:
-                    time.sleep(wait)
+        if not self.paced:
+            for _ in range(int(n_blocks)):
+                self._one_block()
+            return
+        target = self._k + int(n_blocks)
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        period = self.block / self.fs
+        while self._k < target and self._running:
+            if deadline is not None and time.monotonic() >= deadline:
+                return
+            time.sleep(min(period, 0.005))
 
     def stop(self) -> None:
+        self._running = False
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self._thread = None
         self._callback = None
 
     def describe(self) -> dict:

@@ -129,12 +129,24 @@ def _audio_checks(cfg: Config, errors: list[str]) -> None:
         if bad:
             errors.append(f"loopback.faults.{name}: channel {bad[0]} does not exist "
                           f"(there are {g.n_mics})")
+    for i, ev in enumerate(fl.events):
+        where = f"loopback.faults.events[{i}]"
+        if ev.kind in ("stall", "step_spike"):
+            continue
+        count = g.n_mics    # sources are homothetic to the mics: as many
+        if ev.channel is None:
+            errors.append(f"{where}.channel: {ev.kind} needs the channel it hits")
+        elif ev.channel >= count:
+            errors.append(f"{where}.channel: {ev.channel + 1} does not exist (there are "
+                          f"{count})")
+    if any(ev.kind == "stall" and ev.duration_s is None for ev in fl.events):
+        errors.append("loopback.faults.events: a stall needs duration_s")
     idf = cfg.identify
     if idf.excitation == "sweep" and not (0 < idf.sweep_band_hz[0] < idf.sweep_band_hz[1]
                                           <= cfg.fs / 2):
         errors.append(f"identify.sweep_band_hz: must be 0 < start < end <= fs/2, "
                       f"got {list(idf.sweep_band_hz)}")
-    if ctl.off_s + ctl.fade_s + ctl.measure_s > ctl.duration_s:
+    if ctl.duration_s and ctl.off_s + ctl.fade_s + ctl.measure_s > ctl.duration_s:
         errors.append(f"control.duration_s: {ctl.duration_s:g} s is shorter than "
                       f"off_s + fade_s + measure_s = "
                       f"{ctl.off_s + ctl.fade_s + ctl.measure_s:g} s")

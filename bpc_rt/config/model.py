@@ -187,6 +187,19 @@ class AudioConfig:
 
 
 @dataclass(frozen=True)
+class FaultEventConfig:
+    """A fault the loopback card injects mid-run (see bpc_rt/audio/faults.py)."""
+    kind: Literal["flip_source", "scale_source", "dead_mic", "clip_mic", "nan_burst",
+                  "stall", "step_spike"] = spec()
+    at_s: float = spec(0.0, range=(0.0, None), doc="stream time it starts, s")
+    duration_s: float | None = spec(None, gt=0.0, doc="how long it lasts, s; null: to the end")
+    channel: int | None = spec(None, parse=parse_channel,
+                               doc="the source or mic it hits (from 1, in role order)")
+    factor: float = spec(1.0, doc="scale_source: gain of the paths; step_spike: step factor")
+    level: float = spec(0.01, gt=0.0, doc="clip_mic: the clipping level")
+
+
+@dataclass(frozen=True)
 class FaultsConfig:
     """Wiring faults of the loopback card, for testing identification's checks."""
     swap_mics: tuple[int, ...] = spec((), parse=parse_optional_indices,
@@ -197,6 +210,7 @@ class FaultsConfig:
     flip_mics: tuple[int, ...] = spec((), parse=parse_optional_indices,
                                       doc="mics wired with reversed polarity")
     flip_sources: tuple[int, ...] = spec((), parse=parse_optional_indices)
+    events: tuple[FaultEventConfig, ...] = spec((), doc="faults mid-run, on a schedule")
 
 
 @dataclass(frozen=True)
@@ -244,7 +258,9 @@ class ControlConfig:
     variant: Literal["sample", "block"] = spec("sample")
     parallel: bool = spec(False, doc="run the groups on separate cores")
     dtype: Literal["float64", "float32"] = spec("float64")
-    duration_s: float = spec(20.0, gt=0.0, doc="whole run, s (the CLI's --duration)")
+    duration_s: float = spec(20.0, range=(0.0, None),
+                             doc="whole run, s (the CLI's --duration); 0: until a signal "
+                                 "stops it")
     off_s: float = spec(2.0, gt=0.0, doc="control-off measurement, s")
     fade_s: float = spec(0.5, range=(0.0, None), doc="fade-in of the control outputs, s")
     measure_s: float = spec(4.0, gt=0.0, doc="control-on measurement at the end, s")
@@ -277,8 +293,23 @@ class IdentifyConfig:
 
 
 @dataclass(frozen=True)
+class ServiceConfig:
+    """Life as a service: the state directory, checkpoints, warm start, status."""
+    state_dir: str | None = spec(None, doc="checkpoints and the status file go here "
+                                           "(the CLI's --state-dir); null: none")
+    checkpoint_s: float = spec(60.0, range=(1.0, 86400.0),
+                               doc="wall seconds between checkpoints of the weights")
+    keep_checkpoints: int = spec(3, range=(1, 1000), doc="checkpoints kept")
+    warm_start: bool = spec(False, doc="start from the newest matching checkpoint "
+                                       "(the CLI's --warm-start)")
+    status_s: float = spec(1.0, range=(0.1, 60.0), doc="wall seconds between status writes")
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole bpc-rt configuration file."""
+    mode: Literal["identify", "control"] = spec(
+        "control", doc="what `bpc-rt run` does: identify the paths, or control")
     fs: float = spec(2048.0, range=(1.0, 384000.0), doc="sampling rate, Hz")
     geometry: GeometryConfig = spec(GeometryConfig())
     acoustics: AcousticsConfig = spec(AcousticsConfig())
@@ -288,3 +319,4 @@ class Config:
     signal: SignalConfig = spec(SignalConfig())
     control: ControlConfig = spec(ControlConfig())
     identify: IdentifyConfig = spec(IdentifyConfig())
+    service: ServiceConfig = spec(ServiceConfig())

@@ -1,13 +1,15 @@
 """``bpc-rt control``: load G_hat, measure control off, fade in, adapt, report.
 
-The main thread drives the backend about once a second of stream time,
-drains the callback's ring of recorded blocks, prints a live line, watches
-for divergence, and at the end writes the report JSON.
+:class:`ControlRun` is the run; the service supervisor (``service.supervisor``)
+drives it: it drains the callback's ring of recorded blocks, prints a line per
+second, watches for divergence, checkpoints the weights, keeps the status file
+and, at the end or on SIGTERM/SIGINT, fades out and writes the report JSON.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,12 +22,15 @@ from ..geometry import build_geometry
 from ..kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
 from ..signals import make_primary
+from ..service.state import array_sha256, config_digest, file_sha256
+from ..service.supervisor import Service, Supervisor
 from ..store import atomic_write_json
 from .engine import (C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, RingReader,
                      audio_thread_first)
 from .plan import Plan, make_plan
 
-__all__ = ["ControlResult", "run_control", "build_controller", "load_model"]
+__all__ = ["ControlResult", "ControlRun", "run_control", "build_controller", "load_model",
+           "service_for"]
 
 
 @dataclass
@@ -99,130 +104,305 @@ def build_controller(cfg, g_hat, plan: Plan, ref_power: float):
                            eps=eps)
 
 
-def _pct(v: np.ndarray) -> dict:
-    if v.size == 0:
-        return {"median": None, "p99": None, "p999": None, "max": None}
-    ms = 1e3 * v
-    return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
-            "p999": float(np.percentile(ms, 99.9)), "max": float(ms.max())}
+class ControlRun:
+    """One control run on the engine: off, fade in, adapt; the supervisor's ``run``.
+
+    Phases: ``off`` for ``control.off_s`` (the controller runs on a zero error,
+    so its histories are full when it starts), then the fade-in and
+    adaptation until ``total_blocks`` (None: until stopped). Memory is fixed:
+    the control-off window, a rolling window of the last ``measure_s`` and
+    one of the last second, and the engine's rings.
+    """
+
+    def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None):
+        c = cfg.control
+        self.cfg = cfg
+        self.log = log
+        duration = c.duration_s if duration is None else float(duration)
+        forever = duration == 0.0
+        if not forever and not duration > c.off_s + c.fade_s:
+            raise ConfigError([f"--duration: {duration:g} s leaves no time to adapt after "
+                               f"control.off_s + control.fade_s = {c.off_s + c.fade_s:g} s"])
+        self.geo = geo = build_geometry(cfg.geometry)
+        self.plan = plan = make_plan(cfg, geo)
+        self.primary = primary = make_primary(cfg.signal, plan.fs)
+        self.g_hat, self.model_label = load_model(cfg, geo, plan, paths)
+        self.paths_sha256 = _model_checksum(cfg, paths, self.g_hat)
+        self.ctl = build_controller(cfg, self.g_hat, plan, primary.power)
+        fs, B = plan.fs, plan.block
+        self.fs, self.B = fs, B
+        self.per_s = max(1, int(round(fs / B)))
+        self.total_blocks = None if forever else int(np.ceil(duration * fs / B))
+        self.n_off = int(np.ceil(c.off_s * fs / B))
+        measure_s = c.measure_s if forever else min(c.measure_s, duration - c.off_s - c.fade_s)
+        measure_n = int(measure_s * fs)
+        self.engine = Engine(plan, self.ctl, primary, output_limit=c.output_limit,
+                             ring_seconds=4.0)
+        t_warm = time.perf_counter()
+        self.ctl.warm_up()
+        self.engine.warm_up()
+        self.warm_s = time.perf_counter() - t_warm
+        self.warm_from = None
+        if warm is not None:
+            self.ctl.set_weights(warm["weights"])
+            self.warm_from = warm
+        n_ch = self.engine.n_rec
+        self.off_win = _Window(np.zeros((n_ch, self.n_off * B)))
+        self.on_win = _Window(np.zeros((n_ch, max(measure_n, B))), rolling=True)
+        self.sec_win = _Window(np.zeros((n_ch, self.per_s * B)), rolling=True)
+        self.ring = RingReader(self.engine.rec, self.engine.blocks_done)
+        self.lines = deque(maxlen=64)
+        self.off_power = None
+        self.tripped = None
+        self.mic_sl = slice(1, 1 + plan.n_mics)
+        self.int_sl = slice(1 + plan.n_mics, n_ch)
+        self.step = c.step
+        self.leakage = c.leakage
+        self.divergence_db = c.divergence_db
+        self.fade_s = min(0.2, max(c.fade_s, 0.05))
+        self.a_mics_each = np.zeros(plan.n_mics)
+        self.a_mics = 0.0
+        self.a_int = np.zeros(plan.n_interior)
+        self.peak = 0.0
+        self.k = 0
+
+    # -- the supervisor's interface ---------------------------------------------
+    def next_event(self, k):
+        return self.n_off - k if k < self.n_off else None
+
+    def tick(self, k):
+        self.k = k
+        first, blk = self.ring.read()
+        if blk.shape[1]:
+            take = max(0, min(self.n_off - first, blk.shape[1] // self.B))
+            if take:
+                self.off_win.push(blk[:, :take * self.B])
+            if blk.shape[1] > take * self.B:
+                self.on_win.push(blk[:, take * self.B:])
+            self.sec_win.push(blk)
+        if self.off_power is None and k >= self.n_off:
+            self.off_power = np.maximum(rms(self.off_win.get()[self.mic_sl]) ** 2, 1e-30)
+            self.engine.start_control(self.cfg.control.fade_s)
+        if self.engine.counters[C_TRIP]:
+            self.tripped = "non-finite controller output (NaN guard)"
+
+    def second(self, k):
+        now = self.sec_win.get()
+        t = k * self.B / self.fs
+        names = self.plan.interior_names
+        if self.off_power is not None and k > self.n_off and now.shape[1]:
+            p_now = np.maximum(rms(now[self.mic_sl]) ** 2, 1e-30)
+            self.a_mics_each = 10 * np.log10(self.off_power / p_now)
+            self.a_mics = float(np.mean(self.a_mics_each))
+            self.a_int = db_ratio(rms(self.off_win.get()[self.int_sl]), rms(now[self.int_sl]))
+            if np.mean(10 * np.log10(p_now / self.off_power)) > self.divergence_db:
+                self.tripped = (f"divergence: error power {-self.a_mics:.1f} dB above control "
+                                f"off (limit {self.divergence_db:g} dB)")
+            state = "adapt"
+        else:
+            state = "off  "
+        n = min(self.per_s, self.engine.blockstat.shape[0])
+        self.peak = float(self.engine.blockstat[:, 0].max()) if n else 0.0
+        parts = "  ".join(f"{nm} {a:5.1f} dB" for nm, a in zip(names, self.a_int, strict=True))
+        line = (f"t={t:6.1f} s  {state}  mics {self.a_mics:5.1f} dB  {parts}  "
+                f"out peak {self.peak:.3f}  xruns {int(self.engine.counters[C_XRUN])}")
+        self.lines.append(line)
+        return line
+
+    def finished(self, k):
+        return self.tripped is not None or (self.total_blocks is not None
+                                            and k >= self.total_blocks)
+
+    def mode_name(self) -> str:
+        if self.tripped:
+            return "tripped"
+        if self.off_power is None:
+            return "off"
+        return "adapting" if self.step > 0 else "holding"
+
+    def status(self) -> dict:
+        e = self.engine
+        return {
+            "mode": self.mode_name(),
+            "run": "control",
+            "signal": self.primary.description,
+            "paths": self.model_label,
+            "attenuation_mics_db": self.a_mics_each,
+            "mean_attenuation_mics_db": self.a_mics,
+            "attenuation_interior_db": dict(zip(self.plan.interior_names,
+                                                map(float, self.a_int), strict=True)),
+            "output_peak": self.peak,
+            "step": self.step,
+            "leakage": self.leakage,
+            "trips": int(e.counters[C_NAN]) + (1 if self.tripped else 0),
+            "tripped": self.tripped,
+            "xruns": int(e.counters[C_XRUN]),
+            "clipped_samples": int(e.counters[C_CLIPPED]),
+            "callback_ms": e.timing_ms(),
+            "block_period_ms": 1e3 * self.B / self.fs,
+        }
+
+    def notify_text(self) -> str:
+        if self.off_power is None:
+            return "control off: measuring the primary field"
+        return (f"{self.mode_name()}: {self.a_mics:.1f} dB at the error mics, "
+                f"out peak {self.peak:.3f}, xruns {int(self.engine.counters[C_XRUN])}")
+
+    def checkpoint(self):
+        if self.off_power is None or self.tripped:
+            return None          # nothing learnt yet, or weights not to be trusted
+        return self.weights_snapshot(), {
+            "step": self.step, "leakage": self.leakage,
+            "config_digest": config_digest(self.cfg), "paths_sha256": self.paths_sha256,
+            "paths": self.model_label, "stream_s": self.k * self.B / self.fs,
+            "mean_attenuation_mics_db": self.a_mics, "bpc_rt_version": __version__}
+
+    def weights_snapshot(self) -> np.ndarray:
+        """The weights, read between two blocks (retried if a block ran meanwhile)."""
+        for _ in range(4):
+            k0 = self.engine.blocks_done()
+            w = self.ctl.weights
+            if self.engine.blocks_done() == k0:
+                break
+        return w
+
+    def reload(self, new) -> list:
+        """Apply the live tunables of ``new``; name what else differs (ignored)."""
+        from ..config import to_plain
+        old_c, new_c = self.cfg.control, new.control
+        out = []
+        live = ("step", "leakage", "output_limit", "divergence_db")
+        for name in live:
+            a, b = getattr(old_c, name), getattr(new_c, name)
+            if a != b:
+                out.append(f"control.{name}: {a:g} -> {b:g}")
+        self.step, self.leakage = new_c.step, new_c.leakage
+        self.ctl.set_tunables(step=new_c.step, leakage=new_c.leakage)
+        self.engine.limit = float(new_c.output_limit)
+        self.divergence_db = new_c.divergence_db
+        ignored = _differences(to_plain(self.cfg), to_plain(new),
+                               skip={f"control.{n}" for n in live})
+        if ignored:
+            shown = ", ".join(ignored[:8]) + (" ..." if len(ignored) > 8 else "")
+            out.append(f"changed but not applied until a restart: {shown}")
+        if not out:
+            out.append("no change")
+        self.cfg = _replace_control(self.cfg, new_c, live)
+        return out
 
 
-def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
-                backend=None) -> ControlResult:
-    """Run the control loop on the configured backend; return (and write) the report."""
+def _differences(a, b, *, skip, prefix=""):
+    """Dotted paths where two plain config trees differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            p = f"{prefix}{k}"
+            if p in skip:
+                continue
+            out += _differences(a.get(k), b.get(k), skip=skip, prefix=p + ".")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def _replace_control(cfg, new_c, names):
+    import dataclasses
+    c = dataclasses.replace(cfg.control, **{n: getattr(new_c, n) for n in names})
+    return dataclasses.replace(cfg, control=c)
+
+
+def _model_checksum(cfg, paths_arg, g_hat) -> str:
+    src = paths_arg or cfg.control.paths
+    if src == "from-plant":
+        return "from-plant:" + array_sha256(g_hat)
+    return file_sha256(src)
+
+
+def service_for(cfg, *, state_dir=None, config_path=None, signals=True) -> Service:
+    """The Service of a run: the state directory from ``state_dir`` or ``service.state_dir``."""
+    sv = cfg.service
+    return Service(state_dir=state_dir or sv.state_dir, keep=sv.keep_checkpoints,
+                   checkpoint_s=sv.checkpoint_s, status_s=sv.status_s,
+                   config_path=config_path, signals=signals)
+
+
+def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backend=None,
+                state_dir=None, warm_start=None, config_path=None, service=None
+                ) -> ControlResult:
+    """Run the control loop on the configured backend; return (and write) the report.
+
+    With a state directory (``state_dir`` or ``service.state_dir``) the weights
+    are checkpointed there and a status file is kept; ``warm_start`` (or
+    ``service.warm_start``) starts from the newest matching checkpoint. SIGTERM
+    or SIGINT stop the run cleanly (fade out, checkpoint, report); SIGHUP
+    re-reads ``config_path``.
+    """
+    from ..config import load_config
     out = out or (lambda s: print(s, flush=True))
-    c = cfg.control
-    duration = c.duration_s if duration is None else float(duration)
-    if not duration > c.off_s + c.fade_s:
-        raise ConfigError([f"--duration: {duration:g} s leaves no time to adapt after "
-                           f"control.off_s + control.fade_s = {c.off_s + c.fade_s:g} s"])
-    geo = build_geometry(cfg.geometry)
-    plan = make_plan(cfg, geo)
-    primary = make_primary(cfg.signal, plan.fs)
-    g_hat, model_label = load_model(cfg, geo, plan, paths)
-    ctl = build_controller(cfg, g_hat, plan, primary.power)
-    fs, B = plan.fs, plan.block
-    per_s = max(1, int(round(fs / B)))
-    n_total = int(np.ceil(duration * fs / B))
-    n_off = int(np.ceil(c.off_s * fs / B))
-    measure_n = int(min(c.measure_s, duration - c.off_s - c.fade_s) * fs)
-    engine = Engine(plan, ctl, primary, output_limit=c.output_limit,
-                    ring_seconds=4.0, max_blocks=n_total + 16)
-    t_warm = time.perf_counter()
-    ctl.warm_up()
-    engine.warm_up()
-    warm_s = time.perf_counter() - t_warm
-    be = backend or make_backend(cfg, geo, plan, primary)
-    names = list(plan.interior_names)
-    out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
-        f"group(s), I={g_hat.shape[-1]}, L={c.filter_taps}, fs={fs:g} Hz, block {B}, "
-        f"{cfg.signal.kind} ({primary.description}), backend {be.name}; paths {model_label}")
-    n_ch = engine.n_rec
-    off_win = _Window(np.zeros((n_ch, n_off * B)))
-    on_win = _Window(np.zeros((n_ch, max(measure_n, B))), rolling=True)
-    sec_win = _Window(np.zeros((n_ch, per_s * B)), rolling=True)
-    ring = RingReader(engine.rec, engine.blocks_done)
-    lines = []
-    off_power = None
-    tripped = None
-    mic_sl = slice(1, 1 + plan.n_mics)
-    int_sl = slice(1 + plan.n_mics, n_ch)
-
-    def drain():
-        first, blk = ring.read()
-        if blk.shape[1] == 0:
-            return
-        take = max(0, min(n_off - first, blk.shape[1] // B))
-        if take:
-            off_win.push(blk[:, :take * B])
-        if blk.shape[1] > take * B:
-            on_win.push(blk[:, take * B:])
-        sec_win.push(blk)
-
-    with audio_thread_first(realtime=cfg.audio.backend == "device"):
-        be.start(engine.callback)
-        t_run = time.perf_counter()
-        try:
-            k = 0
-            while k < n_total:
-                step = min(per_s, n_total - k)
-                if k < n_off < k + step:
-                    step = n_off - k
-                be.advance(step, engine.blocks_done)
-                k += step
-                drain()
-                if k == n_off:
-                    off_power = np.maximum(rms(off_win.get()[mic_sl]) ** 2, 1e-30)
-                    engine.start_control(c.fade_s)
-                if engine.counters[C_TRIP]:
-                    tripped = "non-finite controller output (NaN guard)"
-                now = sec_win.get()
-                t = k * B / fs
-                if off_power is not None and k > n_off and now.shape[1]:
-                    p_now = rms(now[mic_sl]) ** 2
-                    a_mics = float(np.mean(10 * np.log10(off_power / np.maximum(p_now, 1e-30))))
-                    off_int = rms(off_win.get()[int_sl])
-                    a_int = db_ratio(off_int, rms(now[int_sl]))
-                    if np.mean(10 * np.log10(p_now / off_power)) > c.divergence_db:
-                        tripped = (f"divergence: error power {-a_mics:.1f} dB above control off "
-                                   f"(limit {c.divergence_db:g} dB)")
-                    state = "adapt"
-                else:
-                    a_mics, a_int, state = 0.0, np.zeros(plan.n_interior), "off  "
-                if k % per_s == 0 or k == n_total:
-                    peak = float(engine.blockstat[:, 0].max())
-                    parts = "  ".join(f"{nm} {a:5.1f} dB" for nm, a in zip(names, a_int,
-                                                                            strict=True))
-                    line = (f"t={t:6.1f} s  {state}  mics {a_mics:5.1f} dB  {parts}  "
-                            f"out peak {peak:.3f}  xruns {int(engine.counters[C_XRUN])}")
-                    lines.append(line)
-                    out(line)
-                if tripped:
-                    engine.fade_out(0.05)
-                    be.advance(max(2, int(0.1 * fs / B)), engine.blocks_done)
-                    engine.stop_control()
-                    break
-        finally:
-            be.stop()
-    wall = time.perf_counter() - t_run
-    drain()
-    rep = _report(cfg, plan, engine, primary, off_win.get(), on_win.get(), model_label,
-                  duration_done=k * B / fs, wall=wall, warm_s=warm_s, lost=ring.lost,
-                  backend=be.describe(), tripped=tripped, g_hat=g_hat)
-    if report:
-        atomic_write_json(Path(report), rep)
-        wpath = Path(report).with_suffix(".weights.npz")
-        _save_weights(wpath, ctl, rep)
-        out(f"wrote {report} and {wpath}")
-    out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean), "
-        + ", ".join(f"{nm} {a:.1f} dB" for nm, a in zip(names, rep["attenuation_interior_db"],
-                                                         strict=True))
-        + f"; xruns {rep['xruns']}; callback median {rep['callback_ms']['median']:.3f} ms, "
-        f"p99.9 {rep['callback_ms']['p999']:.3f} ms of {rep['block_period_ms']:.2f} ms")
-    if tripped:
-        raise SafetyTrip(f"{tripped}; control stopped after {k * B / fs:.1f} s"
+    svc = service or service_for(cfg, state_dir=state_dir, config_path=config_path)
+    warm_start = cfg.service.warm_start if warm_start is None else warm_start
+    with svc:
+        warm = None
+        if warm_start:
+            if svc.state is None:
+                raise ConfigError(["--warm-start: needs a state directory (--state-dir or "
+                                   "service.state_dir)"])
+            probe_paths = paths or cfg.control.paths
+            digest = config_digest(cfg)
+            if probe_paths == "from-plant":
+                from ..audio.plant import model_paths
+                geo0 = build_geometry(cfg.geometry)
+                g0 = model_paths(cfg, geo0, make_plan(cfg, geo0))
+                sha = "from-plant:" + array_sha256(g0)
+            else:
+                sha = file_sha256(probe_paths) if Path(probe_paths).is_file() else "?"
+            warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
+        run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm)
+        plan, c = run.plan, cfg.control
+        be = backend or make_backend(cfg, run.geo, plan, run.primary)
+        out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
+            f"group(s), I={run.g_hat.shape[-1]}, L={c.filter_taps}, fs={plan.fs:g} Hz, "
+            f"block {plan.block}, {cfg.signal.kind} ({run.primary.description}), backend "
+            f"{be.name}; paths {run.model_label}"
+            + ("; until stopped" if run.total_blocks is None else ""))
+        if warm is not None:
+            out(f"warm start from {warm['path']} (saved {warm.get('date', '?')}, "
+                f"{warm.get('mean_attenuation_mics_db', float('nan')):.1f} dB, step "
+                f"{warm.get('step', float('nan')):g})")
+        sup = Supervisor(be, run, svc, log=out, reload=load_config)
+        with audio_thread_first(realtime=cfg.audio.backend == "device"):
+            info = sup.run_loop()
+        run.engine.stop_control()
+        rep = _report(cfg, plan, run.engine, run.primary, run.off_win.get(), run.on_win.get(),
+                      run.model_label, duration_done=info.blocks * plan.block / plan.fs,
+                      wall=info.wall_s, warm_s=run.warm_s, lost=run.ring.lost,
+                      backend=be.describe(), tripped=run.tripped, g_hat=run.g_hat)
+        rep["stopped_by"] = info.signal
+        rep["warm_start"] = None if warm is None else warm["path"]
+        rep["step_in_force"] = run.step
+        targets = [Path(report)] if report else []
+        if svc.state is not None:
+            targets.append(svc.state.path / "report.json")
+        for t in targets:
+            atomic_write_json(t, rep)
+        if report:
+            wpath = Path(report).with_suffix(".weights.npz")
+            _save_weights(wpath, run.ctl, rep)
+            out(f"wrote {report} and {wpath}")
+        sup.finish(final_checkpoint=not run.tripped)
+        if info.checkpoint:
+            out(f"checkpoint {info.checkpoint}")
+        names = plan.interior_names
+        out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean), "
+            + ", ".join(f"{nm} {a:.1f} dB" for nm, a in zip(names, rep["attenuation_interior_db"],
+                                                             strict=True))
+            + f"; xruns {rep['xruns']}; callback median {rep['callback_ms']['median']:.3f} ms, "
+            f"p99.9 {rep['callback_ms']['p999']:.3f} ms of {rep['block_period_ms']:.2f} ms"
+            + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
+    if run.tripped:
+        raise SafetyTrip(f"{run.tripped}; control stopped after "
+                         f"{info.blocks * plan.block / plan.fs:.1f} s"
                          + (f", report in {report}" if report else ""))
-    return ControlResult(report=rep, lines=lines)
+    return ControlResult(report=rep, lines=list(run.lines))
 
 
 def _save_weights(path: Path, ctl, rep) -> None:
@@ -243,9 +423,6 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         a_off, a_on = rms(off), rms(on)
         measure = "broadband rms"
     att = db_ratio(a_off, a_on)
-    n_done = min(engine.blocks_done(), engine.timing.shape[0])
-    timing = engine.timing[:n_done]
-    timing = timing[timing > 0]
     rep = {
         "bpc_rt_version": __version__,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -280,7 +457,7 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         "nan_trips": int(engine.counters[C_NAN]),
         "clipped_samples": int(engine.counters[C_CLIPPED]),
         "tripped": tripped,
-        "callback_ms": _pct(timing),
+        "callback_ms": engine.timing_ms(),
         "block_period_ms": 1e3 * B / fs,
         "backend": backend,
         "channels": plan.describe(),

@@ -58,18 +58,19 @@ def _main_thread_fifo(priority: int = 1):
 def audio_thread_first(switch_s: float = 0.0005, realtime: bool = False):
     """While a stream runs: let the audio thread have the GIL as soon as it asks.
 
-    A Python callback needs the GIL. The main thread holds it for up to the
-    interpreter's switch interval (5 ms by default, a third of a 2048 Hz,
-    32-frame period), so that interval is cut; the cyclic garbage collector
-    is paused (collected once before); and with ``realtime`` the main thread
-    goes to SCHED_FIFO priority 1 (below any audio thread, above every normal
-    process), so that it is never descheduled while it holds the GIL that the
-    real-time callback waits for (priority inversion: seen here as JACK
-    xruns with "client = PortAudio was not finished"). Without the right to
+    A Python callback needs the GIL. The main thread holds it for up to the interpreter's
+    switch interval (5 ms by default, a third of a 2048 Hz, 32-frame period), so that
+    interval is cut; the cyclic garbage collector is paused (collected once before, and what
+    exists then frozen, so that the supervisor's periodic ``gc.collect()`` scans only what
+    the run made since); and with ``realtime`` the main thread goes to SCHED_FIFO priority 1
+    (below any audio thread, above every normal process), so that it is never descheduled
+    while it holds the GIL that the real-time callback waits for (priority inversion: seen
+    here as JACK xruns with "client = PortAudio was not finished"). Without the right to
     real-time scheduling that last step is skipped.
     """
     old = sys.getswitchinterval()
     gc.collect()
+    gc.freeze()      # what exists now is never scanned again: later collections are short
     gc.disable()
     sys.setswitchinterval(switch_s)
     undo = _main_thread_fifo() if realtime else None
@@ -80,6 +81,7 @@ def audio_thread_first(switch_s: float = 0.0005, realtime: bool = False):
             with contextlib.suppress(OSError):
                 undo()
         sys.setswitchinterval(old)
+        gc.unfreeze()
         gc.enable()
 
 
@@ -125,13 +127,15 @@ class Engine:
     output_limit : float
     ring_seconds : float
         How much recorded signal the ring holds for the main thread.
-    max_blocks : int
-        Size of the callback-timing record.
+    timing_seconds : float
+        The callback-timing ring covers about this much of the latest stream
+        (a power of two of blocks); the all-time maximum is kept beside it, so
+        memory does not grow with the length of the run.
     """
 
     def __init__(self, plan: Plan, controller, primary: PrimarySignal, *,
                  output_limit: float = 1.0, ring_seconds: float = 4.0,
-                 max_blocks: int = 1 << 20):
+                 timing_seconds: float = 64.0):
         B = plan.block
         self.plan = plan
         self.ctl = controller
@@ -149,7 +153,10 @@ class Engine:
         self.n_rec = 1 + plan.n_mics + plan.n_interior
         self.rec = np.zeros((self.n_slots, self.n_rec, B), np.float32)
         self.blockstat = np.zeros((self.n_slots, 2))
-        self.timing = np.zeros(int(max_blocks))
+        n_t = 1 << max(4, int(np.ceil(np.log2(max(16.0, timing_seconds * plan.fs / B)))))
+        self.timing = np.zeros(n_t)          # seconds per callback, block k in slot k % n_t
+        self._tmask = n_t - 1
+        self.tmax = np.zeros(1)              # all-time longest callback, s
         self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
         self.limit = float(output_limit)
         self._kind = np.int64(primary.kind)
@@ -177,6 +184,8 @@ class Engine:
         self.gain[:] = 0.0
         self.rec[:] = 0.0
         self.y[:] = 0.0
+        self.timing[:] = 0.0
+        self.tmax[:] = 0.0
 
     def callback(self, indata, outdata, frames, time_info, status) -> None:
         """One block: the real-time path (see the module docstring for its contract)."""
@@ -206,13 +215,33 @@ class Engine:
             self.ctl.process(self.x, self.e if active else self._e0, out=self.y)
             io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out,
                    p.pri_out, self.limit, active)
-        k = c[C_BLOCKS] - 1
-        if k < self.timing.shape[0]:
-            self.timing[k] = self._clock() - t0
+        dt = self._clock() - t0
+        self.timing[(c[C_BLOCKS] - 1) & self._tmask] = dt
+        if dt > self.tmax[0]:
+            self.tmax[0] = dt
 
     # --- main-thread controls -------------------------------------------------
     def blocks_done(self) -> int:
         return int(self.counters[C_BLOCKS])
+
+    def timing_ms(self) -> dict:
+        """Callback time over the timing ring (median, p99, p99.9) and all time (max), ms."""
+        n = min(self.blocks_done(), self.timing.shape[0])
+        v = self.timing[:n] if n < self.timing.shape[0] else self.timing
+        v = v[v > 0]
+        if v.size == 0:
+            return {"median": None, "p99": None, "p999": None, "max": None,
+                    "window_blocks": 0}
+        ms = 1e3 * v
+        return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
+                "p999": float(np.percentile(ms, 99.9)), "max": 1e3 * float(self.tmax[0]),
+                "window_blocks": int(v.size)}
+
+    def mute(self) -> None:
+        """Control outputs to zero from the next block on (no fade): the emergency stop."""
+        self.gain[2] = 1.0
+        self.gain[1] = 0.0
+        self.gain[0] = 0.0
 
     def start_control(self, fade_s: float) -> None:
         """Start adapting and fade the control outputs in over ``fade_s``."""

@@ -26,7 +26,7 @@ from ..store import atomic_write_json, save_figure, save_paths
 from .engine import RingReader, audio_thread_first
 from .plan import make_plan
 
-__all__ = ["IdentifyEngine", "run_identify"]
+__all__ = ["IdentifyEngine", "IdentifyRun", "run_identify"]
 
 
 class IdentifyEngine:
@@ -44,6 +44,7 @@ class IdentifyEngine:
         self.n_slots = max(8, int(np.ceil(ring_seconds * plan.fs / B)))
         self.rec_in = np.ascontiguousarray(plan.mic_in, dtype=np.int64)
         self.rec = np.zeros((self.n_slots, len(self.rec_in), B), np.float32)
+        self.muted = False
 
     def callback(self, indata, outdata, frames, time_info, status) -> None:
         c = self.counters
@@ -54,9 +55,18 @@ class IdentifyEngine:
             c[C_BADFRAMES] += 1
             return
         io_play_record(indata, outdata, self.table, c, self.plan.src_out, self.rec_in, self.rec)
+        if self.muted:
+            outdata.fill(0.0)
 
     def blocks_done(self) -> int:
         return int(self.counters[C_BLOCKS])
+
+    def mute(self) -> None:
+        """Silence the sources from the next block on (recording goes on)."""
+        self.muted = True
+
+    def fade_out(self, seconds: float = 0.0) -> None:
+        self.mute()
 
     def warm_up(self) -> None:
         ind = np.zeros((self.plan.block, self.plan.n_in), np.float32)
@@ -65,37 +75,80 @@ class IdentifyEngine:
         self.counters[:] = 0
 
 
-def _record(cfg, geo, plan, exc, backend=None):
+class IdentifyRun:
+    """The measurement as a supervised run (see ``service.supervisor``)."""
+
+    fade_s = 0.0
+
+    def __init__(self, plan, exc):
+        B = plan.block
+        self.plan = plan
+        self.total_blocks = int(np.ceil(exc.table.shape[1] / B))
+        self.engine = IdentifyEngine(plan, exc.table)
+        self.engine.warm_up()
+        self.y = np.zeros((plan.n_mics, self.total_blocks * B))
+        self.ring = RingReader(self.engine.rec, self.engine.blocks_done)
+        self.bar = Progress("identify: measuring", self.total_blocks * B / plan.fs, " s")
+        self.k = 0
+
+    def next_event(self, k):
+        return None
+
+    def tick(self, k):
+        B = self.plan.block
+        first, blk = self.ring.read()
+        n = max(0, min(blk.shape[1], self.y.shape[1] - first * B))
+        self.y[:, first * B:first * B + n] = blk[:, :n]
+        self.k = k
+        self.bar.update(min(k, self.total_blocks) * B / self.plan.fs)
+
+    def second(self, k):
+        return None
+
+    def finished(self, k):
+        return k >= self.total_blocks
+
+    def status(self) -> dict:
+        return {"mode": "identifying", "run": "identify",
+                "progress": min(1.0, self.k / max(1, self.total_blocks)),
+                "xruns": int(self.engine.counters[C_XRUN])}
+
+    def notify_text(self) -> str:
+        return f"identifying: {100 * min(1.0, self.k / max(1, self.total_blocks)):.0f} %"
+
+    def checkpoint(self):
+        return None
+
+    def reload(self, cfg):
+        return ["identification has no live tunables; nothing changed"]
+
+
+def _record(cfg, geo, plan, exc, backend=None, service=None):
     """Run the excitation through the backend; return the recordings (M, N)."""
-    B = plan.block
-    n_blocks = int(np.ceil(exc.table.shape[1] / B))
-    eng = IdentifyEngine(plan, exc.table)
-    eng.warm_up()
+    from ..service.supervisor import Service, Supervisor
+    run = IdentifyRun(plan, exc)
     be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
-    y = np.zeros((plan.n_mics, n_blocks * B))
-    ring = RingReader(eng.rec, eng.blocks_done)
-    per_s = max(1, int(round(plan.fs / B)))
-    bar = Progress("identify: measuring", n_blocks * B / plan.fs, " s")
-    with audio_thread_first(realtime=cfg.audio.backend == "device"):
-        be.start(eng.callback)
+    svc = service or Service(signals=True)
+    with svc, audio_thread_first(realtime=cfg.audio.backend == "device"):
         try:
-            k = 0
-            while k < n_blocks:
-                step = min(per_s, n_blocks - k)
-                be.advance(step, eng.blocks_done)
-                k += step
-                first, blk = ring.read()
-                n = min(blk.shape[1], y.shape[1] - first * B)
-                y[:, first * B:first * B + n] = blk[:, :n]
-                bar.update(k * B / plan.fs)
+            info = Supervisor(be, run, svc, log=lambda s: None, tick_s=0.25).run_loop()
         finally:
-            be.stop()
-            bar.close()
-    return y[:, :exc.table.shape[1]], be.describe(), int(eng.counters[C_XRUN]), ring.lost
+            run.bar.close()
+        svc.signals.__exit__()
+        sup_status = {"mode": "stopped", "run": "identify"}
+        if svc.state is not None:
+            svc.state.write_status(dict(run.status(), **sup_status, updated_unix=time.time()))
+    if info.signal is not None:
+        raise PathModelError(f"identification stopped by {info.signal} after "
+                             f"{info.blocks * plan.block / plan.fs:.1f} s of "
+                             f"{run.total_blocks * plan.block / plan.fs:.1f} s; no paths "
+                             f"written")
+    return (run.y[:, :exc.table.shape[1]], be.describe(), int(run.engine.counters[C_XRUN]),
+            run.ring.lost)
 
 
 def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None, log=None,
-                 backend=None) -> dict:
+                 backend=None, service=None) -> dict:
     """Identify G_hat (M, J, I) on the configured backend; save it; return the report."""
     log = log or (lambda s: print(s, flush=True))
     icfg = cfg.identify
@@ -111,7 +164,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     log(f"identify: {plan.n_sources} sources x {plan.n_mics} mics, I={I}, fs={plan.fs:g} Hz, "
         f"backend {cfg.audio.backend}; {exc.description}")
     t0 = time.perf_counter()
-    y, be_info, xruns, lost = _record(cfg, geo, plan, exc, backend)
+    y, be_info, xruns, lost = _record(cfg, geo, plan, exc, backend, service)
     t_rec = time.perf_counter() - t0
     s0, s1 = exc.silence
     skip = min(s1 - s0 - 1, 4 * plan.block + I)  # let the card settle
