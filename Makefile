@@ -6,13 +6,18 @@ OUT    ?= out
 
 .PHONY: run test freq bench clean
 
-$(BIN)/.installed-run: pyproject.toml
+# system packages (libportaudio2, jackd2, libsndfile1; apt-get, with sudo when not root)
+$(VENV)/.system-deps: tools/install-system-deps.sh
+	bash tools/install-system-deps.sh
+	mkdir -p $(VENV) && touch $@
+
+$(BIN)/.installed-run: pyproject.toml $(VENV)/.system-deps
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[plot]'
+	$(BIN)/python -m pip install --quiet -e '.[plot,jack]'
 	touch $@
 
-$(BIN)/.installed-test: pyproject.toml
+$(BIN)/.installed-test: pyproject.toml $(VENV)/.system-deps
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[plot,test]'

@@ -88,8 +88,11 @@ def _cmd_run(args) -> int:
     """The service's ExecStart: the mode the config names."""
     from .config import load_config
     from .errors import PathModelError
+    import os
     path = Path(args.config)
     cfg = load_config(path)
+    # under systemd, StateDirectory= names the state directory when the config does not
+    args.state_dir = args.state_dir or cfg.service.state_dir or os.environ.get("STATE_DIRECTORY")
     if cfg.mode == "identify":
         from .modes.identify import run_identify
         run_identify(cfg, report=args.report, strict=False,

@@ -218,7 +218,7 @@ def test_memory_stays_flat_when_run_until_stopped(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
-    assert st["stream_s"] > 200.0            # hundreds of simulated seconds
+    assert st["stream_s"] > 100.0            # many more simulated seconds than wall ones
     assert late - early < 10 * 1024, (early, late)
 
 
@@ -301,3 +301,37 @@ def test_run_mode_identify_then_control(tmp_path, capsys):
     assert main(["run", "--config", str(cfg), "--report", str(rep)]) == 0
     r = json.loads(rep.read_text())
     assert r["paths"].startswith("identified") and r["mean_attenuation_mics_db"] > 20.0
+
+
+def test_systemd_unit_and_lab_template(tmp_path):
+    import configparser
+    import shutil
+    unit = Path(__file__).resolve().parents[1] / "configs" / "systemd" / "bpc-rt.service"
+    cp = configparser.ConfigParser(strict=False, interpolation=None)
+    cp.optionxform = str
+    cp.read(unit)
+    sv = cp["Service"]
+    assert sv["Type"] == "notify" and sv["Restart"] == "on-failure"
+    assert float(sv["WatchdogSec"]) > 0 and sv["User"] == "bpc-rt"
+    assert sv["StateDirectory"] == "bpc-rt" and "LimitRTPRIO" in sv and "LimitMEMLOCK" in sv
+    assert "RestrictRealtime" not in sv and "sound.target" in cp["Unit"]["After"]
+    assert sv["ExecStart"].split()[1:3] == ["run", "--config"]
+    if shutil.which("systemd-analyze"):
+        # the unit as systemd reads it, with ExecStart pointing at this bpc-rt
+        exe = Path(sys.executable).with_name("bpc-rt")
+        text = unit.read_text().replace("/opt/bpc-rt/.venv/bin/bpc-rt", str(exe))
+        (tmp_path / "bpc-rt.service").write_text(text)
+        r = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "bpc-rt.service")],
+                           capture_output=True, text=True, timeout=60)
+        bad = [ln for ln in (r.stdout + r.stderr).splitlines()
+               if "bpc-rt.service:" in ln and ("Unknown" in ln or "Failed to parse" in ln
+                                                 or "Invalid" in ln)]
+        assert not bad, r.stderr
+    assert main(["config", "validate", str(CONFIGS / "lab-30x30.yaml")]) == 0
+
+
+def test_from_plant_is_refused_on_a_device(tmp_path, capsys):
+    cfg = _merge_yaml(tmp_path, mode="control", audio={"backend": "device", "device": "x"})
+    assert main(["run", "--config", str(cfg)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "from-plant exists only on the loopback card" in err

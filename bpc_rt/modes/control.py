@@ -69,6 +69,11 @@ def load_model(cfg, geo, plan: Plan, paths_arg):
     """G_hat (M, J, I) and its label: from the plant, or from a paths file."""
     src = paths_arg or cfg.control.paths
     if src == "from-plant":
+        if cfg.audio.backend != "loopback":
+            from ..errors import PathModelError
+            raise PathModelError("control.paths: from-plant exists only on the loopback "
+                                 "card; on a device, run identification first (bpc-rt "
+                                 "identify, or mode: identify) and give its file")
         from ..audio.plant import model_paths
         return model_paths(cfg, geo, plan), "from-plant (the simulated plant's own responses)"
     from ..store import load_paths
