@@ -8,7 +8,7 @@ import traceback
 from pathlib import Path
 
 from . import __version__
-from .errors import BpcError
+from .errors import BpcError, SafetyTrip
 
 PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -242,6 +242,11 @@ def main(argv=None) -> int:
         return 1
     try:
         return int(args.func(args) or 0)
+    except SafetyTrip as exc:
+        if args.verbose:
+            traceback.print_exc()
+        print(f"SafetyTrip: {exc}", file=sys.stderr)
+        return 3
     except BpcError as exc:
         if args.verbose:
             traceback.print_exc()

@@ -569,8 +569,14 @@ class FxlmsController:
         a, L = self._lay["lanes"] + self._lp, self.n_taps
         return self._a["w"][:, :, a - L:a][:, :, ::-1].copy()
 
-    def set_weights(self, weights):
-        """Set the control filters (e.g. from a checkpoint).
+    @property
+    def weight_state(self):
+        """The kernels' own weight array (internal layout), for a caller that loads
+        packed weights into it between two blocks (see :meth:`pack_weights`)."""
+        return self._a["w"]
+
+    def pack_weights(self, weights, out=None):
+        """(J, K, L) weights into the kernels' internal layout (``out``, or a new array).
 
         Parameters
         ----------
@@ -583,9 +589,21 @@ class FxlmsController:
             raise ConfigError(f"set_weights: expected shape (J, K, L) = {want}, got {w.shape}")
         if not np.all(np.isfinite(w)):
             raise ConfigError("set_weights: weights contain NaN or infinity")
+        out = np.zeros_like(self._a["w"]) if out is None else out
         a, L = self._lay["lanes"] + self._lp, self.n_taps
-        self._a["w"][:] = 0
-        self._a["w"][:, :, a - L:a] = w[:, :, ::-1]
+        out[:] = 0
+        out[:, :, a - L:a] = w[:, :, ::-1]
+        return out
+
+    def set_weights(self, weights):
+        """Set the control filters (e.g. from a checkpoint), while no block runs.
+
+        Parameters
+        ----------
+        weights : (J, K, L) array_like
+            Finite values; cast to the controller's dtype.
+        """
+        self.pack_weights(weights, out=self._a["w"])
 
     def set_tunables(self, *, step=None, leakage=None):
         """Change the step and the leakage live (the kernels read them every block).

@@ -34,6 +34,9 @@ def test_tonal_300hz_converges(tmp_path, capsys):
     assert rep["interior_mic_names"] == ["centre", "mid-radius"]
     assert min(rep["attenuation_interior_db"]) >= 25.0
     assert rep["xruns"] == 0 and rep["nan_trips"] == 0 and rep["tripped"] is None
+    assert rep["trip_count"] == 0 and rep["outcome"] == "converged"
+    assert rep["samples_over_full_scale"] == 0
+    assert rep["tone"]["mean_attenuation_mics_db"] >= 40.0      # the 300 Hz lock-in
     assert rep["groups"][0] == [list(range(1, 17)), list(range(1, 17))]
     for k in ("median", "p99", "p999", "max"):
         assert 0 < rep["callback_ms"][k] < rep["block_period_ms"]
@@ -91,11 +94,12 @@ def test_paths_file_mismatch_is_one_line(tmp_path, capsys):
 def test_divergence_trips_fades_out_and_keeps_the_report(tmp_path):
     cfg = _cfg(control={"step": 3.0, "duration_s": 20.0})
     report = tmp_path / "r.json"
-    with pytest.raises(SafetyTrip, match="divergence: error power .* above control off"):
+    with pytest.raises(SafetyTrip, match="tripped: stopped after .*error power far above "
+                                         "control off"):
         run_control(cfg, report=report, out=lambda s: None)
     rep = json.loads(report.read_text())
-    assert rep["tripped"].startswith("divergence")
-    assert rep["duration_s"] < 20.0
+    assert rep["outcome"] == "tripped" and rep["tripped"].startswith("stopped after")
+    assert rep["duration_s"] < 20.0 and rep["mean_attenuation_mics_db"] <= 0.0
 
 
 def test_bad_duration(capsys):

@@ -77,23 +77,29 @@ def test_io_kernels_allocate_nothing_per_block():
         os.environ["NUMBA_NRT_STATS"] = "1"
         import numpy as np
         from numba.core.runtime import rtsys
-        from bpc_rt.kernels.engine_io import control_block, io_in, io_out
+        from bpc_rt.kernels.engine_io import (N_COUNTERS, N_DET, N_DETP, control_block,
+                                              detect_block, io_in, io_out)
         from bpc_rt.controller import FxlmsController
         B, nin, nout, M, Q = 32, 34, 31, 30, 2
         ind = np.zeros((B, nin), np.float32); outd = np.zeros((B, nout), np.float32)
         cmd = np.zeros(B); x = np.zeros((1, B)); e = np.zeros((M, B)); y = np.ones((M, B))
         rec = np.zeros((64, 1 + M + Q, B), np.float32); bs = np.zeros((64, 2))
-        c = np.zeros(8, np.int64); g = np.array([0.0, 1.0, 0.01]); sig = np.zeros(2)
+        c = np.zeros(N_COUNTERS, np.int64); g = np.array([0.0, 1.0, 0.01]); sig = np.zeros(2)
+        det = np.zeros(N_DET); detp = np.ones(N_DETP); emic = np.zeros(M); offm = np.ones(M)
+        ysrc = np.zeros(M); sclip = np.zeros(M, np.int64); esq = np.zeros(M); ysq = np.zeros(M)
         mic = np.arange(1, 31, dtype=np.int64); inner = np.arange(31, 33, dtype=np.int64)
         src = np.arange(30, dtype=np.int64); table = np.zeros(1)
         from numba import njit
 
         @njit
-        def blocks(n, ind, outd, cmd, x, e, y, rec, bs, c, g, sig, mic, inner, src, table):
+        def blocks(n, ind, outd, cmd, x, e, y, rec, bs, c, g, sig, mic, inner, src, table,
+                   det, detp, emic, offm, ysrc, sclip, esq, ysq):
             for _ in range(n):
-                io_in(ind, cmd, x, e, rec, c, -1, mic, inner, 0, table, sig, 0.1, 0.5)
-                io_out(outd, y, cmd, bs, c, g, src, 30, 1.0, 1)
-        args = (ind, outd, cmd, x, e, y, rec, bs, c, g, sig, mic, inner, src, table)
+                bad = io_in(ind, cmd, x, e, rec, c, -1, mic, inner, 0, table, sig, 0.1, 0.5)
+                cl = io_out(outd, y, cmd, bs, c, g, src, 30, 1.0, 1, ysq, sclip, 0.01)
+                detect_block(c, B, bad, cl, x, det, detp, emic, offm, ysrc, esq, ysq, e)
+        args = (ind, outd, cmd, x, e, y, rec, bs, c, g, sig, mic, inner, src, table,
+                det, detp, emic, offm, ysrc, sclip, esq, ysq)
         blocks(1, *args)
         s0 = rtsys.get_allocation_stats()
         blocks(1, *args)
@@ -111,12 +117,13 @@ def test_io_kernels_allocate_nothing_per_block():
 
         @njit
         def fused(n, ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
-                  kargs):
+                  kargs, sargs):
             for _ in range(n):
                 control_block(ind, outd, cmd, x, e, e0, y, rec, bs, c, g, -1, mic, inner, src,
-                              30, 0, table, sig, 0.1, 0.5, 1.0, kargs)
+                              30, 0, table, sig, 0.1, 0.5, 1.0, kargs, sargs)
+        sargs = (det, detp, emic, offm, ysrc, sclip, esq, ysq, np.zeros_like(ctl.weight_state))
         fargs = (ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
-                 ctl._args)
+                 ctl._args, sargs)
         fused(1, *fargs)
         f0 = rtsys.get_allocation_stats()
         fused(1, *fargs)

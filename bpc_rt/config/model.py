@@ -244,6 +244,37 @@ class SignalConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The divergence detector (every block, in the engine) and what a trip does.
+
+    Config can narrow these limits, never remove them: every one is finite and
+    bounded."""
+    short_s: float = spec(0.05, range=(0.005, 1.0), doc="short window of the error power, s")
+    long_s: float = spec(1.0, range=(0.1, 30.0), doc="long window of the error power, s")
+    mic_db: float = spec(30.0, range=(3.0, 60.0),
+                         doc="trip when one mic's short-window power rises this far above "
+                             "its control-off power")
+    slow_db: float = spec(1.0, range=(-10.0, 20.0),
+                          doc="trip when the long-window error power stays this far above "
+                              "control off (0: louder than with no control at all) ...")
+    slow_s: float = spec(3.0, range=(0.2, 30.0), doc="... for this long, s")
+    clip_s: float = spec(0.05, range=(0.005, 0.5),
+                         doc="trip when the limiter engages in every block for this long, s")
+    weight_growth_db: float = spec(30.0, range=(5.0, 80.0),
+                                   doc="trip when the weights' norm grows this far above its "
+                                       "value at the best attenuation while the mics are not "
+                                       "quieter than control off")
+    on_trip: Literal["recover", "stop"] = spec(
+        "recover", doc="recover: fade out, roll the weights back to the last good copy, "
+                       "multiply the step by step_factor, resume; stop: end the run (exit 3)")
+    step_factor: float = spec(0.5, range=(0.01, 1.0), doc="step multiplier after a trip")
+    resume_s: float = spec(1.0, range=(0.1, 60.0), doc="muted time before resuming, s")
+    max_trips: int = spec(3, range=(1, 100), doc="this many trips within trip_window_s "
+                                                  "stop the run (exit 3)")
+    trip_window_s: float = spec(600.0, range=(1.0, 86400.0))
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     """The leaky FXLMS controller and the run."""
     paths: str = spec("from-plant", doc="secondary-path file (.npz), or from-plant (loopback)")
@@ -264,9 +295,12 @@ class ControlConfig:
     off_s: float = spec(2.0, gt=0.0, doc="control-off measurement, s")
     fade_s: float = spec(0.5, range=(0.0, None), doc="fade-in of the control outputs, s")
     measure_s: float = spec(4.0, gt=0.0, doc="control-on measurement at the end, s")
-    output_limit: float = spec(1.0, gt=0.0, doc="limiter: largest output sample")
-    divergence_db: float = spec(20.0, gt=0.0,
-                                doc="trip if the error power rises this far above control-off")
+    output_limit: float = spec(1.0, gt=0.0, range=(None, 1.0),
+                               doc="limiter: largest output sample (at most full scale, 1.0)")
+    divergence_db: float = spec(20.0, range=(1.0, 40.0),
+                                doc="trip if the short-window error power rises this far above "
+                                    "control off")
+    safety: SafetyConfig = spec(SafetyConfig())
 
 
 @dataclass(frozen=True)

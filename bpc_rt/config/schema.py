@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from typing import Any, Literal, get_args, get_origin, get_type_hints
@@ -119,6 +120,9 @@ def _convert(tp, value, path: str, errors: list[str]):
 
 def _check_constraints(f: dataclasses.Field, value, path: str, errors: list[str]) -> None:
     if value is None or isinstance(value, bool):
+        return
+    if isinstance(value, float) and not math.isfinite(value):
+        errors.append(f"{path}: must be a finite number, got {value}")
         return
     rng = f.metadata.get("range")
     if rng is not None and isinstance(value, (int, float)):

@@ -12,6 +12,24 @@ one writer per element):
 ``counters`` int64[C_*]: see the C_ constants
 ``rec``      float32[n_slots, K + M + Q, B]: ring of recorded blocks (x, e, interior)
 ``blockstat`` float64[n_slots, 2]: per recorded block, output peak and gain
+``sargs``    the safety detector's arrays (see :func:`detect_block`):
+             ``det`` float64[N_DET] (callback), ``detp`` float64[N_DETP] (main thread),
+             ``emic`` float64[M] (callback: short-window power per mic),
+             ``offmic`` float64[M] (main: control-off power per mic, relative to the
+             reference's), ``ysrc`` float64[J] (callback: long-window output power per
+             source), ``srcclip`` int64[J] (callback: clipped samples per source),
+             ``esq`` float64[M], ``ysq`` float64[J] (callback: this block's sums),
+             ``wstage`` (the controller's weight layout; main thread) for
+             :data:`C_LOAD_REQ`.
+
+Trips: the callback trips (counts ``C_TRIPS``, sets ``C_TRIP`` to a ``TRIP_*``
+code, mutes its sources with a fast fade and stops adapting) on a non-finite
+input or output, on sustained clipping, on an error power far above control
+off (mean, or one mic), or on one lastingly above it. It stays tripped until
+the main thread acknowledges (``C_TRIP_ACK = C_TRIPS``), after which it
+adapts again if ``C_ADAPT`` is set. Weights are loaded between two blocks:
+the main thread fills ``wstage`` and increments ``C_LOAD_REQ``; the callback
+copies it in and sets ``C_LOAD_DONE``.
 """
 
 from __future__ import annotations
@@ -21,7 +39,23 @@ import math
 from numba import njit
 
 C_BLOCKS, C_NAN, C_CLIPPED, C_ADAPT, C_TRIP, C_XRUN, C_BADFRAMES = 0, 1, 2, 3, 4, 5, 6
-N_COUNTERS = 8
+# 7: the engine's first-xrun block
+C_TRIPS, C_TRIP_ACK, C_TRIP_BLOCK, C_FIRST_CLIP, C_CLIP_RUN, C_SLOW_RUN = 8, 9, 10, 11, 12, 13
+C_BADIN, C_OVER, C_ARMED, C_LOAD_REQ, C_LOAD_DONE, C_TRIP_CH, C_CLIP_BLOCKS, C_BADIN_CH = \
+    14, 15, 16, 17, 18, 19, 20, 21
+N_COUNTERS = 24
+
+# trip codes (counters[C_TRIP])
+TRIP_NAN_OUT, TRIP_CLIP, TRIP_FAST, TRIP_MIC, TRIP_SLOW, TRIP_BAD_INPUT, TRIP_MAIN = \
+    1, 2, 3, 4, 5, 6, 7
+
+# det: the detector's state (callback)
+D_E_SHORT, D_E_LONG, D_X_SHORT, D_X_LONG, D_Y_LONG, D_RATIO_S, D_RATIO_L = 0, 1, 2, 3, 4, 5, 6
+N_DET = 8
+# detp: its parameters (main thread)
+(P_A_SHORT, P_A_LONG, P_OFF_RATIO, P_FAST, P_MIC, P_SLOW, P_SLOW_BLOCKS, P_CLIP_BLOCKS,
+ P_TRIP_STEP, P_CEILING) = range(10)
+N_DETP = 12
 
 
 @njit(cache=True, nogil=True)
@@ -58,12 +92,18 @@ def io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
     nb = indata.shape[0]
     gen_primary(cmd, sig, kind, table, freq_norm, level)
     slot = counters[C_BLOCKS] % rec.shape[0]
+    bad = 0
     if ref_in < 0:
         for n in range(nb):
             x[0, n] = cmd[n]
     else:
         for n in range(nb):
-            x[0, n] = indata[n, ref_in]
+            v = indata[n, ref_in]
+            if not math.isfinite(v):
+                v = 0.0
+                bad += 1
+                counters[C_BADIN_CH] = -1
+            x[0, n] = v
     for n in range(nb):
         rec[slot, 0, n] = x[0, n]
     nm = mic_in.shape[0]
@@ -71,23 +111,36 @@ def io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
         ch = mic_in[m]
         for n in range(nb):
             v = indata[n, ch]
+            if not math.isfinite(v):   # never into the controller: zero, and counted
+                v = 0.0
+                bad += 1
+                counters[C_BADIN_CH] = m
             e[m, n] = v
             rec[slot, 1 + m, n] = v
     for q in range(int_in.shape[0]):
         ch = int_in[q]
         for n in range(nb):
-            rec[slot, 1 + nm + q, n] = indata[n, ch]
+            v = indata[n, ch]
+            rec[slot, 1 + nm + q, n] = v if math.isfinite(v) else 0.0
+    counters[C_BADIN] += bad
+    return bad
 
 
 @njit(cache=True, nogil=True)
-def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, active):
+def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, active,
+           ysq, srcclip, trip_step):
     """Controller output ``y`` (J, B) and the command -> every sample of the card's output.
 
     The gain ramps towards its target by ``gain[2]`` per sample (fade in,
-    fade out on a trip). A non-finite output trips the NaN guard: that block
-    and every later one carry zero control output. The limiter clips at
-    ``limit`` and counts the clipped samples. With ``active`` false (control
-    off) the sources are silent and ``y`` is not read.
+    fade out); while tripped (``C_TRIPS != C_TRIP_ACK``) the target is 0 and
+    the ramp ``trip_step``. A non-finite output trips at once (``TRIP_NAN_OUT``):
+    that block carries zero control output. The limiter clips at ``limit``
+    (at most full scale) and counts the clipped samples, in all and per source
+    (``srcclip``); ``ysq`` gets each source's sum of squared output samples.
+    Any sample over full scale after all that is counted in ``C_OVER`` (it
+    must stay 0). With ``active`` false the sources are silent.
+
+    Returns the number of samples clipped in this block.
     """
     nb = outdata.shape[0]
     n_ch = outdata.shape[1]
@@ -95,6 +148,8 @@ def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, 
         for c in range(n_ch):
             outdata[n, c] = 0.0
     J = src_out.shape[0]
+    for j in range(J):
+        ysq[j] = 0.0
     bad = False
     if active:
         for j in range(J):
@@ -103,14 +158,14 @@ def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, 
                     bad = True
     if bad:
         counters[C_NAN] += 1
-        counters[C_TRIP] = 1
-        gain[0] = 0.0
-        gain[1] = 0.0
+        _trip(counters, TRIP_NAN_OUT, -1)
+    tripped = counters[C_TRIPS] != counters[C_TRIP_ACK]
     g = gain[0]
-    target = gain[1]
-    step = gain[2]
+    target = 0.0 if tripped else gain[1]
+    step = trip_step if tripped else gain[2]
     peak = 0.0
     clipped = 0
+    over = 0
     for n in range(nb):
         if g < target:
             g = min(g + step, target)
@@ -122,20 +177,131 @@ def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, 
                 if v > limit:
                     v = limit
                     clipped += 1
+                    srcclip[j] += 1
                 elif v < -limit:
                     v = -limit
                     clipped += 1
+                    srcclip[j] += 1
                 if abs(v) > peak:
                     peak = abs(v)
+                ysq[j] += v * v
                 outdata[n, src_out[j]] = v
         if pri_out >= 0:
-            outdata[n, pri_out] = cmd[n]
+            v = min(max(cmd[n], -1.0), 1.0)
+            outdata[n, pri_out] = v
+    for n in range(nb):
+        for c in range(n_ch):
+            if abs(outdata[n, c]) > 1.0:
+                over += 1
     gain[0] = g
     counters[C_CLIPPED] += clipped
+    counters[C_OVER] += over
     slot = counters[C_BLOCKS] % blockstat.shape[0]
     blockstat[slot, 0] = peak
     blockstat[slot, 1] = g
     counters[C_BLOCKS] += 1
+    return clipped
+
+
+@njit(cache=True, nogil=True)
+def _trip(counters, code, channel):
+    """Trip (once: a trip in force is not counted again)."""
+    if counters[C_TRIPS] == counters[C_TRIP_ACK]:
+        counters[C_TRIPS] += 1
+        counters[C_TRIP] = code
+        counters[C_TRIP_BLOCK] = counters[C_BLOCKS]
+        counters[C_TRIP_CH] = channel
+
+
+@njit(cache=True, nogil=True)
+def detect_block(counters, nb, bad_in, clipped, x, det, detp, emic, offmic, ysrc, esq, ysq, e):
+    """The divergence detector, every block: what a person would hear, in counters.
+
+    Broadband powers, as exponential averages over a short and a long window
+    (``detp[P_A_SHORT]``, ``detp[P_A_LONG]`` per block): the error power of each
+    mic and their mean, the reference's, the outputs'. The error power is taken
+    relative to the reference's (so a louder primary is not a divergence) and
+    compared with its control-off value (``detp[P_OFF_RATIO]``, ``offmic``), once
+    the main thread has armed the detector (``C_ARMED``). Trips:
+
+    - ``TRIP_BAD_INPUT``: a non-finite input sample (it was zeroed);
+    - ``TRIP_CLIP``: the limiter engaged ``detp[P_CLIP_BLOCKS]`` blocks running;
+    - ``TRIP_FAST``: the short-window mean above control off by ``P_FAST`` (a factor);
+    - ``TRIP_MIC``: one mic's short-window power above its control-off by ``P_MIC``;
+    - ``TRIP_SLOW``: the long-window mean above control off by ``P_SLOW`` for
+      ``P_SLOW_BLOCKS`` blocks running (a slow divergence: a wrong path sign).
+    """
+    M = esq.shape[0]
+    J = ysq.shape[0]
+    a_s = detp[P_A_SHORT]
+    a_l = detp[P_A_LONG]
+    xs = 0.0
+    for n in range(nb):
+        xs += x[0, n] * x[0, n]
+    xs /= nb
+    tot = 0.0
+    for m in range(M):
+        acc = 0.0
+        for n in range(nb):
+            acc += e[m, n] * e[m, n]
+        esq[m] = acc / nb
+        tot += esq[m]
+        emic[m] += a_s * (esq[m] - emic[m])
+    tot /= M
+    det[D_E_SHORT] += a_s * (tot - det[D_E_SHORT])
+    det[D_E_LONG] += a_l * (tot - det[D_E_LONG])
+    det[D_X_SHORT] += a_s * (xs - det[D_X_SHORT])
+    det[D_X_LONG] += a_l * (xs - det[D_X_LONG])
+    ytot = 0.0
+    for j in range(J):
+        yp = ysq[j] / nb
+        ysrc[j] += a_l * (yp - ysrc[j])
+        ytot += yp
+    det[D_Y_LONG] += a_l * (ytot - det[D_Y_LONG])
+    tiny = 1e-30
+    rs = det[D_E_SHORT] / max(det[D_X_SHORT], tiny)
+    rl = det[D_E_LONG] / max(det[D_X_LONG], tiny)
+    det[D_RATIO_S] = rs
+    det[D_RATIO_L] = rl
+    if clipped > 0:
+        if counters[C_CLIP_RUN] == 0 and counters[C_TRIPS] == counters[C_TRIP_ACK]:
+            counters[C_FIRST_CLIP] = counters[C_BLOCKS]
+        counters[C_CLIP_RUN] += 1
+        counters[C_CLIP_BLOCKS] += 1
+    else:
+        counters[C_CLIP_RUN] = 0
+    if bad_in > 0:
+        _trip(counters, TRIP_BAD_INPUT, counters[C_BADIN_CH])
+    if counters[C_ARMED] == 0 or counters[C_TRIPS] != counters[C_TRIP_ACK]:
+        counters[C_SLOW_RUN] = 0     # not armed, or tripped already: nothing to decide
+        return
+    off = detp[P_OFF_RATIO]
+    if counters[C_CLIP_RUN] >= detp[P_CLIP_BLOCKS]:
+        _trip(counters, TRIP_CLIP, -1)
+    if rs > off * detp[P_FAST]:
+        _trip(counters, TRIP_FAST, -1)
+    xsh = max(det[D_X_SHORT], tiny)
+    for m in range(M):
+        if emic[m] / xsh > offmic[m] * detp[P_MIC]:
+            _trip(counters, TRIP_MIC, m)
+            break
+    if rl > off * detp[P_SLOW]:
+        counters[C_SLOW_RUN] += 1
+        if counters[C_SLOW_RUN] >= detp[P_SLOW_BLOCKS]:
+            _trip(counters, TRIP_SLOW, -1)
+    else:
+        counters[C_SLOW_RUN] = 0
+
+
+@njit(cache=True, nogil=True)
+def load_staged(counters, wstage, w):
+    """Copy staged weights in, between two blocks, when the main thread asked."""
+    if counters[C_LOAD_REQ] != counters[C_LOAD_DONE]:
+        for i in range(w.shape[0]):
+            for k in range(w.shape[1]):
+                for l in range(w.shape[2]):
+                    w[i, k, l] = wstage[i, k, l]
+        counters[C_LOAD_DONE] = counters[C_LOAD_REQ]
 
 
 @njit(cache=True, nogil=True)
@@ -172,20 +338,33 @@ def _make_control_block():
     @njit(cache=True, nogil=True)
     def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
                       ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig, freq_norm,
-                      level, limit, kargs):
-        """One whole block of the control loop in one call: inputs, controller, outputs.
+                      level, limit, kargs, sargs):
+        """One whole block of the control loop in one call: inputs, controller, outputs,
+        and the safety detector.
 
-        ``kargs`` is the serial FXLMS kernel's state tuple (FxlmsController._args).
-        While control is off the controller runs on the zero error ``e0``.
+        ``kargs`` is the serial FXLMS kernel's state tuple (its weights are
+        ``kargs[4]``); ``sargs`` the detector's arrays (see the module docstring).
+        While control is off, or tripped, the controller runs on the zero error
+        ``e0`` (its histories stay full; its weights only leak).
         """
-        io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table, sig,
-              freq_norm, level)
-        active = counters[C_ADAPT]
-        if active:
+        det, detp, emic, offmic, ysrc, srcclip, esq, ysq, wstage = sargs
+        load_staged(counters, wstage, kargs[4])
+        bad_in = io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table,
+                       sig, freq_norm, level)
+        if bad_in > 0:
+            _trip(counters, TRIP_BAD_INPUT, counters[C_BADIN_CH])
+        tripped = counters[C_TRIPS] != counters[C_TRIP_ACK]
+        if not tripped and counters[C_TRIP] != 0:
+            counters[C_TRIP] = 0            # the main thread acknowledged
+        adapt = counters[C_ADAPT] != 0 and not tripped
+        if adapt:
             fxlms_block(x, e, y, *kargs)
         else:
             fxlms_block(x, e0, y, *kargs)
-        io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, active)
+        clipped = io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
+                         counters[C_ADAPT], ysq, srcclip, detp[P_TRIP_STEP])
+        detect_block(counters, indata.shape[0], bad_in, clipped, x, det, detp, emic, offmic,
+                     ysrc, esq, ysq, e)
 
     return control_block
 

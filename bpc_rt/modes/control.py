@@ -19,7 +19,7 @@ from .. import __version__
 from ..audio.factory import make_backend
 from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
-from ..kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
+from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER, D_RATIO_L, P_OFF_RATIO
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
 from ..signals import make_primary
 from ..service.state import array_sha256, config_digest, file_sha256
@@ -28,6 +28,7 @@ from ..store import atomic_write_json
 from .engine import (C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, RingReader,
                      audio_thread_first)
 from .plan import Plan, make_plan
+from .safety import Safety
 
 __all__ = ["ControlResult", "ControlRun", "run_control", "build_controller", "load_model",
            "service_for"]
@@ -158,13 +159,17 @@ class ControlRun:
         self.ring = RingReader(self.engine.rec, self.engine.blocks_done)
         self.lines = deque(maxlen=64)
         self.off_power = None
-        self.tripped = None
         self.mic_sl = slice(1, 1 + plan.n_mics)
         self.int_sl = slice(1 + plan.n_mics, n_ch)
         self.step = c.step
         self.leakage = c.leakage
         self.divergence_db = c.divergence_db
         self.fade_s = min(0.2, max(c.fade_s, 0.05))
+        self._apply_safety(cfg)
+        self.safety = Safety(self, c.safety, log=log)
+        self.step_events = [e for e in cfg.loopback.faults.events if e.kind == "step_spike"] \
+            if cfg.audio.backend == "loopback" else []
+        self._spiked = {}
         self.a_mics_each = np.zeros(plan.n_mics)
         self.a_mics = 0.0
         self.a_int = np.zeros(plan.n_interior)
@@ -186,10 +191,44 @@ class ControlRun:
                 self.on_win.push(blk[:, take * self.B:])
             self.sec_win.push(blk)
         if self.off_power is None and k >= self.n_off:
-            self.off_power = np.maximum(rms(self.off_win.get()[self.mic_sl]) ** 2, 1e-30)
+            off = self.off_win.get()
+            self.off_power = np.maximum(rms(off[self.mic_sl]) ** 2, 1e-30)
+            p_x = max(float(rms(off[0:1])[0] ** 2), 1e-30)
+            self.engine.arm(float(np.mean(self.off_power)) / p_x, self.off_power / p_x)
             self.engine.start_control(self.cfg.control.fade_s)
-        if self.engine.counters[C_TRIP]:
-            self.tripped = "non-finite controller output (NaN guard)"
+        self._step_events(k)
+        self.safety.poll(k)
+
+    @property
+    def tripped(self):
+        """The trip that ended the run (None while it runs, or if none did)."""
+        return self.safety.final
+
+    def set_step(self, step: float) -> None:
+        self.step = float(step)
+        self.ctl.set_tunables(step=self.step)
+
+    def _apply_safety(self, cfg) -> None:
+        s, c = cfg.control.safety, cfg.control
+        self.engine.limit = c.output_limit
+        self.engine.set_safety(short_s=s.short_s, long_s=s.long_s, fast_db=c.divergence_db,
+                               mic_db=s.mic_db, slow_db=s.slow_db, slow_s=s.slow_s,
+                               clip_s=s.clip_s)
+
+    def _step_events(self, k) -> None:
+        """Loopback fault ``step_spike``: the step multiplied for a while (a test of safety)."""
+        for i, ev in enumerate(self.step_events):
+            start = int(round(ev.at_s * self.fs / self.B))
+            stop = None if ev.duration_s is None else start + int(np.ceil(
+                ev.duration_s * self.fs / self.B))
+            if i not in self._spiked and k >= start:
+                self._spiked[i] = self.step
+                self.set_step(self.step * ev.factor)
+                self.log(f"FAULT at t={k * self.B / self.fs:.2f} s: step x{ev.factor:g} -> "
+                         f"{self.step:g}")
+            elif stop is not None and k >= stop and self._spiked.get(i) is not None:
+                self.set_step(self._spiked[i])
+                self._spiked[i] = None
 
     def second(self, k):
         now = self.sec_win.get()
@@ -198,12 +237,12 @@ class ControlRun:
         if self.off_power is not None and k > self.n_off and now.shape[1]:
             p_now = np.maximum(rms(now[self.mic_sl]) ** 2, 1e-30)
             self.a_mics_each = 10 * np.log10(self.off_power / p_now)
-            self.a_mics = float(np.mean(self.a_mics_each))
+            self.a_mics = float(10 * np.log10(self.off_power.sum() / p_now.sum()))
             self.a_int = db_ratio(rms(self.off_win.get()[self.int_sl]), rms(now[self.int_sl]))
-            if np.mean(10 * np.log10(p_now / self.off_power)) > self.divergence_db:
-                self.tripped = (f"divergence: error power {-self.a_mics:.1f} dB above control "
-                                f"off (limit {self.divergence_db:g} dB)")
-            state = "adapt"
+            ratio_db = self.error_vs_off_db()
+            self.safety.note_good(k, self.weights_snapshot, ratio_db)
+            self.safety.check_weights(k, self.weights_snapshot(), ratio_db)
+            state = "adapt" if self.safety.recovering is None else "trip "
         else:
             state = "off  "
         n = min(self.per_s, self.engine.blockstat.shape[0])
@@ -218,8 +257,14 @@ class ControlRun:
         return self.tripped is not None or (self.total_blocks is not None
                                             and k >= self.total_blocks)
 
+    def error_vs_off_db(self) -> float:
+        """The detector's long-window error power against control off, dB (> 0: louder)."""
+        e = self.engine
+        return float(10.0 * np.log10(max(e.det[D_RATIO_L], 1e-30)
+                                     / max(e.detp[P_OFF_RATIO], 1e-30)))
+
     def mode_name(self) -> str:
-        if self.tripped:
+        if self.tripped or self.safety.recovering is not None:
             return "tripped"
         if self.off_power is None:
             return "off"
@@ -239,8 +284,11 @@ class ControlRun:
             "output_peak": self.peak,
             "step": self.step,
             "leakage": self.leakage,
-            "trips": int(e.counters[C_NAN]) + (1 if self.tripped else 0),
+            "trips": self.safety.n_trips,
             "tripped": self.tripped,
+            "last_trip": self.safety.events[-1] if self.safety.events else None,
+            "error_vs_off_db": self.error_vs_off_db() if self.off_power is not None else None,
+            "output_peak_per_source": np.sqrt(np.maximum(e.ysrc, 0.0)),
             "xruns": int(e.counters[C_XRUN]),
             "clipped_samples": int(e.counters[C_CLIPPED]),
             "callback_ms": e.timing_ms(),
@@ -276,15 +324,17 @@ class ControlRun:
         from ..config import to_plain
         old_c, new_c = self.cfg.control, new.control
         out = []
-        live = ("step", "leakage", "output_limit", "divergence_db")
-        for name in live:
+        live = ("step", "leakage", "output_limit", "divergence_db", "safety")
+        for name in live[:4]:
             a, b = getattr(old_c, name), getattr(new_c, name)
             if a != b:
                 out.append(f"control.{name}: {a:g} -> {b:g}")
         self.step, self.leakage = new_c.step, new_c.leakage
         self.ctl.set_tunables(step=new_c.step, leakage=new_c.leakage)
-        self.engine.limit = float(new_c.output_limit)
         self.divergence_db = new_c.divergence_db
+        self._apply_safety(new)
+        if new_c.safety != old_c.safety:
+            out.append("control.safety: the new limits are in force")
         ignored = _differences(to_plain(self.cfg), to_plain(new),
                                skip={f"control.{n}" for n in live})
         if ignored:
@@ -384,6 +434,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["stopped_by"] = info.signal
         rep["warm_start"] = None if warm is None else warm["path"]
         rep["step_in_force"] = run.step
+        rep["trips"] = run.safety.events
+        rep["trip_count"] = run.safety.n_trips
+        _outcome(rep, run, info)
         targets = [Path(report)] if report else []
         if svc.state is not None:
             targets.append(svc.state.path / "report.json")
@@ -397,17 +450,44 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         if info.checkpoint:
             out(f"checkpoint {info.checkpoint}")
         names = plan.interior_names
-        out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean), "
+        out(f"OUTCOME: {rep['outcome']}" + (f": {rep['outcome_reason']}"
+                                             if rep.get("outcome_reason") else ""))
+        out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean, "
+            f"broadband)" + (f", {rep['tone']['mean_attenuation_mics_db']:.1f} dB at "
+                             f"{rep['tone']['frequency_hz']:g} Hz" if rep["tone"] else "")
+            + "; interior: "
             + ", ".join(f"{nm} {a:.1f} dB" for nm, a in zip(names, rep["attenuation_interior_db"],
                                                              strict=True))
             + f"; xruns {rep['xruns']}; callback median {rep['callback_ms']['median']:.3f} ms, "
             f"p99.9 {rep['callback_ms']['p999']:.3f} ms of {rep['block_period_ms']:.2f} ms"
             + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
-    if run.tripped:
-        raise SafetyTrip(f"{run.tripped}; control stopped after "
+    if rep["outcome"] in ("tripped", "diverged"):
+        raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}; control stopped after "
                          f"{info.blocks * plan.block / plan.fs:.1f} s"
                          + (f", report in {report}" if report else ""))
     return ControlResult(report=rep, lines=list(run.lines))
+
+
+def _outcome(rep, run, info) -> None:
+    """``outcome``: converged | tripped | diverged | stopped, said first, never flattering.
+
+    A run that ended on a trip reports, as its headline, no better than the
+    error at the trip; one whose mics end louder than control off is
+    ``diverged`` whatever ended it.
+    """
+    head = rep["mean_attenuation_mics_db"]
+    if run.tripped:
+        at = run.safety.events[-1]["error_vs_off_db"] if run.safety.events else 0.0
+        rep["mean_attenuation_mics_db"] = min(head, -at)
+        rep["outcome"], rep["outcome_reason"] = "tripped", run.tripped
+    elif head <= 0.0:
+        rep["outcome"] = "diverged"
+        rep["outcome_reason"] = (f"the error mics ended {-head:.1f} dB louder than with "
+                                 f"control off")
+    elif info.signal:
+        rep["outcome"], rep["outcome_reason"] = "stopped", f"by {info.signal}"
+    else:
+        rep["outcome"], rep["outcome_reason"] = "converged", None
 
 
 def _save_weights(path: Path, ctl, rep) -> None:
@@ -420,14 +500,21 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
     fs, B = plan.fs, plan.block
     M, Q = plan.n_mics, plan.n_interior
     mic_sl, int_sl = slice(1, 1 + M), slice(1 + M, 1 + M + Q)
+    # the headline: broadband power, control off against the last measure_s of control on,
+    # summed over the error mics (one mic much louder is not averaged away)
+    att = db_ratio(rms(off), rms(on))
+    p_off, p_on = rms(off[mic_sl]) ** 2, rms(on[mic_sl]) ** 2
+    headline = float(10 * np.log10(max(p_off.sum(), 1e-30) / max(p_on.sum(), 1e-30)))
+    measure = ("broadband power at the error mics, control off / on over the last "
+               "measure_s, summed over the mics")
+    tone = None
     if primary.is_tone:
         f0 = primary.frequency_hz
-        a_off, a_on = tone_amplitude(off, f0, fs), tone_amplitude(on, f0, fs)
-        measure = f"amplitude at {f0:g} Hz (Hann lock-in)"
-    else:
-        a_off, a_on = rms(off), rms(on)
-        measure = "broadband rms"
-    att = db_ratio(a_off, a_on)
+        t_att = db_ratio(tone_amplitude(off, f0, fs), tone_amplitude(on, f0, fs))
+        tone = {"frequency_hz": f0, "measure": f"amplitude at {f0:g} Hz (Hann lock-in)",
+                "attenuation_mics_db": t_att[mic_sl],
+                "mean_attenuation_mics_db": float(np.mean(t_att[mic_sl])),
+                "attenuation_interior_db": t_att[int_sl]}
     rep = {
         "bpc_rt_version": __version__,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -449,7 +536,8 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         "wall_s": wall,
         "warm_up_s": warm_s,
         "attenuation_mics_db": att[mic_sl],
-        "mean_attenuation_mics_db": float(np.mean(att[mic_sl])),
+        "mean_attenuation_mics_db": headline,
+        "paper_mean_attenuation_mics_db": float(np.mean(att[mic_sl])),
         "attenuation_interior_db": att[int_sl],
         "interior_mic_names": list(plan.interior_names),
         "xruns": int(engine.counters[C_XRUN]),
@@ -461,7 +549,10 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         "recorder_lost_blocks": int(lost),
         "nan_trips": int(engine.counters[C_NAN]),
         "clipped_samples": int(engine.counters[C_CLIPPED]),
+        "samples_over_full_scale": int(engine.counters[C_OVER]),
+        "clipped_per_source": engine.srcclip,
         "tripped": tripped,
+        "tone": tone,
         "callback_ms": engine.timing_ms(),
         "block_period_ms": 1e3 * B / fs,
         "backend": backend,

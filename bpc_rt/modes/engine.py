@@ -29,8 +29,12 @@ import time
 
 import numpy as np
 
-from ..kernels.engine_io import (C_ADAPT, C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS,
-                                 control_block, io_in, io_out)
+from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_LOAD_DONE,
+                                 C_LOAD_REQ, C_TRIP, C_TRIP_ACK, C_TRIPS, C_XRUN, N_COUNTERS,
+                                 N_DET, N_DETP, P_A_LONG, P_A_SHORT, P_CEILING, P_CLIP_BLOCKS,
+                                 P_FAST, P_MIC, P_OFF_RATIO, P_SLOW, P_SLOW_BLOCKS,
+                                 P_TRIP_STEP, control_block, detect_block, io_in, io_out,
+                                 load_staged)
 from ..signals import PrimarySignal
 from .plan import Plan
 
@@ -158,7 +162,20 @@ class Engine:
         self._tmask = n_t - 1
         self.tmax = np.zeros(1)              # all-time longest callback, s
         self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
-        self.limit = float(output_limit)
+        self.limit = output_limit
+        M, J = plan.n_mics, plan.n_sources
+        self.det = np.zeros(N_DET)
+        self.detp = np.zeros(N_DETP)
+        self.emic = np.zeros(M)
+        self.offmic = np.ones(M)
+        self.ysrc = np.zeros(J)
+        self.srcclip = np.zeros(J, np.int64)
+        self._esq = np.zeros(M)
+        self._ysq = np.zeros(J)
+        ws = getattr(controller, "weight_state", None)
+        self.wstage = np.zeros_like(ws) if ws is not None else np.zeros((1, 1, 1), dt)
+        self._wtarget = ws if ws is not None else np.zeros((1, 1, 1), dt)
+        self.set_safety()
         self._kind = np.int64(primary.kind)
         self._table = np.ascontiguousarray(primary.table, dtype=np.float64)
         self._fn = float(primary.freq_norm)
@@ -171,6 +188,64 @@ class Engine:
         fused = (kargs is not None and getattr(controller, "max_block", 0) >= B
                  and dt == controller.dtype and controller.n_refs == 1)
         self._kargs = kargs if fused else None
+        self._sargs = (self.det, self.detp, self.emic, self.offmic, self.ysrc, self.srcclip,
+                       self._esq, self._ysq, self.wstage)
+
+    # --- safety settings (main thread) -----------------------------------------
+    @property
+    def limit(self) -> float:
+        return self._limit
+
+    @limit.setter
+    def limit(self, v) -> None:
+        """The output ceiling: finite, in (0, 1] (full scale); anything else is refused."""
+        v = float(v)
+        if not (0.0 < v <= 1.0):
+            raise ValueError(f"output limit must be in (0, 1] (full scale), got {v}")
+        self._limit = v
+
+    def set_safety(self, *, short_s=0.05, long_s=1.0, fast_db=20.0, mic_db=30.0,
+                   slow_db=0.0, slow_s=3.0, clip_s=0.05, trip_fade_s=0.01) -> None:
+        """The detector's windows and limits (see ``kernels.engine_io.detect_block``)."""
+        B, fs = self.plan.block, self.plan.fs
+        d = self.detp
+        d[P_A_SHORT] = min(1.0, B / (short_s * fs))
+        d[P_A_LONG] = min(1.0, B / (long_s * fs))
+        d[P_FAST] = 10.0 ** (fast_db / 10.0)
+        d[P_MIC] = 10.0 ** (mic_db / 10.0)
+        d[P_SLOW] = 10.0 ** (slow_db / 10.0)
+        d[P_SLOW_BLOCKS] = max(1.0, np.ceil(slow_s * fs / B))
+        d[P_CLIP_BLOCKS] = max(1.0, np.ceil(clip_s * fs / B))
+        d[P_TRIP_STEP] = 1.0 / max(1.0, trip_fade_s * fs)
+        d[P_CEILING] = 1.0
+
+    def arm(self, off_ratio: float, offmic: np.ndarray) -> None:
+        """Arm the detector with the control-off error power (relative to the reference's)."""
+        self.detp[P_OFF_RATIO] = max(float(off_ratio), 1e-30)
+        self.offmic[:] = np.maximum(offmic, 1e-30)
+        self.counters[C_ARMED] = 1
+
+    def tripped(self) -> int:
+        """The callback's trip code in force (0: none)."""
+        return int(self.counters[C_TRIP]) if self.counters[C_TRIPS] != \
+            self.counters[C_TRIP_ACK] else 0
+
+    def ack_trip(self) -> None:
+        """The main thread has handled the trip: the callback may adapt again."""
+        self.counters[C_TRIP_ACK] = self.counters[C_TRIPS]
+
+    def stage_weights(self, weights) -> bool:
+        """Have the callback load ``weights`` (J, K, L) between two blocks; False if this
+        controller cannot."""
+        pack = getattr(self.ctl, "pack_weights", None)
+        if pack is None:
+            return False
+        pack(weights, out=self.wstage)
+        self.counters[C_LOAD_REQ] += 1
+        return True
+
+    def weights_loaded(self) -> bool:
+        return self.counters[C_LOAD_REQ] == self.counters[C_LOAD_DONE]
 
     def warm_up(self) -> None:
         """Compile every kernel of the callback on this run's own arrays, then reset."""
@@ -180,6 +255,10 @@ class Engine:
         self.callback(indata, outdata, self.plan.block, None, 0)
         self.ctl.reset()
         self.counters[:] = 0
+        self.det[:] = 0.0
+        self.emic[:] = 0.0
+        self.ysrc[:] = 0.0
+        self.srcclip[:] = 0
         self.sig[:] = 0.0
         self.gain[:] = 0.0
         self.rec[:] = 0.0
@@ -207,14 +286,22 @@ class Engine:
             control_block(indata, outdata, self.cmd, self.x, self.e, self._e0, self.y,
                           self.rec, self.blockstat, c, self.gain, self.ref_in, p.mic_in,
                           p.int_in, p.src_out, p.pri_out, self._kind, self._table, self.sig,
-                          self._fn, self._lvl, self.limit, self._kargs)
+                          self._fn, self._lvl, self._limit, self._kargs, self._sargs)
         else:
-            io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in,
-                  p.int_in, self._kind, self._table, self.sig, self._fn, self._lvl)
+            load_staged(c, self.wstage, self._wtarget)
+            bad = io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in,
+                        p.int_in, self._kind, self._table, self.sig, self._fn, self._lvl)
+            tripped = bad > 0 or c[C_TRIPS] != c[C_TRIP_ACK]
+            if not tripped and c[C_TRIP]:
+                c[C_TRIP] = 0
             active = c[C_ADAPT]
-            self.ctl.process(self.x, self.e if active else self._e0, out=self.y)
-            io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out,
-                   p.pri_out, self.limit, active)
+            self.ctl.process(self.x, self.e if active and not tripped else self._e0,
+                             out=self.y)
+            clipped = io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out,
+                             p.pri_out, self._limit, active, self._ysq, self.srcclip,
+                             self.detp[P_TRIP_STEP])
+            detect_block(c, frames, bad, clipped, self.x, self.det, self.detp, self.emic,
+                         self.offmic, self.ysrc, self._esq, self._ysq, self.e)
         dt = self._clock() - t0
         self.timing[(c[C_BLOCKS] - 1) & self._tmask] = dt
         if dt > self.tmax[0]:
