@@ -154,3 +154,11 @@ def test_safety_limits_are_bounded_and_finite():
     assert "control.safety.slow_s: must be a finite number" in msg
     assert "control.safety.clip_s: must be <= 0.5" in msg
     assert "control.safety.mic_db: must be a finite number" in msg
+
+
+def test_a_dead_mic_is_named_not_believed():
+    cfg = _cfg(loopback=_faults({"kind": "dead_mic", "at_s": 6.0, "channel": 3}))
+    lines = []
+    rep = run_control(cfg, duration=12, out=lines.append).report
+    assert rep["suspect_mics"] == [3]
+    assert any(s.startswith("WARNING") and "mic 3 reads almost nothing" in s for s in lines)

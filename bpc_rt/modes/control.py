@@ -167,6 +167,7 @@ class ControlRun:
         self.fade_s = min(0.2, max(c.fade_s, 0.05))
         self._apply_safety(cfg)
         self.safety = Safety(self, c.safety, log=log)
+        self.silent_mics: set[int] = set()
         self.step_events = [e for e in cfg.loopback.faults.events if e.kind == "step_spike"] \
             if cfg.audio.backend == "loopback" else []
         self._spiked = {}
@@ -240,6 +241,14 @@ class ControlRun:
             self.a_mics = float(10 * np.log10(self.off_power.sum() / p_now.sum()))
             self.a_int = db_ratio(rms(self.off_win.get()[self.int_sl]), rms(now[self.int_sl]))
             ratio_db = self.error_vs_off_db()
+            silent = np.flatnonzero(p_now < 1e-7 * self.off_power)
+            for m in silent:
+                if int(m) not in self.silent_mics:
+                    self.silent_mics.add(int(m))
+                    self.log(f"WARNING at t={t:.1f} s: mic {m + 1} reads almost nothing "
+                             f"({self.a_mics_each[m]:.0f} dB below control off, beyond what "
+                             f"control can do): a dead input? Its attenuation is not "
+                             f"believable, and the field there is not controlled")
             self.safety.note_good(k, self.weights_snapshot, ratio_db)
             self.safety.check_weights(k, self.weights_snapshot(), ratio_db)
             state = "adapt" if self.safety.recovering is None else "trip "
@@ -435,6 +444,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["warm_start"] = None if warm is None else warm["path"]
         rep["step_in_force"] = run.step
         rep["trips"] = run.safety.events
+        rep["suspect_mics"] = sorted(m + 1 for m in run.silent_mics)
         rep["trip_count"] = run.safety.n_trips
         _outcome(rep, run, info)
         targets = [Path(report)] if report else []
