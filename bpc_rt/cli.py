@@ -55,7 +55,8 @@ def _cmd_control(args) -> int:
     if args.duration is not None and not args.duration > 0:
         from .errors import ConfigError
         raise ConfigError([f"--duration: must be > 0, got {args.duration}"])
-    run_control(cfg, paths=args.paths, duration=args.duration, report=args.report)
+    run_control(cfg, paths=args.paths, duration=args.duration, report=args.report,
+                force=args.force)
     return 0
 
 
@@ -67,6 +68,11 @@ def _cmd_identify(args) -> int:
     run_identify(cfg, out=args.out, report=args.report, strict=args.strict,
                  sofa=args.sofa or None)
     return 0
+
+
+def _cmd_groups(args) -> int:
+    from .modes import groups
+    return (groups.cmd_check if args.groups_command == "check" else groups.cmd_suggest)(args)
 
 
 def _cmd_devices(args) -> int:
@@ -115,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--paths", help="secondary-path file (overrides control.paths)")
     pk.add_argument("--duration", type=float, help="seconds (overrides control.duration_s)")
     pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
+    pk.add_argument("--force", action="store_true",
+                    help="run a grouping whose convergence margin is negative in the signal's "
+                         "band (it will diverge)")
     pk.set_defaults(func=_cmd_control)
 
     pi = sub.add_parser("identify", help="measure the secondary paths into FIR filters")
@@ -128,6 +137,26 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also write the paths as a SOFA file (AES69, GeneralFIR-E)")
     pi.set_defaults(func=_cmd_identify)
 
+    pg = sub.add_parser("groups", help="will a grouping of sub-controllers converge?")
+    gsub = pg.add_subparsers(dest="groups_command", metavar="ACTION")
+    for name, hlp in (("check", "the convergence margin of a grouping over the band in use"),
+                      ("suggest", "search a grouping with the largest worst-case margin")):
+        pgc = gsub.add_parser(name, help=hlp)
+        pgc.add_argument("--paths", required=True, help="secondary-path file (.npz)")
+        pgc.add_argument("--config", help="YAML configuration: its groups, signal band and "
+                                          "normalisation (default: the groups in the paths "
+                                          "file, 0-fs/2)")
+        pgc.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"),
+                         help="band in Hz (overrides the signal's)")
+        pgc.set_defaults(func=_cmd_groups)
+    gsub.choices["check"].add_argument("--json", action="store_true")
+    gsub.choices["check"].add_argument("--plot", help="PNG of the margin against frequency "
+                                                      "(default: beside the paths file)")
+    gsub.choices["suggest"].add_argument("--groups", type=int, required=True,
+                                         help="how many groups")
+    gsub.choices["suggest"].add_argument("--max-size", type=int,
+                                         help="at most this many mics and sources per group")
+
     pd = sub.add_parser("devices", help="list audio devices and their channel counts")
     pd.add_argument("--json", action="store_true")
     pd.set_defaults(func=_cmd_devices)
@@ -138,7 +167,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
-        sub = {"config": "config", "simulate": "simulate"}.get(args.command)
+        sub = {"config": "config", "simulate": "simulate", "groups": "groups"}.get(args.command)
         if sub:
             parser.parse_args([sub, "--help"])
         parser.print_help()

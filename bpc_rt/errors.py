@@ -36,3 +36,7 @@ class PathModelError(BpcError):
 
 class SafetyTrip(BpcError):
     """The safety layer stopped the run (divergence, NaN, over-level)."""
+
+
+class GroupingError(BpcError):
+    """A grouping of sub-controllers that cannot converge (a negative margin)."""

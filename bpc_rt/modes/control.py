@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..acoustics.margin import require_convergent
 from ..audio.factory import make_backend
 from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
@@ -108,7 +109,7 @@ def _pct(v: np.ndarray) -> dict:
 
 
 def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
-                backend=None) -> ControlResult:
+                backend=None, force=False) -> ControlResult:
     """Run the control loop on the configured backend; return (and write) the report."""
     out = out or (lambda s: print(s, flush=True))
     c = cfg.control
@@ -120,6 +121,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
     plan = make_plan(cfg, geo)
     primary = make_primary(cfg.signal, plan.fs)
     g_hat, model_label = load_model(cfg, geo, plan, paths)
+    require_convergent(cfg, g_hat, plan, primary, duration=duration, force=force, out=out)
     ctl = build_controller(cfg, g_hat, plan, primary.power)
     fs, B = plan.fs, plan.block
     per_s = max(1, int(round(fs / B)))
