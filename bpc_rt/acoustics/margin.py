@@ -322,3 +322,25 @@ def growth_rate(g_hat: np.ndarray, groups, fs: float, freqs, *, ref_power: float
     eye = np.eye(A.shape[1])[None]
     eig = np.linalg.eigvals(mu[None, :, None] * (c * A + leakage * eye))
     return -eig.real.min(axis=1) * fs
+
+
+def identify_summary(cfg, g_hat: np.ndarray, plan) -> tuple[dict, MarginResult, str]:
+    """The margin of the configured grouping for ``bpc-rt identify``'s report and plot.
+
+    Returns
+    -------
+    report : dict, the band in use and the whole 0-fs/2
+    fine : MarginResult on 0-fs/2 (for the plot)
+    line : str, one line for the log
+    """
+    from ..signals import make_primary
+    freqs, label = band_of_signal(make_primary(cfg.signal, plan.fs), plan.fs)
+    norm = cfg.control.normalized
+    band = grouping_margin(g_hat, plan.groups, plan.fs, freqs, normalized=norm)
+    fine = grouping_margin(g_hat, plan.groups, plan.fs, full_band(plan.fs, g_hat.shape[-1]),
+                           normalized=norm)
+    rep = {"band": label, **band.to_dict(), "full_band": fine.to_dict()}
+    line = (f"grouping: {len(plan.groups)} group(s), band {label}: {describe(band)}"
+            + ("" if band.stable else " -- control will refuse it; see `bpc-rt groups "
+               "suggest`"))
+    return rep, fine, line

@@ -137,6 +137,8 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
         if cfg.loopback.plant_speed_of_sound in (None, cfg.acoustics.speed_of_sound):
             q["misalignment_vs_plant_db"] = misalignment_db(g, truth)
     freq, cond = condition_over_frequency(g, plan.fs)
+    from ..acoustics.margin import identify_summary
+    margin_rep, margin_fine, margin_line = identify_summary(cfg, g, plan)
     findings = wiring_checks(g, geo, dead_db=icfg.dead_db)
     dead = {(f["kind"], c) for f in findings if f["kind"].startswith("dead")
             for c in f["channels"]}
@@ -159,9 +161,11 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     }
     rep = {**meta, "paths_file": str(out), "findings": findings, "gates": gates,
            "condition": {"frequency_hz": freq, "cond": cond},
+           "grouping_margin": margin_rep,
            "recorder_lost_blocks": lost, "measure_s": t_rec, "solve_s": t_solve,
            "strict": strict}
     _print_summary(log, q, gates, findings, cond, freq, xruns)
+    log(margin_line)
     bad = bool(gates["failures"] or findings or lost)
     if report:
         atomic_write_json(report, rep)
@@ -172,7 +176,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     save_paths(out, g, fs=plan.fs, block=plan.block, meta=meta)
     written = [str(out)]
     png = out.with_suffix(".png")
-    if _plot(g, q, freq, cond, png, plan):
+    if _plot(g, q, freq, cond, png, plan, margin=margin_fine):
         written.append(str(png))
     if icfg.sofa if sofa is None else sofa:
         from ..sofa import write_sofa
@@ -242,14 +246,15 @@ def _print_summary(log, q, gates, findings, cond, freq, xruns):
         log("all paths pass their gates; wiring matches the geometry")
 
 
-def _plot(g, q, freq, cond, path: Path, plan) -> bool:
+def _plot(g, q, freq, cond, path: Path, plan, margin=None) -> bool:
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.6), dpi=100)
+    fig, ax = plt.subplots(1, 3 if margin is None else 4,
+                           figsize=(15 if margin is None else 20, 4.6), dpi=100)
     M, J = q["energy_db"].shape
     ext = (0.5, J + 0.5, M + 0.5, 0.5)
     im = ax[0].imshow(q["energy_db"], cmap="viridis", extent=ext, aspect="auto")
@@ -265,6 +270,14 @@ def _plot(g, q, freq, cond, path: Path, plan) -> bool:
     ax[2].set_xlabel("frequency (Hz)")
     ax[2].set_title("condition number of G_hat(f)")
     ax[2].grid(True, alpha=0.3)
+    if margin is not None:
+        ax[3].plot(margin.frequency_hz, margin.margin)
+        ax[3].axhline(0.0, color="k", lw=0.8)
+        ax[3].set_yscale("symlog", linthresh=1e-3)
+        ax[3].set_xlabel("frequency (Hz)")
+        ax[3].set_ylabel("min Re(eig) / max Re(eig)")
+        ax[3].set_title(f"grouping margin, {len(plan.groups)} group(s) (< 0: diverges)")
+        ax[3].grid(True, alpha=0.3)
     fig.suptitle(f"secondary paths: {M} mics x {J} sources, I = {g.shape[-1]}, "
                  f"fs = {plan.fs:g} Hz")
     fig.tight_layout()
