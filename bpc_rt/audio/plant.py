@@ -1,7 +1,8 @@
 """The simulated acoustic plant between a card's outputs and its inputs.
 
 Built from the geometry with the paper's impulse responses (free-field point
-monopoles, ``acoustics.ir_taps`` taps): every secondary source and the
+monopoles, ``acoustics.ir_taps`` taps; in a shoebox room, ``loopback.room``,
+with the image sources of :mod:`bpc_rt.acoustics.room` added): every secondary source and the
 primary source to every error mic and interior mic, and the primary
 source's command looped back electrically to the reference input. Every path
 also carries the card's converter delay (``loopback.converter_delay``
@@ -44,13 +45,23 @@ class PlantModel:
         return self.h.shape[1]
 
 
-def _paths(geo: Geometry, fs, c, taps, fft_size, pre):
+def _responses(points, sources, room, *, fs, c, n_taps, fft_size, delay_samples):
+    """Free field, or the room's image sources when ``loopback.room`` is set."""
+    if room is None:
+        return impulse_responses(points, sources, fs=fs, c=c, n_taps=n_taps,
+                                 fft_size=fft_size, delay_samples=delay_samples)
+    from ..acoustics.room import room_impulse_responses
+    return room_impulse_responses(points, sources, room, fs=fs, c=c, n_taps=n_taps,
+                                  delay_samples=delay_samples)
+
+
+def _paths(geo: Geometry, fs, c, taps, fft_size, pre, room=None):
     kw = {"fs": fs, "c": c, "n_taps": taps, "fft_size": fft_size, "delay_samples": pre}
-    sec = impulse_responses(geo.mics, geo.sources, **kw)
-    pri = impulse_responses(geo.mics, geo.primary, **kw)
+    sec = _responses(geo.mics, geo.sources, room, **kw)
+    pri = _responses(geo.mics, geo.primary, room, **kw)
     if len(geo.interior):
-        isec = impulse_responses(geo.interior, geo.sources, **kw)
-        ipri = impulse_responses(geo.interior, geo.primary, **kw)
+        isec = _responses(geo.interior, geo.sources, room, **kw)
+        ipri = _responses(geo.interior, geo.primary, room, **kw)
     else:
         isec = np.zeros((0, geo.n_sources, taps))
         ipri = np.zeros((0, len(geo.primary), taps))
@@ -68,7 +79,7 @@ def build_plant(cfg, geo: Geometry, plan: Plan, primary: PrimarySignal | None = 
     ac, lb = cfg.acoustics, cfg.loopback
     c = lb.plant_speed_of_sound or ac.speed_of_sound
     sec, pri, isec, ipri = _paths(geo, plan.fs, c, ac.ir_taps, ac.ir_fft_size,
-                                  lb.converter_delay)
+                                  lb.converter_delay, room=lb.room)
     h = np.zeros((plan.n_in, plan.n_out, ac.ir_taps))
     for rows, s, p in ((plan.mic_in, sec, pri), (plan.int_in, isec, ipri)):
         for a, ch in enumerate(rows):
@@ -120,9 +131,10 @@ def model_paths(cfg, geo: Geometry, plan: Plan) -> np.ndarray:
     ac = cfg.acoustics
     delay = cfg.loopback.latency_blocks * plan.block
     taps = plan.path_taps
-    sec = impulse_responses(geo.mics, geo.sources, fs=plan.fs, c=ac.speed_of_sound,
-                            n_taps=max(taps, 1), fft_size=max(ac.ir_fft_size, taps),
-                            delay_samples=cfg.loopback.converter_delay)
+    sec = _responses(geo.mics, geo.sources, cfg.loopback.room, fs=plan.fs,
+                     c=ac.speed_of_sound, n_taps=max(taps, 1),
+                     fft_size=max(ac.ir_fft_size, taps),
+                     delay_samples=cfg.loopback.converter_delay)
     g = np.zeros((geo.n_mics, geo.n_sources, taps))
     if delay < taps:
         g[:, :, delay:] = sec[:, :, :taps - delay]

@@ -200,6 +200,19 @@ class FaultsConfig:
 
 
 @dataclass(frozen=True)
+class RoomConfig:
+    """A shoebox room around the array (image sources by pyroomacoustics)."""
+    dimensions: tuple[float, float, float] = spec((10.0, 7.0, 4.0), doc="room size x, y, z, m")
+    array_position: tuple[float, float, float] = spec(
+        (4.5, 3.3, 1.7), doc="where the mic sphere's centre sits in the room, m")
+    absorption: float = spec(0.5, range=(0.01, 1.0),
+                             doc="energy absorption of every wall (1: anechoic)")
+    rt60: float | None = spec(None, gt=0.0, doc="reverberation time, s; overrides "
+                                                "absorption (Sabine)")
+    max_order: int = spec(3, range=(0, 50), doc="image-source order")
+
+
+@dataclass(frozen=True)
 class LoopbackConfig:
     """The simulated sound card: the free-field plant of the geometry."""
     latency_blocks: int = spec(1, range=(1, 64), doc="I/O latency of the card, in blocks")
@@ -213,6 +226,7 @@ class LoopbackConfig:
     paced: bool = spec(False, doc="pace blocks to real time (else as fast as the CPU allows)")
     seed: int = spec(1, range=(0, None))
     faults: FaultsConfig = spec(FaultsConfig())
+    room: RoomConfig | None = spec(None, doc="a shoebox room; null: free field")
 
 
 @dataclass(frozen=True)
