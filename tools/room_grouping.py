@@ -37,6 +37,15 @@ def taps_needed(h: np.ndarray, floor_db: float) -> int:
     return int(over.max())
 
 
+def eyring_rt60(dims, absorption: float, c: float) -> float:
+    """Eyring's reverberation time of a shoebox with one energy absorption, s."""
+    x, y, z = dims
+    volume, surface = x * y * z, 2.0 * (x * y + y * z + x * z)
+    if absorption >= 1.0:
+        return 0.0
+    return 24.0 * np.log(10.0) * volume / (c * surface * -np.log(1.0 - absorption))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config")
@@ -59,7 +68,8 @@ def main(argv=None) -> int:
         fine = grouping_margin(g, plan.groups, plan.fs, full_band(plan.fs, plan.path_taps))
         long = room_impulse_responses(geo.mics, geo.sources, room, fs=plan.fs,
                                       c=cfg.acoustics.speed_of_sound, n_taps=4096)
-        need = {f"{d:g} dB": taps_needed(long, d) for d in (-20.0, -30.0, -40.0)}
+        need = {f"{d:g} dB": taps_needed(long, d) for d in (-20.0, -30.0)}
+        rt60 = eyring_rt60(room.dimensions, alpha, cfg.acoustics.speed_of_sound)
         try:
             rep = run_control(cfg, duration=a.duration, out=lambda s: None, force=True).report
             att, trip = rep["mean_attenuation_mics_db"], None
@@ -69,14 +79,17 @@ def main(argv=None) -> int:
                "tone_hz": f0, "margin_worst_0_fs2": fine.worst, "worst_hz": fine.worst_hz,
                "negative_fraction_0_fs2": float(np.mean(fine.margin <= 0)),
                "attenuation_mics_db": att, "tripped": trip, "taps_needed": need,
+               "rt60_eyring_s": rt60, "taps_for_full_tail_30db": int(np.ceil(rt60 / 2 * plan.fs)),
                "path_taps": plan.path_taps}
         rows.append(row)
         print(f"absorption {alpha:4.2f}: margin at {f0:g} Hz {tone:+.5f}, worst 0-"
               f"{plan.fs / 2:g} Hz {fine.worst:+.4f} at {fine.worst_hz:.0f} Hz, negative on "
               f"{100 * row['negative_fraction_0_fs2']:.0f}% of the band; attenuation "
               + (f"{att:.1f} dB" if att is not None else f"TRIP ({trip})")
-              + "; taps for the tail to -20/-30/-40 dB: "
-              + "/".join(str(v) for v in need.values()), flush=True)
+              + "; taps for the image model's tail to -20/-30 dB: "
+              + "/".join(str(v) for v in need.values())
+              + f"; Eyring RT60 {rt60:.2f} s, a full tail to -30 dB needs "
+              + f"{row['taps_for_full_tail_30db']} taps", flush=True)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(to_jsonable(rows), indent=1) + "\n")

@@ -299,6 +299,19 @@ def suggest_groups(g_hat: np.ndarray, fs: float, freqs, n_groups: int, *,
                         seconds=time.perf_counter() - t0, stable=best.result.stable)
 
 
+def step_scale(g_hat, old, new) -> float:
+    """The factor on ``control.step`` that keeps the per-sample step of ``old`` with ``new``.
+
+    Normalised, the kernel's step is ``step / P_g`` with ``P_g`` the power summed
+    over a group's (mic, source) pairs; the convergence speed follows that
+    quotient (docs/grouping.md measures it), so regrouping changes it by the
+    ratio of the smallest group powers (``control.nominal_power``'s rule).
+    """
+    def low(groups):
+        return min(float(np.sum(g_hat[np.ix_(list(m), list(s))] ** 2)) for m, s in groups)
+    return low(new) / low(old)
+
+
 def check_grouping(g_hat, groups, fs, freqs, *, normalized=True) -> MarginResult:
     """The margin of one grouping (a thin alias, for the CLI)."""
     return grouping_margin(g_hat, groups, fs, freqs, normalized=normalized)
@@ -445,5 +458,8 @@ def cmd_suggest(args) -> int:
               f"or a larger --max-size")
         return 1
     print(f"best: {b.name}, worst margin {b.result.worst:+.4f} at {b.result.worst_hz:.1f} Hz")
+    print(f"to keep the current grouping's convergence speed, scale control.step by "
+          f"{step_scale(g, groups, b.groups):.3g} (the normalised step divides by the "
+          f"power summed over a group; see docs/grouping.md)")
     print(groups_yaml(b.groups))
     return 0
