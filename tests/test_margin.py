@@ -171,3 +171,25 @@ def test_groups_check_cli_json_and_plot(tmp_path, capsys):
     assert png.stat().st_size > 10000
     assert main(["groups", "check", "--paths", str(p)]) == 0    # one group: stable
     assert "stable" in capsys.readouterr().out
+
+
+def test_band_of_each_signal_kind(tmp_path):
+    from scipy.io import wavfile
+
+    from bpc_rt.acoustics.margin import band_of_signal
+    from bpc_rt.signals import make_primary
+    base = load_config(CONFIGS / "loopback.yaml").signal
+    import dataclasses
+    f, _ = band_of_signal(make_primary(base, 2048.0), 2048.0)
+    assert f.tolist() == [300.0]
+    noise = dataclasses.replace(base, kind="noise", band_hz=(100.0, 400.0))
+    f, _ = band_of_signal(make_primary(noise, 2048.0), 2048.0)
+    assert f.min() >= 90.0 and f.max() <= 410.0 and len(f) > 50
+    t = np.arange(4 * 2048) / 2048.0
+    x = np.sin(2 * np.pi * 180.0 * t) + 0.5 * np.sin(2 * np.pi * 450.0 * t)
+    wav = tmp_path / "x.wav"
+    wavfile.write(wav, 2048, (0.5 * x * 32767).astype(np.int16))
+    f, _ = band_of_signal(make_primary(dataclasses.replace(base, kind="wav", wav=str(wav)),
+                                       2048.0), 2048.0)
+    assert any(abs(v - 180.0) < 6 for v in f) and any(abs(v - 450.0) < 6 for v in f)
+    assert not any(600.0 < v for v in f)
