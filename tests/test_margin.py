@@ -193,3 +193,24 @@ def test_band_of_each_signal_kind(tmp_path):
                                        2048.0), 2048.0)
     assert any(abs(v - 180.0) < 6 for v in f) and any(abs(v - 450.0) < 6 for v in f)
     assert not any(600.0 < v for v in f)
+
+
+def test_identify_reports_the_negative_margin(tmp_path):
+    from bpc_rt.modes.identify import run_identify
+    cfg = validate_data({
+        "fs": 2048,
+        "geometry": {"sphere_radius": 0.30, "n_mics": 12, "mic_layout": "fibonacci",
+                     "source_radius": 0.60,
+                     "groups": [{"mics": g, "sources": g} for g in THREE_BY_FOUR]},
+        "signal": {"kind": "tone", "frequency_hz": 300, "level": 0.5},
+        "identify": {"duration_s": 4.0, "repetitions": 1, "silence_s": 1.0},
+    })
+    lines = []
+    rep = run_identify(cfg, out=tmp_path / "p.npz", report=tmp_path / "r.json",
+                       log=lines.append)
+    m = json.loads((tmp_path / "r.json").read_text())["grouping_margin"]
+    assert m["band"] == "300 Hz" and m["worst_margin"] < 0 and not m["stable"]
+    assert m["full_band"]["worst_margin"] < 0 and len(m["full_band"]["margin"]) > 100
+    assert any(s.startswith("grouping: 3 group(s)") and "control will refuse" in s
+               for s in lines)
+    assert (tmp_path / "p.png").stat().st_size > 10000 and rep["grouping_margin"]

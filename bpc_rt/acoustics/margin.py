@@ -26,8 +26,9 @@ import numpy as np
 
 from ..errors import GroupingError
 
-__all__ = ["MarginResult", "band_of_signal", "dominance", "frequency_response",
-           "grouping_margin", "group_steps", "margin_spectrum", "require_convergent"]
+__all__ = ["MarginResult", "band_of_signal", "describe", "dominance", "frequency_response",
+           "full_band", "grouping_margin", "group_steps", "growth_rate", "identify_summary",
+           "margin_spectrum", "require_convergent"]
 
 
 def frequency_response(g_hat: np.ndarray, freqs, fs: float) -> np.ndarray:

@@ -31,8 +31,8 @@ import numpy as np
 from ..acoustics.margin import MarginResult, frequency_response, grouping_margin
 from ..errors import ConfigError, GroupingError
 
-__all__ = ["Candidate", "SearchResult", "check_grouping", "groups_yaml", "plot_margin",
-           "suggest_groups"]
+__all__ = ["Candidate", "SearchResult", "cmd_check", "cmd_suggest", "groups_yaml",
+           "plot_margin", "step_scale", "suggest_groups"]
 
 
 def _ranges(idx) -> str:
@@ -310,11 +310,6 @@ def step_scale(g_hat, old, new) -> float:
     def low(groups):
         return min(float(np.sum(g_hat[np.ix_(list(m), list(s))] ** 2)) for m, s in groups)
     return low(new) / low(old)
-
-
-def check_grouping(g_hat, groups, fs, freqs, *, normalized=True) -> MarginResult:
-    """The margin of one grouping (a thin alias, for the CLI)."""
-    return grouping_margin(g_hat, groups, fs, freqs, normalized=normalized)
 
 
 def plot_margin(results: dict, band, path, *, title: str) -> bool:
