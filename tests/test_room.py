@@ -14,8 +14,6 @@ from bpc_rt.errors import ConfigError
 from bpc_rt.geometry import build_geometry
 from bpc_rt.modes.plan import make_plan
 
-pytest.importorskip("pyroomacoustics")
-
 
 def _cfg(room):
     return validate_data({
