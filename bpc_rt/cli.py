@@ -64,7 +64,7 @@ def _cmd_control(args) -> int:
     run_control(cfg, paths=args.paths, duration=_duration_arg(args.duration),
                 report=args.report, state_dir=args.state_dir,
                 warm_start=True if args.warm_start else None,
-                config_path=path if args.config else None)
+                config_path=path if args.config else None, force=args.force)
     return 0
 
 
@@ -108,7 +108,8 @@ def _cmd_run(args) -> int:
                              f"identification first (mode: identify, identify.out: {src})")
     from .modes.control import run_control
     run_control(cfg, report=args.report, state_dir=args.state_dir,
-                warm_start=True if args.warm_start else None, config_path=path)
+                warm_start=True if args.warm_start else None, config_path=path,
+                force=args.force)
     return 0
 
 
@@ -137,6 +138,11 @@ def _cmd_status(args) -> int:
         print(f"bpc-rt status: {why}", file=sys.stderr)
         return 1
     return 0
+
+
+def _cmd_groups(args) -> int:
+    from .modes import groups
+    return (groups.cmd_check if args.groups_command == "check" else groups.cmd_suggest)(args)
 
 
 def _cmd_devices(args) -> int:
@@ -195,12 +201,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds (overrides control.duration_s); 0: until SIGTERM/SIGINT")
     pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
     _service_args(pk)
+    pk.add_argument("--force", action="store_true",
+                    help="run a grouping whose convergence margin is negative in the signal's "
+                         "band (it will diverge)")
     pk.set_defaults(func=_cmd_control)
 
     pr = sub.add_parser("run", help="run the mode the config names (mode: identify | control); "
                                     "the service's ExecStart")
     pr.add_argument("--config", required=True, help="YAML configuration")
     pr.add_argument("--report", help="write the report JSON here")
+    pr.add_argument("--force", action="store_true",
+                    help="control: run a grouping whose convergence margin is negative")
     _service_args(pr)
     pr.set_defaults(func=_cmd_run)
 
@@ -225,6 +236,26 @@ def build_parser() -> argparse.ArgumentParser:
                                         "service.state_dir)")
     pi.set_defaults(func=_cmd_identify)
 
+    pg = sub.add_parser("groups", help="will a grouping of sub-controllers converge?")
+    gsub = pg.add_subparsers(dest="groups_command", metavar="ACTION")
+    for name, hlp in (("check", "the convergence margin of a grouping over the band in use"),
+                      ("suggest", "search a grouping with the largest worst-case margin")):
+        pgc = gsub.add_parser(name, help=hlp)
+        pgc.add_argument("--paths", required=True, help="secondary-path file (.npz)")
+        pgc.add_argument("--config", help="YAML configuration: its groups, signal band and "
+                                          "normalisation (default: the groups in the paths "
+                                          "file, 0-fs/2)")
+        pgc.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"),
+                         help="band in Hz (overrides the signal's)")
+        pgc.set_defaults(func=_cmd_groups)
+    gsub.choices["check"].add_argument("--json", action="store_true")
+    gsub.choices["check"].add_argument("--plot", help="PNG of the margin against frequency "
+                                                      "(default: beside the paths file)")
+    gsub.choices["suggest"].add_argument("--groups", type=int, required=True,
+                                         help="how many groups")
+    gsub.choices["suggest"].add_argument("--max-size", type=int,
+                                         help="at most this many mics and sources per group")
+
     pd = sub.add_parser("devices", help="list audio devices and their channel counts")
     pd.add_argument("--json", action="store_true")
     pd.set_defaults(func=_cmd_devices)
@@ -235,7 +266,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
-        sub = {"config": "config", "simulate": "simulate"}.get(args.command)
+        sub = {"config": "config", "simulate": "simulate", "groups": "groups"}.get(args.command)
         if sub:
             parser.parse_args([sub, "--help"])
         parser.print_help()

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..acoustics.margin import require_convergent
 from ..audio.factory import make_backend
 from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
@@ -120,7 +121,7 @@ class ControlRun:
     one of the last second, and the engine's rings.
     """
 
-    def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None):
+    def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None, force=False):
         c = cfg.control
         self.cfg = cfg
         self.log = log
@@ -133,6 +134,8 @@ class ControlRun:
         self.plan = plan = make_plan(cfg, geo)
         self.primary = primary = make_primary(cfg.signal, plan.fs)
         self.g_hat, self.model_label = load_model(cfg, geo, plan, paths)
+        require_convergent(cfg, self.g_hat, plan, primary,
+                           duration=np.inf if forever else duration, force=force, out=log)
         self.paths_sha256 = _model_checksum(cfg, paths, self.g_hat)
         self.ctl = build_controller(cfg, self.g_hat, plan, primary.power)
         fs, B = plan.fs, plan.block
@@ -390,8 +393,8 @@ def service_for(cfg, *, state_dir=None, config_path=None, signals=True) -> Servi
 
 
 def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backend=None,
-                state_dir=None, warm_start=None, config_path=None, service=None
-                ) -> ControlResult:
+                state_dir=None, warm_start=None, config_path=None, service=None,
+                force=False) -> ControlResult:
     """Run the control loop on the configured backend; return (and write) the report.
 
     With a state directory (``state_dir`` or ``service.state_dir``) the weights
@@ -420,7 +423,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             else:
                 sha = file_sha256(probe_paths) if Path(probe_paths).is_file() else "?"
             warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
-        run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm)
+        run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm, force=force)
         plan, c = run.plan, cfg.control
         be = backend or make_backend(cfg, run.geo, plan, run.primary)
         out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
