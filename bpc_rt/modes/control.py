@@ -171,6 +171,7 @@ class ControlRun:
         self._apply_safety(cfg)
         self.safety = Safety(self, c.safety, log=log)
         self.silent_mics: set[int] = set()
+        self.history = _History(plan.n_mics, plan.n_interior)
         self.step_events = [e for e in cfg.loopback.faults.events if e.kind == "step_spike"] \
             if cfg.audio.backend == "loopback" else []
         self._spiked = {}
@@ -263,6 +264,9 @@ class ControlRun:
         line = (f"t={t:6.1f} s  {state}  mics {self.a_mics:5.1f} dB  {parts}  "
                 f"out peak {self.peak:.3f}  xruns {int(self.engine.counters[C_XRUN])}")
         self.lines.append(line)
+        if self.off_power is not None and k > self.n_off:
+            self.history.add(t, self.a_mics, self.a_mics_each, self.a_int, self.peak,
+                             self.step)
         return line
 
     def finished(self, k):
@@ -358,6 +362,38 @@ class ControlRun:
         return out
 
 
+class _History:
+    """Per-second attenuation, bounded: when full, every other entry is dropped and the
+    interval doubles (a week's run keeps its whole shape in a fixed size)."""
+
+    def __init__(self, n_mics, n_int, size=2048):
+        self.size = size
+        self.every = 1
+        self.seen = 0
+        self.t, self.mics, self.peak, self.step = [], [], [], []
+        self.per_mic, self.interior = [], []
+
+    def add(self, t, a, per_mic, interior, peak, step):
+        self.seen += 1
+        if (self.seen - 1) % self.every:
+            return
+        self.t.append(float(t))
+        self.mics.append(float(a))
+        self.per_mic.append(np.round(np.asarray(per_mic, float), 2))
+        self.interior.append(np.round(np.asarray(interior, float), 2))
+        self.peak.append(float(peak))
+        self.step.append(float(step))
+        if len(self.t) >= self.size:
+            for name in ("t", "mics", "peak", "step", "per_mic", "interior"):
+                setattr(self, name, getattr(self, name)[::2])
+            self.every *= 2
+
+    def to_dict(self):
+        return {"t_s": self.t, "mics_db": self.mics, "per_mic_db": self.per_mic,
+                "interior_db": self.interior, "output_peak": self.peak, "step": self.step,
+                "every_s": self.every}
+
+
 def _differences(a, b, *, skip, prefix=""):
     """Dotted paths where two plain config trees differ."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -448,6 +484,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["step_in_force"] = run.step
         rep["trips"] = run.safety.events
         rep["suspect_mics"] = sorted(m + 1 for m in run.silent_mics)
+        rep["history"] = run.history.to_dict()
         rep["trip_count"] = run.safety.n_trips
         _outcome(rep, run, info)
         targets = [Path(report)] if report else []
@@ -572,8 +609,16 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         "channels": plan.describe(),
     }
     if not primary.is_tone and off.shape[1] >= 64 and on.shape[1] >= 64:
+        from scipy.signal import welch
         f, a = welch_attenuation(off, on, fs, nperseg=256)
+        nper = int(min(256, off.shape[-1], on.shape[-1]))
+        _, p_off = welch(off, fs=fs, nperseg=nper, axis=-1)
+        _, p_on = welch(on, fs=fs, nperseg=nper, axis=-1)
         rep["spectrum"] = {"frequency_hz": f, "attenuation_mics_db": a[mic_sl].mean(axis=0),
-                           "attenuation_interior_db": a[int_sl]}
+                           "attenuation_interior_db": a[int_sl],
+                           "psd_off_mics": p_off[mic_sl].mean(axis=0),
+                           "psd_on_mics": p_on[mic_sl].mean(axis=0),
+                           "psd_off_interior": p_off[int_sl], "psd_on_interior": p_on[int_sl],
+                           "psd_unit": "1/Hz (full scale squared per Hz)"}
     return rep
 
