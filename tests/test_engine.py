@@ -117,13 +117,14 @@ def test_io_kernels_allocate_nothing_per_block():
 
         @njit
         def fused(n, ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
-                  kargs, sargs):
+                  kargs, sargs, targs):
             for _ in range(n):
                 control_block(ind, outd, cmd, x, e, e0, y, rec, bs, c, g, -1, mic, inner, src,
-                              30, 0, table, sig, 0.1, 0.5, 1.0, kargs, sargs)
+                              30, 0, table, sig, 0.1, 0.5, 1.0, kargs, sargs, targs)
         sargs = (det, detp, emic, offm, ysrc, sclip, esq, ysq, np.zeros_like(ctl.weight_state))
+        targs = (np.ones((M + Q, 100)), np.full(M, 0.5))      # reproduction, weighted errors
         fargs = (ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
-                 ctl._args, sargs)
+                 ctl._args, sargs, targs)
         fused(1, *fargs)
         f0 = rtsys.get_allocation_stats()
         fused(1, *fargs)

@@ -220,7 +220,8 @@ def detect_block(counters, nb, bad_in, clipped, x, det, detp, emic, offmic, ysrc
     Broadband powers, as exponential averages over a short and a long window
     (``detp[P_A_SHORT]``, ``detp[P_A_LONG]`` per block): the error power of each
     mic and their mean, the reference's, the outputs'. The error power is taken
-    relative to the reference's (so a louder primary is not a divergence) and
+    relative to the reference's long-window power (so a louder primary is not a
+    divergence, nor a pause in a transient reference) and
     compared with its control-off value (``detp[P_OFF_RATIO]``, ``offmic``), once
     the main thread has armed the detector (``C_ARMED``). Trips:
 
@@ -259,8 +260,11 @@ def detect_block(counters, nb, bad_in, clipped, x, det, detp, emic, offmic, ysrc
         ytot += yp
     det[D_Y_LONG] += a_l * (ytot - det[D_Y_LONG])
     tiny = 1e-30
-    rs = det[D_E_SHORT] / max(det[D_X_SHORT], tiny)
-    rl = det[D_E_LONG] / max(det[D_X_LONG], tiny)
+    # both against the long-window reference power: a reference that pauses (a
+    # transient, a boom) must not look like an error that grew
+    xl = max(det[D_X_LONG], tiny)
+    rs = det[D_E_SHORT] / xl
+    rl = det[D_E_LONG] / xl
     det[D_RATIO_S] = rs
     det[D_RATIO_L] = rl
     if clipped > 0:
@@ -280,9 +284,8 @@ def detect_block(counters, nb, bad_in, clipped, x, det, detp, emic, offmic, ysrc
         _trip(counters, TRIP_CLIP, -1)
     if rs > off * detp[P_FAST]:
         _trip(counters, TRIP_FAST, -1)
-    xsh = max(det[D_X_SHORT], tiny)
     for m in range(M):
-        if emic[m] / xsh > offmic[m] * detp[P_MIC]:
+        if emic[m] / xl > offmic[m] * detp[P_MIC]:
             _trip(counters, TRIP_MIC, m)
             break
     if rl > off * detp[P_SLOW]:
@@ -291,6 +294,48 @@ def detect_block(counters, nb, bad_in, clipped, x, det, detp, emic, offmic, ysrc
             _trip(counters, TRIP_SLOW, -1)
     else:
         counters[C_SLOW_RUN] = 0
+
+
+@njit(cache=True, nogil=True)
+def shape_errors(counters, e, rec, tgt, egain):
+    """Reproduction and weighted errors, after :func:`io_in` (same block).
+
+    ``tgt`` (M + Q, N) is the target pressure at the error mics, then at the
+    interior mics, looped with the reference table (block k reads columns
+    ``k * B mod N`` on); the error is the measured pressure minus the target,
+    in ``e`` and in the recording. An empty ``tgt`` (0 rows) leaves them as
+    measured (noise cancellation: the target is zero). ``egain`` (M,) weighs
+    each error row for the controller only (sqrt of the mic's weight in the
+    cost); the recording keeps the unweighted error.
+    """
+    M, nb = e.shape
+    slot = (counters[C_BLOCKS]) % rec.shape[0]
+    rows = tgt.shape[0]
+    if rows > 0:
+        size = tgt.shape[1]
+        pos = (counters[C_BLOCKS] * nb) % size
+        Q = rec.shape[1] - 1 - M
+        for m in range(min(M, rows)):
+            p = pos
+            for n in range(nb):
+                v = e[m, n] - tgt[m, p]
+                e[m, n] = v
+                rec[slot, 1 + m, n] = v
+                p += 1
+                if p >= size:
+                    p = 0
+        for q in range(min(Q, rows - M)):
+            p = pos
+            for n in range(nb):
+                rec[slot, 1 + M + q, n] -= tgt[M + q, p]
+                p += 1
+                if p >= size:
+                    p = 0
+    for m in range(M):
+        gm = egain[m]
+        if gm != 1.0:
+            for n in range(nb):
+                e[m, n] *= gm
 
 
 @njit(cache=True, nogil=True)
@@ -338,12 +383,13 @@ def _make_control_block():
     @njit(cache=True, nogil=True)
     def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
                       ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig, freq_norm,
-                      level, limit, kargs, sargs):
+                      level, limit, kargs, sargs, targs):
         """One whole block of the control loop in one call: inputs, controller, outputs,
         and the safety detector.
 
         ``kargs`` is the serial FXLMS kernel's state tuple (its weights are
-        ``kargs[4]``); ``sargs`` the detector's arrays (see the module docstring).
+        ``kargs[4]``); ``sargs`` the detector's arrays (see the module docstring);
+        ``targs`` = (target (M + Q, N), error gains (M,)) for :func:`shape_errors`.
         While control is off, or tripped, the controller runs on the zero error
         ``e0`` (its histories stay full; its weights only leak).
         """
@@ -353,6 +399,7 @@ def _make_control_block():
                        sig, freq_norm, level)
         if bad_in > 0:
             _trip(counters, TRIP_BAD_INPUT, counters[C_BADIN_CH])
+        shape_errors(counters, e, rec, targs[0], targs[1])
         tripped = counters[C_TRIPS] != counters[C_TRIP_ACK]
         if not tripped and counters[C_TRIP] != 0:
             counters[C_TRIP] = 0            # the main thread acknowledged

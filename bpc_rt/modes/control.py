@@ -121,7 +121,8 @@ class ControlRun:
     one of the last second, and the engine's rings.
     """
 
-    def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None, force=False):
+    def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None, force=False,
+                 target=None):
         c = cfg.control
         self.cfg = cfg
         self.log = log
@@ -132,7 +133,14 @@ class ControlRun:
                                f"control.off_s + control.fade_s = {c.off_s + c.fade_s:g} s"])
         self.geo = geo = build_geometry(cfg.geometry)
         self.plan = plan = make_plan(cfg, geo)
-        self.primary = primary = make_primary(cfg.signal, plan.fs)
+        self.target = target
+        if target is None:
+            self.primary = primary = make_primary(cfg.signal, plan.fs)
+        else:   # reproduction: the reference is the virtual source's drive
+            from ..signals import KIND_TABLE, PrimarySignal
+            self.primary = primary = PrimarySignal(
+                KIND_TABLE, np.ascontiguousarray(target.reference), 0.0, 1.0,
+                f"target {target.meta.get('description', '')}".strip(), False, 0.0)
         self.g_hat, self.model_label = load_model(cfg, geo, plan, paths)
         require_convergent(cfg, self.g_hat, plan, primary,
                            duration=np.inf if forever else duration, force=force, out=log)
@@ -146,7 +154,9 @@ class ControlRun:
         measure_s = c.measure_s if forever else min(c.measure_s, duration - c.off_s - c.fade_s)
         measure_n = int(measure_s * fs)
         self.engine = Engine(plan, self.ctl, primary, output_limit=c.output_limit,
-                             ring_seconds=4.0)
+                             ring_seconds=4.0,
+                             target=None if target is None else target.pressure,
+                             play_primary=target is None)
         t_warm = time.perf_counter()
         self.ctl.warm_up()
         self.engine.warm_up()
@@ -430,7 +440,7 @@ def service_for(cfg, *, state_dir=None, config_path=None, signals=True) -> Servi
 
 def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backend=None,
                 state_dir=None, warm_start=None, config_path=None, service=None,
-                force=False) -> ControlResult:
+                force=False, target=None) -> ControlResult:
     """Run the control loop on the configured backend; return (and write) the report.
 
     With a state directory (``state_dir`` or ``service.state_dir``) the weights
@@ -459,7 +469,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             else:
                 sha = file_sha256(probe_paths) if Path(probe_paths).is_file() else "?"
             warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
-        run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm, force=force)
+        run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm, force=force,
+                         target=target)
         plan, c = run.plan, cfg.control
         be = backend or make_backend(cfg, run.geo, plan, run.primary)
         out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
@@ -487,6 +498,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["history"] = run.history.to_dict()
         rep["trip_count"] = run.safety.n_trips
         _outcome(rep, run, info)
+        if target is not None:
+            _reproduction_fields(rep, target)
         targets = [Path(report)] if report else []
         if svc.state is not None:
             targets.append(svc.state.path / "report.json")
@@ -516,6 +529,28 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                          f"{info.blocks * plan.block / plan.fs:.1f} s"
                          + (f", report in {report}" if report else ""))
     return ControlResult(report=rep, lines=list(run.lines))
+
+
+def _reproduction_fields(rep, target) -> None:
+    """Reproduction error E = 10 log10(|p - p_target|^2 / |p_target|^2) = -attenuation:
+    with the sources silent (control off) the error is the target itself."""
+    rep["mode"] = "reproduce"
+    rep["target"] = target.meta.get("description")
+    rep["reproduction_error_mics_db"] = [-a for a in rep["attenuation_mics_db"]]
+    rep["mean_reproduction_error_mics_db"] = -rep["mean_attenuation_mics_db"]
+    if target.interior is not None:
+        rep["reproduction_error_interior_db"] = dict(zip(
+            rep["interior_mic_names"], (-float(a) for a in rep["attenuation_interior_db"]),
+            strict=True))
+    else:
+        rep["reproduction_error_interior_db"] = None   # no interior target to compare with
+    h = rep["history"]
+    rep["history"]["reproduction_error_mics_db"] = [-a for a in h["mics_db"]]
+    if "spectrum" in rep:
+        sp = rep["spectrum"]
+        sp["reproduction_error_mics_db"] = -np.asarray(sp["attenuation_mics_db"])
+        if target.interior is not None:
+            sp["reproduction_error_interior_db"] = -np.asarray(sp["attenuation_interior_db"])
 
 
 def _outcome(rep, run, info) -> None:

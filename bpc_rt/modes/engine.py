@@ -34,7 +34,7 @@ from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_LOAD
                                  N_DET, N_DETP, P_A_LONG, P_A_SHORT, P_CEILING, P_CLIP_BLOCKS,
                                  P_FAST, P_MIC, P_OFF_RATIO, P_SLOW, P_SLOW_BLOCKS,
                                  P_TRIP_STEP, control_block, detect_block, io_in, io_out,
-                                 load_staged)
+                                 load_staged, shape_errors)
 from ..signals import PrimarySignal
 from .plan import Plan
 
@@ -139,7 +139,8 @@ class Engine:
 
     def __init__(self, plan: Plan, controller, primary: PrimarySignal, *,
                  output_limit: float = 1.0, ring_seconds: float = 4.0,
-                 timing_seconds: float = 64.0):
+                 timing_seconds: float = 64.0, target=None, error_gain=None,
+                 play_primary: bool = True):
         B = plan.block
         self.plan = plan
         self.ctl = controller
@@ -176,6 +177,12 @@ class Engine:
         self.wstage = np.zeros_like(ws) if ws is not None else np.zeros((1, 1, 1), dt)
         self._wtarget = ws if ws is not None else np.zeros((1, 1, 1), dt)
         self.set_safety()
+        # reproduction: the target pressure (M + Q, N), looped with the reference table
+        self.tgt = (np.zeros((0, 1)) if target is None
+                    else np.ascontiguousarray(target, dtype=np.float64))
+        self.egain = (np.ones(M) if error_gain is None
+                      else np.ascontiguousarray(error_gain, dtype=np.float64))
+        self._pri_out = np.int64(plan.pri_out if play_primary else -1)
         self._kind = np.int64(primary.kind)
         self._table = np.ascontiguousarray(primary.table, dtype=np.float64)
         self._fn = float(primary.freq_norm)
@@ -190,6 +197,7 @@ class Engine:
         self._kargs = kargs if fused else None
         self._sargs = (self.det, self.detp, self.emic, self.offmic, self.ysrc, self.srcclip,
                        self._esq, self._ysq, self.wstage)
+        self._targs = (self.tgt, self.egain)
 
     # --- safety settings (main thread) -----------------------------------------
     @property
@@ -285,12 +293,14 @@ class Engine:
         if self._kargs is not None:
             control_block(indata, outdata, self.cmd, self.x, self.e, self._e0, self.y,
                           self.rec, self.blockstat, c, self.gain, self.ref_in, p.mic_in,
-                          p.int_in, p.src_out, p.pri_out, self._kind, self._table, self.sig,
-                          self._fn, self._lvl, self._limit, self._kargs, self._sargs)
+                          p.int_in, p.src_out, self._pri_out, self._kind, self._table,
+                          self.sig, self._fn, self._lvl, self._limit, self._kargs, self._sargs,
+                          self._targs)
         else:
             load_staged(c, self.wstage, self._wtarget)
             bad = io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in,
                         p.int_in, self._kind, self._table, self.sig, self._fn, self._lvl)
+            shape_errors(c, self.e, self.rec, self.tgt, self.egain)
             tripped = bad > 0 or c[C_TRIPS] != c[C_TRIP_ACK]
             if not tripped and c[C_TRIP]:
                 c[C_TRIP] = 0
@@ -298,7 +308,7 @@ class Engine:
             self.ctl.process(self.x, self.e if active and not tripped else self._e0,
                              out=self.y)
             clipped = io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out,
-                             p.pri_out, self._limit, active, self._ysq, self.srcclip,
+                             self._pri_out, self._limit, active, self._ysq, self.srcclip,
                              self.detp[P_TRIP_STEP])
             detect_block(c, frames, bad, clipped, self.x, self.det, self.detp, self.emic,
                          self.offmic, self.ysrc, self._esq, self._ysq, self.e)

@@ -88,7 +88,7 @@ class Safety:
                 max(y[top[0]], 1e-30) / max(y[top[1]], 1e-30))), 1)
             if grew and y[top[0]] > 3.0 * y[top[1]] and out["one_source"] is None:
                 out["one_source"] = int(top[0])
-        xs = max(e.det[2], 1e-30)
+        xs = max(e.det[3], 1e-30)
         rose = np.flatnonzero(e.emic / xs > 4.0 * e.offmic)
         out["mics_rose"] = [int(m) for m in rose]
         if code in (TRIP_MIC, TRIP_BAD_INPUT) and channel >= 0:
