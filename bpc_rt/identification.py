@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import time
+
 import numpy as np
-import scipy.linalg
 
 from .acoustics import distances
-from .kernels.lsq import fill_gram
+from .kernels.lsq import DENSE_MAX, Gram, chunk_plan, n_chunks, segment_stats, solve
 
 __all__ = ["Segment", "Excitation", "make_excitation", "solve_paths", "misalignment_db",
            "path_quality", "wiring_checks", "condition_over_frequency"]
@@ -99,95 +100,148 @@ def make_excitation(icfg, n_sources: int, fs: float, n_taps: int, block: int,
                                   f"{icfg.silence_s:g} s of silence first")
 
 
-def _normal_equations(x: np.ndarray, y: np.ndarray, seg: Segment, n_taps: int):
-    """R (J'I, J'I) and P (J'I, M) of the segment for its active sources."""
-    I = n_taps
-    src = list(seg.sources)
-    xs = x[src]
-    Jp = len(src)
-    s, e = seg.start, seg.stop
-    off = I
-    xpad = np.concatenate([np.zeros((Jp, off)), xs], axis=1)
-    n = e - s
-    nfft = 1 << int(np.ceil(np.log2(n + I)))
-    # windows: u_j(t) = x_j(s - I + 1 + t), t < n + I - 1
-    win = xpad[:, s - I + 1 + off:e + off]
-    F = np.fft.rfft(win, nfft, axis=1)
-    seg_x = xpad[:, s + off:e + off]
-    Fs = np.fft.rfft(seg_x, nfft, axis=1)
-    # cc[j, k](t) = sum_u u_k(u + t) v_j(u), with u_k the window and v_j the segment;
-    # first[j,k,0,i] = sum_n x_j(n) x_k(n-i) = cc[j,k](I-1-i); first[j,k,1,i] the transpose
-    cc = np.fft.irfft(F[None, :, :] * np.conj(Fs[:, None, :]), nfft, axis=2)
-    first = np.empty((Jp, Jp, 2, I))
-    lag = I - 1 - np.arange(I)   # sum_n a(n) b(n-i) = cc[a, b][I - 1 - i]
-    first[:, :, 0, :] = cc[:, :, lag]
-    first[:, :, 1, :] = np.transpose(cc, (1, 0, 2))[:, :, lag]
-    R = np.empty((Jp * I, Jp * I))
-    fill_gram(R, first, np.ascontiguousarray(xpad), s, e, I, off)
-    Fy = np.fft.rfft(y[:, s:e], nfft, axis=1)
-    py = np.fft.irfft(F[:, None, :] * np.conj(Fy[None, :, :]), nfft, axis=2)  # (J', M, .)
-    P = py[:, :, lag].transpose(0, 2, 1).reshape(Jp * I, -1)
-    return R, P, src
-
-
 def solve_paths(x, y, segments, n_taps: int, n_sources: int, reg: float = 1e-6,
-                progress=None):
+                progress=None, info=None):
     """Least-squares FIR paths from excitation to recordings.
 
-    Returns ``g`` (M, J, I) from all repetitions together, ``reps`` (R, M, J, I)
-    one estimate per repetition (for repeatability), ``residual`` (M,) the
-    mean squared error of the fit over the excited samples, and ``power`` (M,)
-    the mean square of the recordings there.
+    Time and memory grow about linearly in the number of taps (see
+    ``kernels.lsq``): per segment, chunked FFT correlations; per solve,
+    conjugate gradients on the exact normal equations (or Cholesky when
+    few unknowns).
+
+    Parameters
+    ----------
+    x : (J, N) excitation, y : (M, N) recordings, segments : of ``Segment``
+    progress : callable(done, total), optional; ``done`` and ``total`` in
+        estimated seconds of work (the estimate is refined as it runs)
+    info : list, optional; gets one dict per solve (method, iterations, residual)
+
+    Returns
+    -------
+    g : (M, J, I), from all repetitions together
+    reps : (R, M, J, I), one estimate per repetition (for repeatability)
+    residual : (M,), mean squared error of the fit over the excited samples
+    power : (M,), mean square of the recordings there
     """
     M = y.shape[0]
     I = n_taps
     n_rep = 1 + max(s.rep for s in segments)
-    acc: dict = {}
+    work = _Work(segments, I, M, progress)
+    stats = {}
+    for seg in segments:
+        st = segment_stats(x, y, seg.start, seg.stop, seg.sources, I,
+                           progress=lambda k, seg=seg: work.chunks(seg, k))
+        key = (seg.rep, tuple(seg.sources))
+        stats[key] = stats[key] + st if key in stats else st
     per_rep = np.zeros((n_rep, M, n_sources, I))
-    for idx, seg in enumerate(segments):
-        R, P, src = _normal_equations(x, y, seg, I)
-        key = tuple(src)
-        if key in acc:
-            acc[key][0] += R
-            acc[key][1] += P
-        else:
-            acc[key] = [R.copy(), P.copy()]
-        per_rep[seg.rep][:, src, :] = _solve(R, P, reg, len(src), I, M)
-        if progress:
-            progress(idx + 1, len(segments) + len(acc))
+    first: dict = {}
+    for (rep, src), st in stats.items():
+        sol, si, _ = solve(st, reg, progress=work.solve_progress(len(src)))
+        work.solved(len(src), si)
+        per_rep[rep][:, list(src), :] = sol.transpose(2, 0, 1)
+        first.setdefault(src, []).append(sol)
+        if info is not None:
+            info.append({"repetition": rep, "sources": len(src), **vars(si)})
     g = np.zeros((M, n_sources, I))
-    for k, (key, (R, P)) in enumerate(acc.items()):
-        g[:, list(key), :] = _solve(R, P, reg, len(key), I, M)
-        if progress:
-            progress(len(segments) + k + 1, len(segments) + len(acc))
     res = np.zeros(M)
     power = np.zeros(M)
     count = 0
-    for seg in segments:
-        src = list(seg.sources)
-        lo = max(0, seg.start - I + 1)
-        n = seg.stop - lo
-        nfft = 1 << int(np.ceil(np.log2(n + I)))
-        X = np.fft.rfft(x[src, lo:seg.stop], nfft, axis=1)             # (J', F)
-        G = np.fft.rfft(g[:, src, :], nfft, axis=2)                     # (M, J', F)
-        fit = np.fft.irfft(np.einsum("mjf,jf->mf", G, X), nfft, axis=1)
-        fit = fit[:, seg.start - lo:seg.stop - lo]
-        ys = y[:, seg.start:seg.stop]
-        res += np.sum((ys - fit) ** 2, axis=1)
-        power += np.sum(ys ** 2, axis=1)
-        count += seg.stop - seg.start
-    return g, per_rep, res / max(count, 1), power / max(count, 1)
+    for src in first:
+        st = _sum([s for (_, k), s in stats.items() if k == src])
+        x0 = np.mean(first[src], axis=0)
+        if len(first[src]) > 1:
+            sol, si, op = solve(st, reg, x0=x0, progress=work.solve_progress(len(src)))
+            work.solved(len(src), si)
+            if info is not None:
+                info.append({"repetition": None, "sources": len(src), **vars(si)})
+        else:
+            sol, op = x0, Gram(st)
+        g[:, list(src), :] = sol.transpose(2, 0, 1)
+        # |y - X g|^2 = y'y - 2 g'P + g'R g, exactly, per mic
+        res += st.yy - 2 * np.sum(sol * st.P, axis=(0, 1)) + np.sum(sol * op(sol), axis=(0, 1))
+        power += st.yy
+        count += st.n
+    return g, per_rep, np.maximum(res, 0.0) / max(count, 1), power / max(count, 1)
 
 
-def _solve(R, P, reg, Jp, I, M):
-    lam = reg * np.trace(R) / R.shape[0]
-    Rr = R + lam * np.eye(R.shape[0]) if lam > 0 else R
-    try:
-        sol = scipy.linalg.cho_solve(scipy.linalg.cho_factor(Rr, check_finite=False), P,
-                                     check_finite=False)
-    except np.linalg.LinAlgError:
-        sol = scipy.linalg.lstsq(Rr, P)[0]
-    return sol.reshape(Jp, I, M).transpose(2, 0, 1)
+def _sum(items):
+    out = items[0]
+    for s in items[1:]:
+        out = out + s
+    return out
+
+
+class _Work:
+    """The remaining work of ``solve_paths`` in estimated seconds, for its progress bar.
+
+    A chunk of correlations costs in proportion to (J' + M) nfft log nfft +
+    J'(J' + M) nfft; an iteration of conjugate gradients to J'(J' + 4) M
+    nfft2; a Cholesky to (J'I)^3.  Seconds per unit are measured as it runs,
+    separately for correlations and solves, and the iterations of the solves
+    still to come are the median of those done (25 before the first).
+    """
+
+    def __init__(self, segments, I, M, progress):
+        self.cb = progress
+        nfft, _ = chunk_plan(I)
+        self.I, self.M, self.nfft2 = I, M, 2 * I
+        self.chunk_left = {s: n_chunks(s.start, s.stop, I) for s in segments}
+        self.chunk_unit = {s: (len(s.sources) + M) * nfft * (np.log2(nfft)
+                                                              + len(s.sources))
+                           for s in segments}
+        keys: dict = {}
+        for s in segments:
+            keys.setdefault(tuple(s.sources), set()).add(s.rep)
+        self.todo = [len(k) for k, reps in keys.items() for _ in range(len(reps)
+                                                                       + (len(reps) > 1))]
+        self.iters: list = []
+        self.t = {"c": 0.0, "s": 0.0}       # seconds spent
+        self.u = {"c": 0.0, "s": 0.0}       # units done
+        self.mark = time.perf_counter()
+        self.t0 = self.mark
+        self.cur = 0.0
+
+    def _solve_units(self, Jp):
+        if Jp * self.I <= DENSE_MAX:
+            return (Jp * self.I) ** 3 / 3.0
+        it = float(np.median(self.iters)) if self.iters else 25.0
+        return it * Jp * (Jp + 4) * self.M * self.nfft2
+
+    def _tick(self, phase, units):
+        now = time.perf_counter()
+        self.t[phase] += now - self.mark
+        self.u[phase] += units
+        self.mark = now
+        if not self.cb:
+            return
+        rc = self.t["c"] / max(self.u["c"], 1e-30)
+        rs = self.t["s"] / self.u["s"] if self.u["s"] > 0 else rc
+        left = sum(n * self.chunk_unit[s] for s, n in self.chunk_left.items()) * rc
+        left += (sum(self._solve_units(Jp) for Jp in self.todo) - self.cur) * rs
+        el = now - self.t0
+        self.cb(el, el + max(left, 0.0))
+
+    def chunks(self, seg, k):
+        n0 = self.chunk_left[seg]
+        done = n_chunks(seg.start, seg.stop, self.I) - n0
+        self.chunk_left[seg] = n0 - (k - done)
+        self._tick("c", (k - done) * self.chunk_unit[seg])
+
+    def solve_progress(self, Jp):
+        units = self._solve_units(Jp)
+
+        def cb(frac):
+            new = frac * units
+            step, self.cur = new - self.cur, new
+            self._tick("s", step)
+        return cb
+
+    def solved(self, Jp, si):
+        self.todo.remove(Jp)
+        if si.method != "cholesky":
+            self.iters.append(si.iterations)
+        self.cur = 0.0
+        self._tick("s", 0.0)
 
 
 def misalignment_db(g_est: np.ndarray, g_ref: np.ndarray) -> np.ndarray:

@@ -75,7 +75,7 @@ def _record(cfg, geo, plan, exc, backend=None):
     y = np.zeros((plan.n_mics, n_blocks * B))
     ring = RingReader(eng.rec, eng.blocks_done)
     per_s = max(1, int(round(plan.fs / B)))
-    bar = Progress("identify: measuring", n_blocks * B / plan.fs, " s")
+    bar = Progress("identify: measuring", n_blocks * B / plan.fs, " s", eta=True)
     with audio_thread_first(realtime=cfg.audio.backend == "device"):
         be.start(eng.callback)
         try:
@@ -116,9 +116,10 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     s0, s1 = exc.silence
     skip = min(s1 - s0 - 1, 4 * plan.block + I)  # let the card settle
     bg = np.mean(y[:, s0 + skip:s1] ** 2, axis=1)
-    bar = Progress("identify: solving", 1.0)
+    bar = Progress("identify: solving", 1.0, eta=True)
+    solver: list = []
     g, per_rep, residual, power = solve_paths(exc.table, y, exc.segments, I, plan.n_sources,
-                                       reg=icfg.regularisation,
+                                       reg=icfg.regularisation, info=solver,
                                        progress=lambda a, b: bar.update(a / b))
     bar.close()
     t_solve = time.perf_counter() - t0 - t_rec
@@ -160,6 +161,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     rep = {**meta, "paths_file": str(out), "findings": findings, "gates": gates,
            "condition": {"frequency_hz": freq, "cond": cond},
            "recorder_lost_blocks": lost, "measure_s": t_rec, "solve_s": t_solve,
+           "solver": solver,
            "strict": strict}
     _print_summary(log, q, gates, findings, cond, freq, xruns)
     bad = bool(gates["failures"] or findings or lost)
