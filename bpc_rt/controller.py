@@ -593,9 +593,17 @@ class FxlmsController:
             self._a[k][:] = 0
 
     def warm_up(self):
-        """Compile the kernel this controller uses (no effect on its state)."""
-        warm_up(dtypes=(self.dtype.name,), variants=(self.variant,),
-                parallel=(self.parallel,))
+        """Compile the kernel this controller uses (no effect on its state).
+
+        Loading from numba's cache takes a fraction of a second; a compile
+        (the first run after an install or an edit) tens of seconds, said on
+        stderr once it has taken a second.
+        """
+        from .progress import SlowNotice
+        with SlowNotice("compiling the FXLMS kernels (first run after an install or an edit; "
+                        "cached for the next runs)", after_s=2.0):
+            warm_up(dtypes=(self.dtype.name,), variants=(self.variant,),
+                    parallel=(self.parallel,))
 
     def _block_arg(self, a, rows, name, stage):
         if not isinstance(a, np.ndarray):

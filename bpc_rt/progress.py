@@ -42,3 +42,45 @@ class Progress:
         if self.enabled and self.tty:
             self.stream.write("\n")
             self.stream.flush()
+
+
+class SlowNotice:
+    """A with-block that says what it is doing if it takes longer than ``after_s``.
+
+    For work that is usually quick but sometimes long with nothing to count,
+    e.g. loading compiled kernels from numba's cache (fast) or compiling them
+    (the first run after an install or an edit: tens of seconds): a line when
+    ``after_s`` has passed, one every ``every_s`` after, and the time taken at
+    the end, so that a cold start is never silent.  Nothing is printed when the
+    block finishes within ``after_s``.
+    """
+
+    def __init__(self, label: str, *, after_s: float = 1.0, every_s: float = 5.0,
+                 stream=None):
+        import threading
+        self.label, self.after_s, self.every_s = label, after_s, every_s
+        self.stream = stream or sys.stderr
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self.spoke = False
+
+    def _run(self):
+        t0 = time.monotonic()
+        wait = self.after_s
+        while not self._done.wait(wait):
+            self.spoke = True
+            self.stream.write(f"{self.label} ({time.monotonic() - t0:.0f} s so far)\n")
+            self.stream.flush()
+            wait = self.every_s
+
+    def __enter__(self):
+        self._t0 = time.monotonic()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._done.set()
+        self._thread.join()
+        if self.spoke:
+            self.stream.write(f"{self.label}: done in {time.monotonic() - self._t0:.1f} s\n")
+            self.stream.flush()

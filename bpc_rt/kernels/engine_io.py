@@ -165,9 +165,18 @@ def io_play_record(indata, outdata, table, counters, src_out, rec_in, rec):
     counters[C_BLOCKS] += 1
 
 
+_fxlms_block = None  # the FXLMS kernel, set by _make_control_block
+
+
 def _make_control_block():
+    global _fxlms_block
     # imported here: the kernels package's set-up runs before this module is imported
-    from .fxlms import fxlms_block
+    from .fxlms import SOURCE_STAMP, fxlms_block
+    # a global, not a closure cell: numba hashes the cells into the cache key, and a
+    # dispatcher pickles differently in every process (the cache never hit); the
+    # stamp recompiles control_block when fxlms.py changes (issue 14)
+    _fxlms_block = fxlms_block
+    stamp = SOURCE_STAMP
 
     @njit(cache=True, nogil=True)
     def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
@@ -181,10 +190,12 @@ def _make_control_block():
         io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table, sig,
               freq_norm, level)
         active = counters[C_ADAPT]
+        if stamp < 0:  # never: keeps the stamp in the cache key
+            return
         if active:
-            fxlms_block(x, e, y, *kargs)
+            _fxlms_block(x, e, y, *kargs)
         else:
-            fxlms_block(x, e0, y, *kargs)
+            _fxlms_block(x, e0, y, *kargs)
         io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, active)
 
     return control_block

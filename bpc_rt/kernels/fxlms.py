@@ -71,7 +71,9 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
   int64: ``L, normalised, block_variant, H0, Ip``.
 """
 
+import hashlib
 import platform
+from pathlib import Path
 
 from llvmlite import ir
 from numba import njit, types, uint64
@@ -711,3 +713,21 @@ def worker_loop(wk, ctrl, spins, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb
                  srcs, mics, order, par, ipar)
         _store_release(ctrl, done, seq)
         last = seq
+
+
+def _source_stamp() -> int:
+    """A 62-bit hash of this module's and ``_simd``'s source.
+
+    For jitted callers in other modules (``engine_io.control_block``): numba's
+    cache keys a function on its own file only, so a caller that closes over
+    this stamp is recompiled when these kernels change and loaded from the
+    cache otherwise (closing over the dispatcher itself missed the cache on
+    every run: its pickle differs between processes).
+    """
+    h = hashlib.sha256()
+    for f in (Path(__file__), Path(__file__).with_name("_simd.py")):
+        h.update(f.read_bytes())
+    return int(h.hexdigest()[:15], 16)
+
+
+SOURCE_STAMP = _source_stamp()

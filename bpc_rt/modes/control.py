@@ -19,6 +19,7 @@ from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
 from ..kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
+from ..progress import SlowNotice
 from ..signals import make_primary
 from ..store import atomic_write_json
 from .engine import (C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, RingReader,
@@ -130,7 +131,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
                     ring_seconds=4.0, max_blocks=n_total + 16)
     t_warm = time.perf_counter()
     ctl.warm_up()
-    engine.warm_up()
+    with SlowNotice("compiling the control callback (first run after an install or an edit)",
+                    after_s=2.0):
+        engine.warm_up()
     warm_s = time.perf_counter() - t_warm
     be = backend or make_backend(cfg, geo, plan, primary)
     names = list(plan.interior_names)
