@@ -10,7 +10,8 @@ block 32, broadband primary): ``full`` (one group, full coupling) and
 card per simulated second (the loop only: warm-up and the report excluded,
 from the report's ``wall_s``), ``kernel_s_per_s`` the same controller's
 ``process`` alone on the same number of blocks of random data (the loop's
-floor), ``callback_s_per_s`` the engine callback's own time (the report's
+floor; ``(median)`` from its median block, less sensitive to a loaded
+machine), ``callback_s_per_s`` the engine callback's own time (the report's
 median callback time per block period), and ``loop/kernel`` the ratio: the
 rest (plant, Python per block) is ``loop/kernel - 1`` of the kernel.
 Medians over the runs; the machine is shared, so compare ratios of the same run.
@@ -62,12 +63,16 @@ def kernel_only(cfg, n_blocks: int) -> float:
     y = np.zeros((ctl.n_sources, B), ctl.dtype)
     xs = [np.ascontiguousarray(x[:, k * B:(k + 1) * B]) for k in range(64)]
     es = [np.ascontiguousarray(e[:, k * B:(k + 1) * B]) for k in range(64)]
-    t0 = time.perf_counter()
+    per = np.empty(n_blocks)
+    clock = time.perf_counter
+    t0 = clock()
     for k in range(n_blocks):
+        t1 = clock()
         ctl.process(xs[k % 64], es[k % 64], out=y)
-    t = time.perf_counter() - t0
+        per[k] = clock() - t1
+    t = clock() - t0
     ctl.close()
-    return t
+    return t, float(np.median(per))
 
 
 def run_one(name: str, seconds: float) -> dict:
@@ -75,9 +80,10 @@ def run_one(name: str, seconds: float) -> dict:
     cfg = make_cfg(name, seconds)
     rep = run_control(cfg, out=lambda s: None).report
     n_blocks = int(round(rep["duration_s"] * cfg.fs / cfg.audio.block))
-    k = kernel_only(cfg, n_blocks)
+    k, k_med = kernel_only(cfg, n_blocks)
     return {"loop_s_per_s": rep["wall_s"] / rep["duration_s"],
             "kernel_s_per_s": k / rep["duration_s"],
+            "kernel_median_s_per_s": k_med / (rep["block_period_ms"] * 1e-3),
             "callback_s_per_s": rep["callback_ms"]["median"] / rep["block_period_ms"],
             "loop/kernel": rep["wall_s"] / k}
 
@@ -89,13 +95,14 @@ def main(argv=None) -> int:
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     res = {}
-    print(f"{'scenario':9s} {'loop s/s':>9s} {'kernel s/s':>10s} {'callback s/s':>12s} "
-          f"{'loop/kernel':>11s}")
+    print(f"{'scenario':9s} {'loop s/s':>9s} {'kernel s/s':>10s} {'(median)':>9s} "
+          f"{'callback s/s':>12s} {'loop/kernel':>11s}")
     for name in SCENARIOS:
         runs = [run_one(name, a.seconds) for _ in range(a.runs)]
         med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
         res[name] = {"runs": runs, "median": med}
         print(f"{name:9s} {med['loop_s_per_s']:9.4f} {med['kernel_s_per_s']:10.4f} "
+              f"{med['kernel_median_s_per_s']:9.4f} "
               f"{med['callback_s_per_s']:12.4f} {med['loop/kernel']:11.2f}", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
