@@ -376,9 +376,18 @@ def io_play_record(indata, outdata, table, counters, src_out, rec_in, rec):
     counters[C_BLOCKS] += 1
 
 
+_fxlms_block = None  # the FXLMS kernel, set by _make_control_block
+
+
 def _make_control_block():
+    global _fxlms_block
     # imported here: the kernels package's set-up runs before this module is imported
-    from .fxlms import fxlms_block
+    from .fxlms import SOURCE_STAMP, fxlms_block
+    # a global, not a closure cell: numba hashes the cells into the cache key, and a
+    # dispatcher pickles differently in every process (the cache never hit); the
+    # stamp recompiles control_block when fxlms.py changes (issue 14)
+    _fxlms_block = fxlms_block
+    stamp = SOURCE_STAMP
 
     @njit(cache=True, nogil=True)
     def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
@@ -404,10 +413,12 @@ def _make_control_block():
         if not tripped and counters[C_TRIP] != 0:
             counters[C_TRIP] = 0            # the main thread acknowledged
         adapt = counters[C_ADAPT] != 0 and not tripped
+        if stamp < 0:  # never: keeps the stamp in the cache key
+            return
         if adapt:
-            fxlms_block(x, e, y, *kargs)
+            _fxlms_block(x, e, y, *kargs)
         else:
-            fxlms_block(x, e0, y, *kargs)
+            _fxlms_block(x, e0, y, *kargs)
         clipped = io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
                          counters[C_ADAPT], ysq, srcclip, detp[P_TRIP_STEP])
         detect_block(counters, indata.shape[0], bad_in, clipped, x, det, detp, emic, offmic,

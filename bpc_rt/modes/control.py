@@ -22,6 +22,7 @@ from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
 from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER, D_RATIO_L, P_OFF_RATIO
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
+from ..progress import SlowNotice
 from ..signals import make_primary
 from ..service.state import array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
@@ -159,7 +160,9 @@ class ControlRun:
                              play_primary=target is None)
         t_warm = time.perf_counter()
         self.ctl.warm_up()
-        self.engine.warm_up()
+        with SlowNotice("compiling the control callback (first run after an install or an "
+                        "edit)", after_s=2.0):
+            self.engine.warm_up()
         self.warm_s = time.perf_counter() - t_warm
         self.warm_from = None
         if warm is not None:

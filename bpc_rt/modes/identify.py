@@ -88,7 +88,8 @@ class IdentifyRun:
         self.engine.warm_up()
         self.y = np.zeros((plan.n_mics, self.total_blocks * B))
         self.ring = RingReader(self.engine.rec, self.engine.blocks_done)
-        self.bar = Progress("identify: measuring", self.total_blocks * B / plan.fs, " s")
+        self.bar = Progress("identify: measuring", self.total_blocks * B / plan.fs, " s",
+                            eta=True)
         self.k = 0
 
     def next_event(self, k):
@@ -169,9 +170,10 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     s0, s1 = exc.silence
     skip = min(s1 - s0 - 1, 4 * plan.block + I)  # let the card settle
     bg = np.mean(y[:, s0 + skip:s1] ** 2, axis=1)
-    bar = Progress("identify: solving", 1.0)
+    bar = Progress("identify: solving", 1.0, eta=True)
+    solver: list = []
     g, per_rep, residual, power = solve_paths(exc.table, y, exc.segments, I, plan.n_sources,
-                                       reg=icfg.regularisation,
+                                       reg=icfg.regularisation, info=solver,
                                        progress=lambda a, b: bar.update(a / b))
     bar.close()
     t_solve = time.perf_counter() - t0 - t_rec
@@ -216,6 +218,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
            "condition": {"frequency_hz": freq, "cond": cond},
            "grouping_margin": margin_rep,
            "recorder_lost_blocks": lost, "measure_s": t_rec, "solve_s": t_solve,
+           "solver": solver,
            "strict": strict}
     _print_summary(log, q, gates, findings, cond, freq, xruns)
     log(margin_line)
