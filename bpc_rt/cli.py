@@ -106,10 +106,17 @@ def _cmd_run(args) -> int:
     if src != "from-plant" and not Path(src).is_file():
         raise PathModelError(f"control.paths: no secondary-path file {src}; run "
                              f"identification first (mode: identify, identify.out: {src})")
+    kw = dict(report=args.report, state_dir=args.state_dir,
+              warm_start=True if args.warm_start else None, config_path=path, force=args.force)
+    if cfg.mode == "reproduce":
+        from .modes.reproduce import run_reproduce
+        if not cfg.reproduce.target:
+            raise PathModelError("reproduce.target: mode reproduce needs a target file "
+                                 "(bpc-rt target makes one)")
+        run_reproduce(cfg, target=cfg.reproduce.target, **kw)
+        return 0
     from .modes.control import run_control
-    run_control(cfg, report=args.report, state_dir=args.state_dir,
-                warm_start=True if args.warm_start else None, config_path=path,
-                force=args.force)
+    run_control(cfg, **kw)
     return 0
 
 
@@ -143,6 +150,42 @@ def _cmd_status(args) -> int:
 def _cmd_groups(args) -> int:
     from .modes import groups
     return (groups.cmd_check if args.groups_command == "check" else groups.cmd_suggest)(args)
+
+
+def _cmd_reproduce(args) -> int:
+    from .config import load_config
+    from .modes.reproduce import run_reproduce
+    path = Path(args.config) if args.config else _default_config()
+    cfg = load_config(path)
+    target = args.target or cfg.reproduce.target
+    if not target:
+        from .errors import ConfigError
+        raise ConfigError(["--target: which target file? (or reproduce.target in the "
+                           "config; make one with bpc-rt target)"])
+    run_reproduce(cfg, target=target, paths=args.paths, duration=_duration_arg(args.duration),
+                  report=args.report, state_dir=args.state_dir,
+                  warm_start=True if args.warm_start else None,
+                  config_path=path if args.config else None, force=args.force)
+    return 0
+
+
+def _cmd_target(args) -> int:
+    from .config import load_config
+    from .geometry import build_geometry
+    from .target import synthesise, write_target
+    path = Path(args.config) if args.config else _default_config()
+    cfg = load_config(path)
+    geo = build_geometry(cfg.geometry)
+    t = synthesise(cfg, geo, kind=args.kind, frequency=args.frequency,
+                   direction=args.direction, position=args.position, level=args.level,
+                   band=tuple(args.band) if args.band else None, duration_ms=args.duration_ms,
+                   seconds=args.seconds, latency_samples=args.latency_samples)
+    for p in write_target(args.out, t):
+        print(f"wrote {p}")
+    print(f"target: {t.meta['description']}; {t.mics.shape[0]} mics"
+          + (f" + {t.interior.shape[0]} interior" if t.interior is not None else "")
+          + f", {t.reference.shape[0] / t.fs:g} s at {t.fs:g} Hz (looped)")
+    return 0
 
 
 def _cmd_devices(args) -> int:
@@ -206,8 +249,39 @@ def build_parser() -> argparse.ArgumentParser:
                          "band (it will diverge)")
     pk.set_defaults(func=_cmd_control)
 
-    pr = sub.add_parser("run", help="run the mode the config names (mode: identify | control); "
-                                    "the service's ExecStart")
+    pp = sub.add_parser("reproduce", help="drive the boundary pressure to a target (soundfield "
+                                          "reproduction)")
+    pp.add_argument("--config", help="YAML configuration (default: the embedded loopback)")
+    pp.add_argument("--target", help="target file (.wav/.flac with its .json sidecar; "
+                                     "overrides reproduce.target)")
+    pp.add_argument("--paths", help="secondary-path file (overrides control.paths)")
+    pp.add_argument("--duration", type=float, help="seconds; 0: until SIGTERM/SIGINT")
+    pp.add_argument("--report", help="write the report JSON here")
+    pp.add_argument("--force", action="store_true",
+                    help="run a grouping whose convergence margin is negative")
+    _service_args(pp)
+    pp.set_defaults(func=_cmd_reproduce)
+
+    pg2 = sub.add_parser("target", help="synthesise a reproduction target for the geometry")
+    pg2.add_argument("--config", help="YAML configuration (default: the embedded loopback)")
+    pg2.add_argument("--kind", required=True, choices=["plane-wave", "point-source", "n-wave"])
+    pg2.add_argument("--frequency", type=float, help="Hz: a tone (else band noise)")
+    pg2.add_argument("--direction", type=float, nargs=2, metavar=("AZ", "EL"),
+                     help="where a plane wave comes from, degrees (default: the primary's)")
+    pg2.add_argument("--position", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                     help="point source position, m (default: the primary's)")
+    pg2.add_argument("--level", type=float, default=0.1,
+                     help="peak (tone, N-wave) or rms (noise) at the centre")
+    pg2.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"), help="Hz")
+    pg2.add_argument("--duration-ms", type=float, default=100.0, help="N-wave length, ms")
+    pg2.add_argument("--seconds", type=float, help="length of the (looped) table, s")
+    pg2.add_argument("--latency-samples", type=float,
+                     help="the card's loop delay in the target (default: the loopback's)")
+    pg2.add_argument("--out", required=True, help="target file (.wav or .flac)")
+    pg2.set_defaults(func=_cmd_target)
+
+    pr = sub.add_parser("run", help="run the mode the config names (mode: identify | control "
+                                    "| reproduce); the service's ExecStart")
     pr.add_argument("--config", required=True, help="YAML configuration")
     pr.add_argument("--report", help="write the report JSON here")
     pr.add_argument("--force", action="store_true",

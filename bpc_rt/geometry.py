@@ -218,6 +218,11 @@ class Geometry:
     interior_names : tuple of str
     groups : tuple of ((mics,), (sources,)) tuples of int
     sphere_radius : float
+    mic_weights : (M,) ndarray
+        Weight of each error point in the cost (1 for boundary mics).
+    n_physical : int
+        Error mics that are error mics only (the boundary, and a second layer);
+        the rest of ``mics`` are interior mics with a weight, also in ``interior``.
     """
     mics: np.ndarray
     sources: np.ndarray
@@ -227,6 +232,9 @@ class Geometry:
     interior_names: tuple
     groups: tuple
     sphere_radius: float
+    mic_weights: np.ndarray | None = None
+    n_physical: int | None = None
+    weighted_interior: tuple = ()
 
     @property
     def n_mics(self) -> int:
@@ -254,6 +262,9 @@ def build_geometry(gcfg) -> Geometry:
     else:
         mics = fibonacci_sphere(gcfg.n_mics, r)
     sources = homothetic(mics, gcfg.source_radius)
+    n_src = len(sources)
+    if getattr(gcfg, "double_layer", None) is not None:
+        mics = np.concatenate([mics, homothetic(mics, gcfg.double_layer.radius)])
     p = gcfg.primary
     if p.position is not None:
         primary = np.asarray(p.position, dtype=np.float64)[None, :]
@@ -262,9 +273,16 @@ def build_geometry(gcfg) -> Geometry:
     interior = np.array([spherical_to_cartesian(m.radius_fraction * r, m.azimuth_deg,
                                                 m.elevation_deg) for m in gcfg.interior_mics])
     interior = interior.reshape(-1, 3)
+    n_phys = len(mics)
+    w_int = np.array([getattr(m, "weight", 0.0) for m in gcfg.interior_mics])
+    weights = np.ones(n_phys)
+    if (w_int > 0).any():        # weighted interior mics are error points too
+        mics = np.concatenate([mics, interior[w_int > 0]])
+        weights = np.concatenate([weights, w_int[w_int > 0]])
     return Geometry(mics=mics, sources=sources, primary=primary,
                     observation=observation_mesh(r, gcfg.observation_points),
                     interior=interior,
                     interior_names=tuple(m.name for m in gcfg.interior_mics),
-                    groups=groups_from_config(gcfg.groups, len(mics), len(sources)),
-                    sphere_radius=r)
+                    groups=groups_from_config(gcfg.groups, len(mics), n_src),
+                    sphere_radius=r, mic_weights=weights, n_physical=n_phys,
+                    weighted_interior=tuple(int(i) for i in np.flatnonzero(w_int > 0)))

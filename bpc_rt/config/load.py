@@ -43,10 +43,12 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
         n = g.n_mics
         seen_m: dict[int, int] = {}
         seen_s: dict[int, int] = {}
+        n_err_all = (g.n_mics * (2 if g.double_layer is not None else 1)
+                     + sum(1 for m in g.interior_mics if m.weight > 0))
         for gi, grp in enumerate(g.groups):
             for kind, idx, seen in (("mics", grp.mics, seen_m), ("sources", grp.sources, seen_s)):
                 for v in idx:
-                    if v >= n:
+                    if v >= (n_err_all if kind == "mics" else n):
                         errors.append(f"geometry.groups[{gi}].{kind}: channel {v + 1} does not "
                                       f"exist (there are {n})")
                     elif v in seen:
@@ -72,9 +74,17 @@ def _audio_checks(cfg: Config, errors: list[str]) -> None:
     g, a, sig, ctl = cfg.geometry, cfg.audio, cfg.signal, cfg.control
     n_int = len(g.interior_mics)
     ins, outs = a.inputs, a.outputs
-    if ins.error_mics and len(ins.error_mics) != g.n_mics:
+    n_err = g.n_mics * (2 if g.double_layer is not None else 1)
+    if ins.error_mics and len(ins.error_mics) != n_err:
         errors.append(f"audio.inputs.error_mics: {len(ins.error_mics)} channels for "
-                      f"geometry.n_mics = {g.n_mics} mics")
+                      f"{n_err} error mics (geometry.n_mics = {g.n_mics}"
+                      + (", twice with geometry.double_layer)" if g.double_layer else ")"))
+    if any(m.weight > 0 for m in g.interior_mics) and ins.error_mics and \
+            not ins.interior_mics:
+        errors.append("geometry.interior_mics: a mic with a weight is an error mic too: give "
+                      "its channel in audio.inputs.interior_mics")
+    if g.double_layer is not None and g.double_layer.radius == g.sphere_radius:
+        errors.append("geometry.double_layer.radius: must differ from geometry.sphere_radius")
     if ins.interior_mics and len(ins.interior_mics) != n_int:
         errors.append(f"audio.inputs.interior_mics: {len(ins.interior_mics)} channels for "
                       f"{n_int} geometry.interior_mics")

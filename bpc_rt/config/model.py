@@ -72,11 +72,21 @@ class PrimaryConfig:
 
 @dataclass(frozen=True)
 class InteriorMicConfig:
-    """A measurement microphone inside the sphere (not used for control)."""
+    """A microphone inside the sphere: observation only (weight 0), or also an error mic
+    with this weight in the cost (a remedy for the interior Dirichlet resonances)."""
     name: str = spec()
     radius_fraction: float = spec(0.0, range=(0.0, 1.0), doc="distance from centre / radius")
     azimuth_deg: float = spec(0.0, range=(-360.0, 360.0))
     elevation_deg: float = spec(0.0, range=(-90.0, 90.0))
+    weight: float = spec(0.0, range=(0.0, 100.0),
+                         doc="its weight in the cost; 0: observation only")
+
+
+@dataclass(frozen=True)
+class DoubleLayerConfig:
+    """A second, concentric layer of boundary mics: pressure and its normal derivative
+    both controlled, which makes the interior problem unique (no Dirichlet resonance)."""
+    radius: float = spec(gt=0.0, doc="radius of the second layer, m")
 
 
 @dataclass(frozen=True)
@@ -107,6 +117,8 @@ class GeometryConfig:
     interior_mics: tuple[InteriorMicConfig, ...] = spec(_DEFAULT_INTERIOR)
     groups: tuple[GroupConfig, ...] | None = spec(
         None, doc="block-diagonal groups; null = one group of everything")
+    double_layer: DoubleLayerConfig | None = spec(
+        None, doc="a second layer of n_mics error mics at this radius (mics n_mics+1..2 n_mics)")
 
 
 @dataclass(frozen=True)
@@ -354,10 +366,18 @@ class ServiceConfig:
 
 
 @dataclass(frozen=True)
+class ReproduceConfig:
+    """Soundfield reproduction: the target the boundary pressure is driven to."""
+    target: str | None = spec(None, doc="target file (.wav/.flac + .json sidecar; the CLI's "
+                                        "--target)")
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole bpc-rt configuration file."""
-    mode: Literal["identify", "control"] = spec(
-        "control", doc="what `bpc-rt run` does: identify the paths, or control")
+    mode: Literal["identify", "control", "reproduce"] = spec(
+        "control", doc="what `bpc-rt run` does: identify the paths, control (noise "
+                       "cancellation), or reproduce a target")
     fs: float = spec(2048.0, range=(1.0, 384000.0), doc="sampling rate, Hz")
     geometry: GeometryConfig = spec(GeometryConfig())
     acoustics: AcousticsConfig = spec(AcousticsConfig())
@@ -368,3 +388,4 @@ class Config:
     control: ControlConfig = spec(ControlConfig())
     identify: IdentifyConfig = spec(IdentifyConfig())
     service: ServiceConfig = spec(ServiceConfig())
+    reproduce: ReproduceConfig = spec(ReproduceConfig())

@@ -146,7 +146,12 @@ class ControlRun:
         require_convergent(cfg, self.g_hat, plan, primary,
                            duration=np.inf if forever else duration, force=force, out=log)
         self.paths_sha256 = _model_checksum(cfg, paths, self.g_hat)
-        self.ctl = build_controller(cfg, self.g_hat, plan, primary.power)
+        _warn_dirichlet(cfg, geo, primary, plan.fs, log)
+        w = geo.mic_weights if geo.mic_weights is not None else np.ones(plan.n_mics)
+        gain = np.sqrt(w[:plan.n_mics])
+        # weighted error mics: rows of the model and of the error scaled by sqrt(weight)
+        g_ctl = self.g_hat if np.all(gain == 1.0) else self.g_hat * gain[:, None, None]
+        self.ctl = build_controller(cfg, g_ctl, plan, primary.power)
         fs, B = plan.fs, plan.block
         self.fs, self.B = fs, B
         self.per_s = max(1, int(round(fs / B)))
@@ -157,7 +162,7 @@ class ControlRun:
         self.engine = Engine(plan, self.ctl, primary, output_limit=c.output_limit,
                              ring_seconds=4.0,
                              target=None if target is None else target.pressure,
-                             play_primary=target is None)
+                             play_primary=target is None, error_gain=gain)
         t_warm = time.perf_counter()
         self.ctl.warm_up()
         with SlowNotice("compiling the control callback (first run after an install or an "
@@ -424,6 +429,32 @@ def _replace_control(cfg, new_c, names):
     import dataclasses
     c = dataclasses.replace(cfg.control, **{n: getattr(new_c, n) for n in names})
     return dataclasses.replace(cfg, control=c)
+
+
+def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:
+    """Say so when the signal's band holds a Dirichlet eigenfrequency of this geometry."""
+    from ..acoustics import sphere_eigenfrequencies
+    from ..acoustics.margin import band_of_signal
+    if cfg.geometry.double_layer is not None:
+        return                       # the second layer makes the interior problem unique
+    freqs, label = band_of_signal(primary, fs)
+    c = cfg.acoustics.speed_of_sound
+    eig = sphere_eigenfrequencies(geo.sphere_radius, c, float(np.max(freqs)) * 1.05)
+    lo, hi = float(np.min(freqs)), float(np.max(freqs))
+    tol = 0.03 if primary.is_tone else 0.0
+    hit = [f for f in eig if lo * (1 - tol) <= f <= hi * (1 + tol)]
+    if not hit:
+        return
+    shown = ", ".join(f"{f:.1f}" for f in hit[:4]) + (" ..." if len(hit) > 4 else "")
+    have = [m.name for m in cfg.geometry.interior_mics if m.weight > 0]
+    remedies = ["a second layer of error mics (geometry.double_layer: {radius: R})"]
+    if not have:
+        remedies.insert(0, "an interior error mic (geometry.interior_mics[*].weight > 0)")
+    log(f"WARNING: {label} holds the interior Dirichlet eigenfrequencies {shown} Hz of this "
+        f"geometry (r = {geo.sphere_radius:g} m, c = {c:g} m/s): there the field inside the "
+        f"sphere is not controlled by the boundary and can grow. Remedies: "
+        + "; ".join(remedies) + (f" (weighted interior mics here: {', '.join(have)})"
+                                 if have else ""))
 
 
 def _model_checksum(cfg, paths_arg, g_hat) -> str:

@@ -86,11 +86,14 @@ def make_plan(cfg, geo: Geometry) -> Plan:
     interior mics; outputs 1..J = sources, J+1 = primary.
     """
     a = cfg.audio
-    M, J, Q = geo.n_mics, geo.n_sources, len(geo.interior)
+    J, Q = geo.n_sources, len(geo.interior)
+    M = geo.n_physical if geo.n_physical is not None else geo.n_mics
     ins, outs = a.inputs, a.outputs
     ref = ins.reference if ins.reference is not None else (0 if not ins.error_mics else -1)
     mic = ins.error_mics or tuple(range(1, M + 1))
     inner = ins.interior_mics or (tuple(range(M + 1, M + 1 + Q)) if not ins.error_mics else ())
+    # interior mics with a weight in the cost are error mics too, read on their own channel
+    mic = tuple(mic) + tuple(inner[i] for i in geo.weighted_interior if i < len(inner))
     src = outs.sources or tuple(range(J))
     pri = outs.primary if outs.primary is not None else (J if not outs.sources else -1)
     used_in = [ref, *mic, *inner]

@@ -104,13 +104,18 @@ def run_freq_study(cfg, *, beta=None, fmin=None, fmax=None, fstep=None,
     a_mic = np.empty(n)
     a_named = np.empty((len(geo.interior), n))
     show = progress and sys.stderr.isatty()
+    w = geo.mic_weights if geo.mic_weights is not None else np.ones(geo.n_mics)
+    sw = np.sqrt(w)
+    n_phys = geo.n_physical or geo.n_mics
     for start in range(0, n, _CHUNK):
         f = freqs[start:start + _CHUNK]
         G = transfer_matrix(geo.mics, geo.sources, f, c)
         p0 = transfer_matrix(geo.mics, geo.primary, f, c).sum(-1)
-        u = optimal_command(G, p0, beta)
+        # each error point weighs in the cost by its weight (remedies: weighted
+        # interior mics; a second layer of mics is weight 1)
+        u = optimal_command(G * sw[None, :, None], p0 * sw[None, :], beta)
         sl = slice(start, start + len(f))
-        a_mic[sl] = mean_attenuation_db(p0, total_pressure(p0, G, u))
+        a_mic[sl] = mean_attenuation_db(p0[:, :n_phys], total_pressure(p0, G, u)[:, :n_phys])
         for pts, out in ((geo.observation, None), (geo.interior, a_named)):
             if len(pts) == 0:
                 continue
