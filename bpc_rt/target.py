@@ -218,19 +218,33 @@ def write_target(path, t: Target) -> list:
     """Write the target as 32-bit float WAV or FLAC (by suffix) plus its sidecar."""
     import soundfile as sf
 
-    from .store import atomic_write_json, atomic_writer
+    from .store import atomic_write_json
     p = Path(path)
     fmt = {".wav": "WAV", ".flac": "FLAC"}.get(p.suffix.lower())
     if fmt is None:
         raise TargetError(f"--out: {p} must end in .wav or .flac")
     data = np.concatenate([t.reference[None, :], t.pressure], axis=0).T
     peak = float(np.abs(data).max())
+    if fmt == "FLAC" and data.shape[1] > 8:
+        raise TargetError(f"--out: FLAC holds at most 8 channels; this target has "
+                          f"{data.shape[1]} (1 reference + {t.pressure.shape[0]} mics): "
+                          f"write .wav")
     if fmt == "FLAC" and peak > 1.0:
         raise TargetError(f"--out: FLAC holds samples within full scale; the target's peak "
                           f"is {peak:.3g} (lower --level, or write .wav)")
     subtype = "FLOAT" if fmt == "WAV" else "PCM_24"
-    with atomic_writer(p, "wb") as f:
-        sf.write(f, data.astype(np.float32), int(round(t.fs)), subtype=subtype, format=fmt)
+    # libsndfile writes by name (it seeks into its header): a temporary name beside the
+    # target, then a rename, so the file is whole or absent
+    import os
+    tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp{p.suffix}")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        sf.write(str(tmp), data.astype(np.float32), int(round(t.fs)), subtype=subtype,
+                 format=fmt)
+        os.replace(tmp, p)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
     atomic_write_json(sidecar(p), t.meta)
     return [str(p), str(sidecar(p))]
 
