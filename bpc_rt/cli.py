@@ -43,6 +43,22 @@ def _cmd_simulate_freq(args) -> int:
     return 0
 
 
+def _cmd_simulate_time(args) -> int:
+    from .config import load_config
+    from .modes.simulate_time import run_time_study, time_summary, write_time_outputs
+    cfg = load_config(args.config)
+    res = run_time_study(cfg, args.signal, fmin=args.fmin, fmax=args.fmax, fstep=args.fstep,
+                         workers=args.workers, dask=args.dask, progress=True)
+    paths = write_time_outputs(res, args.out)
+    print(time_summary(res))
+    for p in paths.values():
+        print(f"wrote {p}")
+    if "png" not in paths:
+        print("no plot: matplotlib is not installed (pip install 'bpc-rt[plot]')",
+              file=sys.stderr)
+    return 0
+
+
 def _default_config() -> Path:
     return PACKAGE_CONFIGS / "loopback.yaml"
 
@@ -108,6 +124,18 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--fstep", type=float, help="Hz")
     pf.add_argument("--out", required=True, help="output folder for freq.json and freq.png")
     pf.set_defaults(func=_cmd_simulate_freq)
+    pt = ssub.add_parser("time", help="time-domain FXLMS on the loopback engine (paper 3.3)")
+    pt.add_argument("--config", required=True, help="YAML configuration")
+    pt.add_argument("--signal", choices=("tone", "noise"), required=True,
+                    help="tone: a sweep of tones; noise: one broadband run")
+    pt.add_argument("--fmin", type=float, help="Hz (overrides simulate.time.fmin)")
+    pt.add_argument("--fmax", type=float, help="Hz")
+    pt.add_argument("--fstep", type=float, help="Hz")
+    pt.add_argument("--workers", type=int, help="local processes (default: every core)")
+    pt.add_argument("--dask", metavar="ADDRESS",
+                    help="run the sweep on a Dask cluster (scheduler address, or 'local')")
+    pt.add_argument("--out", required=True, help="output folder for time.json and time.png")
+    pt.set_defaults(func=_cmd_simulate_time)
 
     pk = sub.add_parser("control", help="run the FXLMS control loop (default: the loopback "
                                          "simulation, configs/loopback.yaml)")

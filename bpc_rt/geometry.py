@@ -245,15 +245,28 @@ def groups_from_config(groups_cfg, n_mics: int, n_sources: int) -> tuple:
 
 
 def build_geometry(gcfg) -> Geometry:
-    """The Geometry of a validated ``GeometryConfig``."""
+    """The Geometry of a validated ``GeometryConfig``.
+
+    With ``positions_file``, what the file gives (mics, sources, interior
+    mics) replaces the formula; sources it does not give are the homothetic
+    images of its mics. The file is checked (:mod:`bpc_rt.positions`).
+    """
     r = gcfg.sphere_radius
-    if gcfg.mic_layout == "paper":
+    measured = {}
+    if getattr(gcfg, "positions_file", None):
+        from .positions import read_positions
+        measured = read_positions(gcfg)
+    if "mics" in measured:
+        mics = measured["mics"]
+    elif gcfg.mic_layout == "paper":
         mics = paper_mic_layout(r)
     elif gcfg.mic_layout == "rings":
         mics = ring_sphere(gcfg.n_mics, r, gcfg.n_rings)
     else:
         mics = fibonacci_sphere(gcfg.n_mics, r)
-    sources = homothetic(mics, gcfg.source_radius)
+    sources = measured.get("sources")
+    if sources is None:
+        sources = homothetic(mics, gcfg.source_radius)
     p = gcfg.primary
     if p.position is not None:
         primary = np.asarray(p.position, dtype=np.float64)[None, :]
@@ -262,6 +275,8 @@ def build_geometry(gcfg) -> Geometry:
     interior = np.array([spherical_to_cartesian(m.radius_fraction * r, m.azimuth_deg,
                                                 m.elevation_deg) for m in gcfg.interior_mics])
     interior = interior.reshape(-1, 3)
+    if "interior" in measured:
+        interior = measured["interior"]
     return Geometry(mics=mics, sources=sources, primary=primary,
                     observation=observation_mesh(r, gcfg.observation_points),
                     interior=interior,

@@ -107,6 +107,10 @@ class GeometryConfig:
     interior_mics: tuple[InteriorMicConfig, ...] = spec(_DEFAULT_INTERIOR)
     groups: tuple[GroupConfig, ...] | None = spec(
         None, doc="block-diagonal groups; null = one group of everything")
+    positions_file: str | None = spec(
+        None, doc="measured positions (CSV or YAML): mics, sources and interior mics; "
+                  "what it gives replaces the formula (see bpc_rt/geometry.py)")
+    positions_units: Literal["m", "cm", "mm"] = spec("m", doc="units of positions_file")
 
 
 @dataclass(frozen=True)
@@ -127,8 +131,37 @@ class FreqStudyConfig:
 
 
 @dataclass(frozen=True)
+class TimeStudyConfig:
+    """The paper's time-domain studies (section 3.3) on bpc-rt's own engine.
+
+    Tones and noise run on the controller of ``control`` (its step, leakage,
+    L and I); the noise study may set its own L, I and step (the paper: 90).
+    """
+    fmin: float = spec(200.0, gt=0.0, doc="first tone, Hz")
+    fmax: float = spec(1000.0, gt=0.0, doc="last tone, Hz")
+    fstep: float = spec(5.0, gt=0.0, doc="tone step, Hz")
+    converge_samples: int = spec(8192, range=(1, 1 << 26),
+                                 doc="per tone: samples of adaptation before the measure")
+    measure_samples: int = spec(1000, range=(16, 1 << 24),
+                                doc="per tone: the attenuation is averaged over these last "
+                                    "samples")
+    noise_converge_samples: int = spec(61440, range=(1, 1 << 28),
+                                       doc="noise: samples of adaptation")
+    noise_measure_samples: int = spec(16384, range=(256, 1 << 26),
+                                      doc="noise: samples of the off and on measures")
+    noise_band_hz: tuple[float, float] | None = spec(
+        None, doc="noise band, Hz; null: signal.band_hz")
+    noise_filter_taps: int | None = spec(None, range=(1, 1 << 16),
+                                         doc="L for noise; null: control.filter_taps")
+    noise_path_taps: int | None = spec(None, range=(1, 1 << 16),
+                                       doc="I for noise; null: control.path_taps")
+    noise_step: float | None = spec(None, gt=0.0, doc="alpha for noise; null: control.step")
+
+
+@dataclass(frozen=True)
 class SimulateConfig:
     freq: FreqStudyConfig = spec(FreqStudyConfig())
+    time: TimeStudyConfig = spec(TimeStudyConfig())
 
 
 def parse_channel(value, path: str, errors: list[str]):

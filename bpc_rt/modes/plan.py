@@ -85,6 +85,8 @@ def make_plan(cfg, geo: Geometry) -> Plan:
     Standard layout: inputs 1 = reference, 2..M+1 = error mics, then the
     interior mics; outputs 1..J = sources, J+1 = primary.
     """
+    from ..positions import check_counts
+    check_counts(cfg, geo)
     a = cfg.audio
     M, J, Q = geo.n_mics, geo.n_sources, len(geo.interior)
     ins, outs = a.inputs, a.outputs
