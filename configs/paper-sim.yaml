@@ -34,3 +34,38 @@ simulate:
     fmax: 1000
     fstep: 1
     beta: 0.9
+  # the time-domain studies (section 3.3) on the loopback card, one 30x30
+  # controller as in the paper; fs stays 2048 Hz (the paper ran 8192 Hz: there
+  # L = 10 taps span a quarter of a 200 Hz period and the tones below ~250 Hz
+  # need far longer to converge, see docs/reproduction.md)
+  time:
+    fmin: 200
+    fmax: 1000
+    fstep: 5
+    tone_groups: full
+    noise_groups: full
+    converge_samples: 16384
+    measure_samples: 1000
+    noise_band_hz: [0, 900]
+    noise_filter_taps: 90
+    noise_path_taps: 90
+    noise_step: 0.1
+    noise_converge_samples: 61440
+    noise_measure_samples: 16384
+
+audio:
+  backend: loopback
+  block: 32
+
+loopback:
+  latency_blocks: 1
+  converter_delay: 16
+  snr_db: null
+
+control:
+  paths: from-plant
+  path_taps: 200
+  filter_taps: 10
+  step: 0.06
+  leakage: 0.0001
+  normalized: true

@@ -156,6 +156,11 @@ class TimeStudyConfig:
     noise_path_taps: int | None = spec(None, range=(1, 1 << 16),
                                        doc="I for noise; null: control.path_taps")
     noise_step: float | None = spec(None, gt=0.0, doc="alpha for noise; null: control.step")
+    tone_groups: Literal["config", "full"] = spec(
+        "config", doc="tones: the groups of geometry.groups, or one full controller (the "
+                      "paper's pure-tone runs used a single 32x32 controller)")
+    noise_groups: Literal["config", "full"] = spec(
+        "config", doc="noise: the groups of geometry.groups, or one full controller")
 
 
 @dataclass(frozen=True)

@@ -55,9 +55,16 @@ _TINY = 1e-30
 
 
 def tone_config(cfg, f_hz: float):
-    """``cfg`` with a tone of ``f_hz`` as the primary signal (and no paths file needed)."""
+    """``cfg`` with a tone of ``f_hz`` as the primary signal."""
     return dataclasses.replace(cfg, signal=dataclasses.replace(cfg.signal, kind="tone",
                                                                frequency_hz=float(f_hz)))
+
+
+def tone_setup(cfg):
+    """The set-up of the tone sweep: ``simulate.time.tone_groups: full`` drops the groups."""
+    if cfg.simulate.time.tone_groups == "full":
+        return dataclasses.replace(cfg, geometry=dataclasses.replace(cfg.geometry, groups=None))
+    return cfg
 
 
 def noise_config(cfg):
@@ -69,7 +76,10 @@ def noise_config(cfg):
     ctl = dataclasses.replace(c, filter_taps=t.noise_filter_taps or c.filter_taps,
                               path_taps=t.noise_path_taps or c.path_taps,
                               step=t.noise_step or c.step)
-    return dataclasses.replace(cfg, signal=sig, control=ctl)
+    geo = cfg.geometry
+    if t.noise_groups == "full":
+        geo = dataclasses.replace(geo, groups=None)
+    return dataclasses.replace(cfg, signal=sig, control=ctl, geometry=geo)
 
 
 def first_eigenfrequency(cfg) -> float:
@@ -201,6 +211,7 @@ def tone_point(cfg, f_hz: float) -> dict:
     ``attenuation_interior_db`` (mean over the mesh) and the run's status.
     """
     t = cfg.simulate.time
+    cfg = tone_setup(cfg)
     run_cfg = tone_config(cfg, f_hz)
     n_meas = t.measure_samples
     taps = cfg.acoustics.ir_taps
@@ -364,7 +375,7 @@ def run_time_study(cfg, signal: str, *, fmin=None, fmax=None, fstep=None, worker
     from ..progress import Progress
     t = cfg.simulate.time
     t0 = time.perf_counter()
-    geo, plan, *_ = _setup(cfg)
+    geo, plan, *_ = _setup(tone_setup(cfg) if signal == "tone" else noise_config(cfg))
     res = {"bpc_rt_version": __version__, "signal": signal, "fs": plan.fs,
            "sphere_radius_m": geo.sphere_radius,
            "speed_of_sound_m_s": cfg.acoustics.speed_of_sound,
