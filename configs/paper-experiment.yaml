@@ -36,7 +36,8 @@ simulate:
     fmax: 700
     fstep: 5
     tone_groups: full
-    converge_samples: 16384      # the experiment: 8 s to converge at each frequency
+    converge_samples: 32768      # 16 s from zero weights at each frequency (the experiment:
+                                 # 16 s a frequency, a continuous sweep that starts warm)
     measure_samples: 1000
     noise_band_hz: [0, 1024]
     noise_filter_taps: 90

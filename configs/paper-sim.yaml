@@ -41,10 +41,10 @@ simulate:
   time:
     fmin: 200
     fmax: 1000
-    fstep: 5
+    fstep: 10
     tone_groups: full
     noise_groups: full
-    converge_samples: 16384
+    converge_samples: 32768
     measure_samples: 1000
     noise_band_hz: [0, 900]
     noise_filter_taps: 90

@@ -183,14 +183,30 @@ def write_freq_outputs(res: FreqResult, out_dir) -> dict:
     return paths
 
 
-def summary_table(res: FreqResult, at=(100, 200, 300, 400, 500, 566.7, 600, 800, 1000)) -> str:
-    """A short text table of the attenuation at a few frequencies."""
-    lines = [f"{'f (Hz)':>8} {'interior (dB)':>14} {'mics (dB)':>10}"]
+MIC_DISPLAY_CAP_DB = 100.0  # beyond this the residual is rounding error (beta 0: exact inverse)
+
+
+def summary_table(res: FreqResult, *, n_rows: int = 8) -> str:
+    """A short text table: about ``n_rows`` frequencies spread over the sweep, and the
+    sweep's point nearest each Dirichlet eigenfrequency of the configured geometry
+    (marked ``*``). Attenuations above ``MIC_DISPLAY_CAP_DB`` (an exact inverse at
+    beta 0 leaves only rounding error at the mics) show as ``>100``.
+    """
     f = res.frequency_hz
-    for fq in at:
-        if fq < f[0] or fq > f[-1]:
-            continue
-        i = int(np.argmin(np.abs(f - fq)))
-        lines.append(f"{f[i]:8.1f} {res.attenuation_interior_db[i]:14.1f} "
-                     f"{res.attenuation_mics_db[i]:10.1f}")
+    lines = [f"{'f (Hz)':>9} {'interior (dB)':>14} {'mics (dB)':>10}"]
+    if f.size == 0:
+        return lines[0]
+    picks = {int(i): "" for i in np.linspace(0, f.size - 1, min(n_rows, f.size)).round()}
+    for fe in res.eigenfrequencies_hz:
+        if f[0] - 0.5 * (f[1] - f[0] if f.size > 1 else 0) <= fe <= f[-1] + (
+                0.5 * (f[1] - f[0]) if f.size > 1 else 0):
+            picks[int(np.argmin(np.abs(f - fe)))] = "*"
+    for i in sorted(picks):
+        def cell(v, w):
+            return f"{'>' + format(MIC_DISPLAY_CAP_DB, '.0f'):>{w}}" if v > MIC_DISPLAY_CAP_DB \
+                else f"{v:{w}.1f}"
+        lines.append(f"{f[i]:8.1f}{picks[i] or ' '} {cell(res.attenuation_interior_db[i], 14)} "
+                     f"{cell(res.attenuation_mics_db[i], 10)}")
+    if "*" in picks.values():
+        lines.append("* nearest a Dirichlet eigenfrequency of this geometry")
     return "\n".join(lines)

@@ -227,8 +227,9 @@ def tone_point(cfg, f_hz: float) -> dict:
     on = rec[:, N - n_meas:]
     a_off, a_on = tone_amplitude(off, f_hz, fs), tone_amplitude(on, f_hz, fs)
     att = 20 * np.log10(np.maximum(a_off, _TINY) / np.maximum(a_on, _TINY))
-    p_off = render_points(h_pts, outs, k_off - n_meas, n_meas)
-    p_on = render_points(h_pts, outs, N - n_meas, n_meas)
+    lat = cfg.loopback.latency_blocks * plan.block  # the card's inputs lag its outputs
+    p_off = render_points(h_pts, outs, k_off - n_meas - lat, n_meas)
+    p_on = render_points(h_pts, outs, N - n_meas - lat, n_meas)
     m_off, m_on = tone_amplitude(p_off, f_hz, fs), tone_amplitude(p_on, f_hz, fs)
     att_pts = 20 * np.log10(np.maximum(m_off, _TINY) / np.maximum(m_on, _TINY))
     n_obs = len(geo.observation)
@@ -261,8 +262,9 @@ def noise_run(cfg, *, nperseg: int = 256) -> dict:
     n_obs = len(geo.observation)
     off, on = rec[:, k_off - n_meas:k_off], rec[:, N - n_meas:]
     f_w, a_sig = welch_attenuation(off, on, fs, nperseg=nperseg)
-    p_off = render_points(h_pts, outs, k_off - n_meas, n_meas)
-    p_on = render_points(h_pts, outs, N - n_meas, n_meas)
+    lat = cfg.loopback.latency_blocks * plan.block
+    p_off = render_points(h_pts, outs, k_off - n_meas - lat, n_meas)
+    p_on = render_points(h_pts, outs, N - n_meas - lat, n_meas)
     _, a_pts = welch_attenuation(p_off, p_on, fs, nperseg=nperseg)
     # from the converged filters: p_on(f) = P(f) + sum_j H_j(f) W_j(f), p_off(f) = P(f)
     band = run_cfg.signal.band_hz
