@@ -309,14 +309,22 @@ def _map(fn, cfg, items, *, workers=None, dask=None, progress=None):
     results = [None] * n
     done = 0
     if dask:
-        from dask.distributed import Client, LocalCluster, as_completed
+        try:
+            from dask.distributed import Client, LocalCluster, as_completed
+        except ImportError:
+            raise ConfigError(["--dask: needs dask.distributed (pip install 'bpc-rt[dask]')"]
+                              ) from None
         cluster = None
         if dask == "local":
             cluster = LocalCluster(n_workers=_workers(n, workers), threads_per_worker=1,
                                    processes=True, dashboard_address=None)
             client = Client(cluster)
         else:
-            client = Client(dask)
+            try:
+                client = Client(dask, timeout="10s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise ConfigError([f"--dask: cannot reach the scheduler at {dask}: {exc}"]
+                                  ) from None
         try:
             futs = client.map(fn, [cfg] * n, list(items), pure=False)
             index = {f.key: i for i, f in enumerate(futs)}
