@@ -111,3 +111,16 @@ def test_geometry_cfg_roundtrip():
     r = run_freq_study(cfg, beta=0.9, fmin=100, fmax=110, fstep=5)
     assert r.geometry.mics.shape == (20, 3)
     assert np.all(np.isfinite(r.attenuation_interior_db))
+
+
+def test_summary_follows_this_geometrys_eigenfrequencies():
+    from bpc_rt.modes.simulate_freq import summary_table
+    # a = 0.25 m: f1 = 680 Hz (not the paper's 566.7); beta 0 on a square set-up is exact
+    cfg = loads_config("geometry: {sphere_radius: 0.25, n_mics: 24, mic_layout: fibonacci, "
+                       "source_radius: 0.5, observation_points: 40}")
+    table = summary_table(run_freq_study(cfg, beta=0.0, fmin=400, fmax=800, fstep=1))
+    assert "680.0*" in table and "566" not in table
+    assert ">100" in table  # no 300-640 dB figures at the mics
+    # a fine sweep between the old fixed rows still has rows
+    fine = summary_table(run_freq_study(cfg, beta=0.9, fmin=681, fmax=689, fstep=0.5))
+    assert len(fine.splitlines()) >= 8
