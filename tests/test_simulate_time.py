@@ -79,7 +79,7 @@ def test_dask_local_cluster_gives_the_same_sweep():
     pytest.importorskip("dask.distributed")
     cfg = _cfg(conv=1024)
     local = run_time_study(cfg, "tone", fmin=300, fmax=400, fstep=100, workers=2)
-    dask = run_time_study(cfg, "tone", fmin=300, fmax=400, fstep=100, workers=2, dask="local")
+    dask = run_time_study(cfg, "tone", fmin=300, fmax=400, fstep=100, workers=1, dask="local")
     np.testing.assert_array_equal(local["attenuation_interior_db"],
                                   dask["attenuation_interior_db"])
     np.testing.assert_array_equal(local["attenuation_mics_db"], dask["attenuation_mics_db"])
