@@ -137,8 +137,10 @@ def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, 
     that block carries zero control output. The limiter clips at ``limit``
     (at most full scale) and counts the clipped samples, in all and per source
     (``srcclip``); ``ysq`` gets each source's sum of squared output samples.
-    Any sample over full scale after all that is counted in ``C_OVER`` (it
-    must stay 0). With ``active`` false the sources are silent.
+    Any source sample over full scale after all that is counted in ``C_OVER``
+    (it must stay 0). The primary command is bpc-rt's own signal, played as
+    generated (its level is checked before the run). With ``active`` false the
+    sources are silent.
 
     Returns the number of samples clipped in this block.
     """
@@ -187,11 +189,10 @@ def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, 
                 ysq[j] += v * v
                 outdata[n, src_out[j]] = v
         if pri_out >= 0:
-            v = min(max(cmd[n], -1.0), 1.0)
-            outdata[n, pri_out] = v
+            outdata[n, pri_out] = cmd[n]
     for n in range(nb):
-        for c in range(n_ch):
-            if abs(outdata[n, c]) > 1.0:
+        for j in range(J):
+            if abs(outdata[n, src_out[j]]) > 1.0:
                 over += 1
     gain[0] = g
     counters[C_CLIPPED] += clipped

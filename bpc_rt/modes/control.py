@@ -147,6 +147,10 @@ class ControlRun:
                            duration=np.inf if forever else duration, force=force, out=log)
         self.paths_sha256 = _model_checksum(cfg, paths, self.g_hat)
         _warn_dirichlet(cfg, geo, primary, plan.fs, log)
+        peak = primary.level if primary.is_tone else float(np.abs(primary.table).max())
+        if target is None and plan.pri_out >= 0 and peak > 1.0:
+            log(f"WARNING: the primary command peaks at {peak:.2f}, beyond full scale "
+                f"(signal.level {cfg.signal.level:g}): a real card clips it")
         w = geo.mic_weights if geo.mic_weights is not None else np.ones(plan.n_mics)
         gain = np.sqrt(w[:plan.n_mics])
         # weighted error mics: rows of the model and of the error scaled by sqrt(weight)
