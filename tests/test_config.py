@@ -64,7 +64,7 @@ geometry:
     - {mics: "1-16", sources: "1-16"}
     - {mics: "16-30", sources: "17-30"}
 """)
-    with pytest.raises(ConfigError, match=r"geometry.groups: sources 17, 18, .* are in no group"):
+    with pytest.raises(ConfigError, match=r"geometry.groups: sources 17-30 are in no group"):
         loads_config("geometry: {groups: [{mics: '1-16', sources: '1-16'}]}")
     with pytest.raises(ConfigError, match=r"channel 31 does not exist \(there are 30\)"):
         loads_config("geometry: {groups: [{mics: '1-31', sources: '1-30'}]}")

@@ -5,9 +5,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import yaml
-
 from ..errors import ConfigError
+from ._yaml import MAX_FILE_BYTES, parse_yaml
 from .model import Config
 from .schema import _MISSING, build
 
@@ -40,25 +39,9 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
         if names.count(m.name) > 1 and names.index(m.name) == i:
             errors.append(f"geometry.interior_mics[{i}].name: {m.name!r} used twice")
     if g.groups is not None:
-        n = g.n_mics
-        seen_m: dict[int, int] = {}
-        seen_s: dict[int, int] = {}
-        for gi, grp in enumerate(g.groups):
-            for kind, idx, seen in (("mics", grp.mics, seen_m), ("sources", grp.sources, seen_s)):
-                for v in idx:
-                    if v >= n:
-                        errors.append(f"geometry.groups[{gi}].{kind}: channel {v + 1} does not "
-                                      f"exist (there are {n})")
-                    elif v in seen:
-                        errors.append(f"geometry.groups[{gi}].{kind}: channel {v + 1} is "
-                                      f"already in group {seen[v]}")
-                    else:
-                        seen[v] = gi
-        missing = [s + 1 for s in range(n) if s not in seen_s]
-        if missing and len(errors) == 0:
-            shown = ", ".join(str(s) for s in missing[:8]) + (" ..." if len(missing) > 8 else "")
-            errors.append(f"geometry.groups: sources {shown} are in no group")
+        _group_checks(g, errors)
     _audio_checks(cfg, errors)
+    _delay_checks(cfg, errors)
     f = cfg.simulate.freq
     if f.fmax < f.fmin:
         errors.append(f"simulate.freq.fmax: must be >= simulate.freq.fmin ({f.fmin}), "
@@ -66,6 +49,100 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
     if cfg.acoustics.ir_taps > cfg.acoustics.ir_fft_size:
         errors.append(f"acoustics.ir_taps: must be <= acoustics.ir_fft_size "
                       f"({cfg.acoustics.ir_fft_size}), got {cfg.acoustics.ir_taps}")
+
+
+def _channels_text(chans) -> str:
+    """Channel numbers (from 1) as a user writes them: ``3, 7, 13-30``."""
+    chans = sorted(set(chans))
+    runs: list[str] = []
+    i = 0
+    while i < len(chans):
+        j = i
+        while j + 1 < len(chans) and chans[j + 1] == chans[j] + 1:
+            j += 1
+        runs.append(str(chans[i]) if i == j else f"{chans[i]}-{chans[j]}")
+        i = j + 1
+    shown = ", ".join(runs[:8])
+    return shown + (" ..." if len(runs) > 8 else "")
+
+
+def _group_checks(g, errors: list[str]) -> None:
+    """Every mic and every source in exactly one group; one line per kind of mistake."""
+    n = g.n_mics
+    beyond_of: dict[str, dict[int, list[int]]] = {}
+    lines: list[str] = []
+    for kind in ("mics", "sources"):
+        seen: dict[int, int] = {}
+        beyond: dict[int, list[int]] = {}
+        twice: dict[int, list[int]] = {}
+        for gi, grp in enumerate(g.groups):
+            for v in getattr(grp, kind):
+                if v >= n:
+                    beyond.setdefault(gi, []).append(v + 1)
+                elif v in seen:
+                    twice.setdefault(gi, []).append(v + 1)
+                else:
+                    seen[v] = gi
+        beyond_of[kind] = beyond
+        for gi, chans in twice.items():
+            first = seen[chans[0] - 1]
+            lines.append(f"geometry.groups[{gi}].{kind}: channel {_channels_text(chans)} "
+                         f"is already in group {first}")
+        missing = [s + 1 for s in range(n) if s not in seen]
+        if missing and not beyond and not twice:
+            lines.append(f"geometry.groups: {kind} {_channels_text(missing)} are in no group "
+                         f"(every mic and every source belongs to exactly one group)")
+
+    def where(beyond, kind):
+        return (f"geometry.groups[{next(iter(beyond))}].{kind}" if len(beyond) == 1
+                else f"geometry.groups.{kind}")
+
+    def chans(beyond):
+        return _channels_text([c for cs in beyond.values() for c in cs])
+
+    bm, bs = beyond_of["mics"], beyond_of["sources"]
+    if bm and bm == bs:   # the same mistake twice (groups left from another set-up): one line
+        errors.append(f"{where(bm, 'mics')} and .sources: channel {chans(bm)} does not exist "
+                      f"(there are {n})" + (f", in groups {sorted(bm)}" if len(bm) > 1 else ""))
+    else:
+        for kind, b in (("mics", bm), ("sources", bs)):
+            if b:
+                errors.append(f"{where(b, kind)}: channel {chans(b)} does not exist "
+                              f"(there are {n})"
+                              + (f", in groups {sorted(b)}" if len(b) > 1 else ""))
+    errors.extend(lines)
+
+
+PEAK_MARGIN_TAPS = 2  # the main peak and the next tap of its fractional-delay sinc
+
+
+def _delay_checks(cfg: Config, errors: list[str]) -> None:
+    """On the loopback card, every path's main peak must lie inside the models.
+
+    The latest main peak is the loop delay (latency_blocks * block +
+    converter_delay) plus the longest flight, (sphere_radius + source_radius)
+    / c * fs; it must come PEAK_MARGIN_TAPS before the end of the model
+    (control.path_taps) and of the plant (acoustics.ir_taps).
+    """
+    if cfg.audio.backend != "loopback":
+        return
+    g, lb = cfg.geometry, cfg.loopback
+    c = min(cfg.acoustics.speed_of_sound, lb.plant_speed_of_sound or math.inf)
+    flight = (g.sphere_radius + g.source_radius) / c * cfg.fs
+    loop = lb.latency_blocks * cfg.audio.block + lb.converter_delay
+    peak = math.ceil(loop + flight)
+    taps = cfg.control.path_taps
+    if peak + PEAK_MARGIN_TAPS > taps:
+        errors.append(f"control.path_taps: {taps} taps cannot hold the paths, whose main peaks "
+                      f"come up to {peak} samples late (loop delay loopback.latency_blocks x "
+                      f"audio.block + loopback.converter_delay = {loop}, plus {flight:.1f} "
+                      f"of flight); use at least {peak + PEAK_MARGIN_TAPS}")
+    plant_peak = math.ceil(lb.converter_delay + flight)
+    if plant_peak + PEAK_MARGIN_TAPS > cfg.acoustics.ir_taps:
+        errors.append(f"acoustics.ir_taps: {cfg.acoustics.ir_taps} taps cannot hold the "
+                      f"plant's paths, whose main peaks come {plant_peak} samples late "
+                      f"(loopback.converter_delay + flight); use at least "
+                      f"{plant_peak + PEAK_MARGIN_TAPS}")
 
 
 def _audio_checks(cfg: Config, errors: list[str]) -> None:
@@ -153,20 +230,19 @@ def validate_data(data, source: str | None = None) -> Config:
 
 def loads_config(text: str, source: str | None = None) -> Config:
     """Parse YAML text into a validated Config."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ConfigError([f"{where}not valid YAML: {problem}"], source) from None
-    return validate_data(data, source)
+    return validate_data(parse_yaml(text, source), source)
 
 
 def load_config(path) -> Config:
     """Read and validate a YAML configuration file."""
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ConfigError([f"{size} bytes is too large for a configuration file "
+                               f"(at most {MAX_FILE_BYTES}); is it the right file?"], str(path))
+        if path.is_dir():
+            raise ConfigError([f"{path} is a directory, not a configuration file"])
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError([f"no such file: {path}"]) from None

@@ -11,6 +11,8 @@ from typing import Literal
 
 from .schema import _MISSING, spec
 
+MAX_CHANNEL = 8192  # channel numbers above this are a typo, not a card
+
 
 def parse_indices(value, path: str, errors: list[str]):
     """Channel numbers from 1: a list of ints, or a string like ``"1-16"`` or ``"1-4, 9"``.
@@ -30,9 +32,16 @@ def parse_indices(value, path: str, errors: list[str]):
                     a, b = (int(s) for s in part.split("-", 1))
                     if b < a:
                         raise ValueError
+                    if b > MAX_CHANNEL:
+                        errors.append(f"{path}: channel {b} is beyond the largest card "
+                                      f"bpc-rt opens ({MAX_CHANNEL} channels)")
+                        return _MISSING
                     items.extend(range(a, b + 1))
                 else:
                     items.append(int(part))
+                if len(items) > MAX_CHANNEL:
+                    errors.append(f"{path}: more than {MAX_CHANNEL} channels")
+                    return _MISSING
             except ValueError:
                 errors.append(f"{path}: cannot read channel range {part!r} "
                               f"(write e.g. \"1-16\" or [1, 2, 3])")
@@ -53,6 +62,11 @@ def parse_indices(value, path: str, errors: list[str]):
     low = [v for v in items if v < 1]
     if low:
         errors.append(f"{path}: channel numbers count from 1, got {low[0]}")
+        return _MISSING
+    high = [v for v in items if v > MAX_CHANNEL]
+    if high:
+        errors.append(f"{path}: channel {high[0]} is beyond the largest card bpc-rt opens "
+                      f"({MAX_CHANNEL} channels)")
         return _MISSING
     if len(set(items)) != len(items):
         errors.append(f"{path}: channel listed twice")
@@ -140,6 +154,10 @@ def parse_channel(value, path: str, errors: list[str]):
         return _MISSING
     if value < 1:
         errors.append(f"{path}: channel numbers count from 1, got {value}")
+        return _MISSING
+    if value > MAX_CHANNEL:
+        errors.append(f"{path}: channel {value} is beyond the largest card bpc-rt opens "
+                      f"({MAX_CHANNEL} channels)")
         return _MISSING
     return value - 1
 

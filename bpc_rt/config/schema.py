@@ -9,12 +9,16 @@ metadata:
 ``gt``      strict lower bound
 ``choices`` allowed values
 ``parse``   callable(value, path, errors) -> value, for special syntax
+
+A float field refuses NaN and infinities in the conversion itself (they pass
+any range test), whatever its constraints.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from typing import Any, Literal, get_args, get_origin, get_type_hints
@@ -30,6 +34,12 @@ def spec(default=dataclasses.MISSING, *, doc="", **meta):
     if default is dataclasses.MISSING:
         return dataclasses.field(metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
+
+
+def _show(value, limit: int = 60) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a pasted list stays one line)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 4] + " ..."
 
 
 def _type_name(tp) -> str:
@@ -68,7 +78,7 @@ def _convert(tp, value, path: str, errors: list[str]):
                 return out
             trial.clear()
         errors.append(f"{path}: must be {' or '.join(_type_name(a) for a in inner)}, "
-                      f"got {value!r}")
+                      f"got {_show(value)}")
         return _MISSING
     if origin is Literal:
         choices = get_args(tp)
@@ -77,14 +87,14 @@ def _convert(tp, value, path: str, errors: list[str]):
         close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         errors.append(f"{path}: must be one of {', '.join(repr(c) for c in choices)}, "
-                      f"got {value!r}{hint}")
+                      f"got {_show(value)}{hint}")
         return _MISSING
     if dataclasses.is_dataclass(tp):
         return build(tp, value, path, errors)
     if origin is tuple:
         args = get_args(tp)
         if not isinstance(value, (list, tuple)):
-            errors.append(f"{path}: must be a list, got {value!r}")
+            errors.append(f"{path}: must be a list, got {_show(value)}")
             return _MISSING
         if len(args) == 2 and args[1] is Ellipsis:
             item_types = [args[0]] * len(value)
@@ -107,13 +117,21 @@ def _convert(tp, value, path: str, errors: list[str]):
             return value
     elif tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
+            try:
+                out = float(value)
+            except OverflowError:
+                out = math.inf
+            if math.isfinite(out):
+                return out
+            # NaN passes every < and > test: refuse it here, for every float field
+            errors.append(f"{path}: must be a finite number, got {_show(value)}")
+            return _MISSING
     elif tp is str:
         if isinstance(value, str):
             return value
     elif tp is Any:
         return value
-    errors.append(f"{path}: must be {_type_name(tp)}, got {value!r}")
+    errors.append(f"{path}: must be {_type_name(tp)}, got {_show(value)}")
     return _MISSING
 
 
@@ -124,12 +142,12 @@ def _check_constraints(f: dataclasses.Field, value, path: str, errors: list[str]
     if rng is not None and isinstance(value, (int, float)):
         lo, hi = rng
         if lo is not None and value < lo:
-            errors.append(f"{path}: must be >= {lo}, got {value}")
+            errors.append(f"{path}: must be >= {lo}, got {_show(value)}")
         if hi is not None and value > hi:
-            errors.append(f"{path}: must be <= {hi}, got {value}")
+            errors.append(f"{path}: must be <= {hi}, got {_show(value)}")
     gt = f.metadata.get("gt")
     if gt is not None and isinstance(value, (int, float)) and not value > gt:
-        errors.append(f"{path}: must be > {gt}, got {value}")
+        errors.append(f"{path}: must be > {gt}, got {_show(value)}")
 
 
 def build(cls, data, path: str, errors: list[str]):
@@ -140,7 +158,7 @@ def build(cls, data, path: str, errors: list[str]):
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        errors.append(f"{path or '<top>'}: must be a mapping, got {data!r}")
+        errors.append(f"{path or '<top>'}: must be a mapping, got {_show(data)}")
         return _MISSING
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = get_type_hints(cls)
@@ -165,7 +183,7 @@ def build(cls, data, path: str, errors: list[str]):
                 continue
             choices = f.metadata.get("choices")
             if choices is not None and value not in choices:
-                errors.append(f"{fpath}: must be one of {choices}, got {value!r}")
+                errors.append(f"{fpath}: must be one of {choices}, got {_show(value)}")
                 continue
             _check_constraints(f, value, fpath, errors)
             kwargs[name] = value
