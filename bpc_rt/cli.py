@@ -15,7 +15,10 @@ PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
 
 def _cmd_config_validate(args) -> int:
     from .config import load_config
-    load_config(args.file)
+    from .preflight import check_resources
+    cfg = load_config(args.file)
+    for command in ("control", "identify", "simulate freq"):
+        check_resources(cfg, command)
     print("ok")
     return 0
 
@@ -23,7 +26,11 @@ def _cmd_config_validate(args) -> int:
 def _cmd_simulate_freq(args) -> int:
     from .config import load_config
     from .modes.simulate_freq import run_freq_study, summary_table, write_freq_outputs
+    from .preflight import check_finite_args, check_output_dir, check_resources
     cfg = load_config(args.config)
+    check_finite_args(beta=args.beta, fmin=args.fmin, fmax=args.fmax, fstep=args.fstep)
+    check_output_dir(args.out, "--out")
+    check_resources(cfg, "simulate freq", fmin=args.fmin, fmax=args.fmax, fstep=args.fstep)
     res = run_freq_study(cfg, beta=args.beta, fmin=args.fmin, fmax=args.fmax,
                          fstep=args.fstep, progress=True)
     paths = write_freq_outputs(res, args.out)
@@ -51,11 +58,14 @@ def _cmd_control(args) -> int:
     from .config import load_config
     from .modes.control import run_control
     path = Path(args.config) if args.config else _default_config()
+    from .preflight import check_duration, check_output_file, check_resources
     cfg = load_config(path)
-    if args.duration is not None and not args.duration > 0:
-        from .errors import ConfigError
-        raise ConfigError([f"--duration: must be > 0, got {args.duration}"])
-    run_control(cfg, paths=args.paths, duration=args.duration, report=args.report)
+    check_duration(args.duration, cfg)
+    if args.report:
+        check_output_file(args.report, "--report")
+    check_resources(cfg, "control", duration=args.duration)
+    run_control(cfg, paths=args.paths, duration=args.duration, report=args.report,
+                trust_paths=args.trust_paths, accept_weak_paths=args.accept_weak_paths)
     return 0
 
 
@@ -63,7 +73,15 @@ def _cmd_identify(args) -> int:
     from .config import load_config
     from .modes.identify import run_identify
     path = Path(args.config) if args.config else _default_config()
+    from .preflight import check_output_file, check_resources
     cfg = load_config(path)
+    g = cfg.geometry
+    n = 30 if g.mic_layout == "paper" else g.n_mics
+    check_output_file(args.out or cfg.identify.out, "--out" if args.out else "identify.out",
+                      need_bytes=3 * 8.0 * n * n * cfg.control.path_taps)
+    if args.report:
+        check_output_file(args.report, "--report")
+    check_resources(cfg, "identify")
     run_identify(cfg, out=args.out, report=args.report, strict=args.strict,
                  sofa=args.sofa or None)
     return 0
@@ -115,6 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--paths", help="secondary-path file (overrides control.paths)")
     pk.add_argument("--duration", type=float, help="seconds (overrides control.duration_s)")
     pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
+    pk.add_argument("--trust-paths", action="store_true",
+                    help="accept a paths file that lacks its metadata (fs, block, positions, "
+                         "channel maps), unchecked")
+    pk.add_argument("--accept-weak-paths", action="store_true",
+                    help="accept a paths file that identify marked weak (paths below their "
+                         "gates, wiring findings)")
     pk.set_defaults(func=_cmd_control)
 
     pi = sub.add_parser("identify", help="measure the secondary paths into FIR filters")

@@ -12,10 +12,10 @@ class _Plan:
 
 
 def test_paths_roundtrip(tmp_path):
-    g = np.random.default_rng(0).standard_normal((4, 3, 20))
+    g = np.random.default_rng(0).standard_normal((4, 3, 20)) * np.exp(-np.arange(20) / 2.0)
     p = tmp_path / "paths.npz"
     save_paths(p, g, fs=2048.0, block=32, meta={"excitation": "noise"})
-    np.testing.assert_array_equal(load_paths(p, plan=_Plan()), g)
+    np.testing.assert_array_equal(load_paths(p, plan=_Plan(), trust=True), g)
     assert read_paths(p)[1]["excitation"] == "noise"
 
 

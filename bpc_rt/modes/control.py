@@ -60,14 +60,14 @@ class ControlResult:
     lines: list = field(default_factory=list)
 
 
-def load_model(cfg, geo, plan: Plan, paths_arg):
+def load_model(cfg, geo, plan: Plan, paths_arg, *, trust=False, accept_weak=False):
     """G_hat (M, J, I) and its label: from the plant, or from a paths file."""
     src = paths_arg or cfg.control.paths
     if src == "from-plant":
         from ..audio.plant import model_paths
         return model_paths(cfg, geo, plan), "from-plant (the simulated plant's own responses)"
     from ..store import load_paths
-    g = load_paths(src, plan=plan, geo=geo)
+    g = load_paths(src, plan=plan, geo=geo, trust=trust, accept_weak=accept_weak)
     return g, f"identified: {src}"
 
 
@@ -108,7 +108,7 @@ def _pct(v: np.ndarray) -> dict:
 
 
 def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
-                backend=None) -> ControlResult:
+                backend=None, trust_paths=False, accept_weak_paths=False) -> ControlResult:
     """Run the control loop on the configured backend; return (and write) the report."""
     out = out or (lambda s: print(s, flush=True))
     c = cfg.control
@@ -119,7 +119,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None,
     geo = build_geometry(cfg.geometry)
     plan = make_plan(cfg, geo)
     primary = make_primary(cfg.signal, plan.fs)
-    g_hat, model_label = load_model(cfg, geo, plan, paths)
+    g_hat, model_label = load_model(cfg, geo, plan, paths, trust=trust_paths,
+                                    accept_weak=accept_weak_paths)
     ctl = build_controller(cfg, g_hat, plan, primary.power)
     fs, B = plan.fs, plan.block
     per_s = max(1, int(round(fs / B)))

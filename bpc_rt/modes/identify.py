@@ -156,6 +156,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
         "quality": {k: v for k, v in q.items()},
         "background_power": bg,
         "xruns": xruns,
+        "weak": _weakness(gates, findings, lost, q, I),
     }
     rep = {**meta, "paths_file": str(out), "findings": findings, "gates": gates,
            "condition": {"frequency_hz": freq, "cond": cond},
@@ -163,9 +164,9 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
            "strict": strict}
     _print_summary(log, q, gates, findings, cond, freq, xruns)
     bad = bool(gates["failures"] or findings or lost)
-    if report:
-        atomic_write_json(report, rep)
     if strict and bad:
+        if report:
+            atomic_write_json(report, {**rep, "paths_file": None})
         raise PathModelError(f"identification failed its checks ({len(gates['failures'])} "
                              f"path gate(s), {len(findings)} wiring finding(s)); "
                              f"{out} not written" + (f"; see {report}" if report else ""))
@@ -181,11 +182,31 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
                    title="bpc-rt secondary paths",
                    comment=exc.description)
         written.append(str(sofa))
-    if report:
+    if report:  # after the paths file it names: a kill between the two leaves no lie
         written.append(str(report))
+        rep["written"] = written
+        atomic_write_json(report, rep)
+    if meta["weak"]:
+        log(f"WEAK: {out} holds paths below their gates ({meta['weak']}); control refuses "
+            f"it unless --accept-weak-paths")
     log("wrote " + ", ".join(written))
     rep["written"] = written
     return rep
+
+
+def _weakness(gates, findings, lost, q, n_taps) -> str | None:
+    """Why these paths are weak, in a few words (None: they pass every check)."""
+    why = []
+    if gates["failures"]:
+        why.append(f"{len(gates['failures'])} path(s) below their gates")
+    if findings:
+        why.append(f"{len(findings)} wiring finding(s)")
+    if lost:
+        why.append(f"{lost} recorded block(s) lost")
+    late = int(np.max(q["delay"])) if np.size(q["delay"]) else 0
+    if late + 2 > n_taps:
+        why.append(f"a main peak at tap {late} of {n_taps}")
+    return "; ".join(why) or None
 
 
 def _gates(q, icfg, dead) -> dict:
