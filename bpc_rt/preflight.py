@@ -19,6 +19,7 @@ import math
 import os
 import resource
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -150,6 +151,8 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
         fmin = fc.fmin if fmin is None else fmin
         fmax = fc.fmax if fmax is None else fmax
         fstep = fc.fstep if fstep is None else fstep
+        if not (fstep > 0 and math.isfinite(fmax - fmin)):
+            fstep, fmax = 1.0, fmin   # run_freq_study names the argument
         n_f = max(1.0, math.floor((fmax - fmin) / fstep + 0.1) + 1)
         P = cfg.geometry.observation_points
         chunk = min(256, n_f)   # simulate_freq._CHUNK frequencies at a time
@@ -298,8 +301,11 @@ def _writable_dir(d: Path, what: str) -> None:
         probe = probe.parent
     if not probe.is_dir():
         raise OutputError(f"{what}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise OutputError(f"{what}: cannot write in {probe} (permission denied)")
+    try:  # a real write (os.access says yes to root, and knows nothing of read-only mounts)
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as exc:
+        raise OutputError(f"{what}: cannot write in {probe} ({exc.strerror})") from None
 
 
 def _free_space(d: Path, need: float, what: str) -> None:

@@ -145,6 +145,26 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
                       f"{plant_peak + PEAK_MARGIN_TAPS}")
 
 
+def _standard_layout_checks(cfg: Config, errors: list[str]) -> None:
+    """An empty map takes the standard layout (see modes.plan): it must fit the card too."""
+    g, a = cfg.geometry, cfg.audio
+    M = 30 if g.mic_layout == "paper" else g.n_mics
+    Q = len(g.interior_mics)
+    if not a.inputs.error_mics and a.channels_in is not None:
+        top = M + 1 + (Q if not a.inputs.interior_mics else 0)
+        if top > a.channels_in:
+            errors.append(f"audio.channels_in: {a.channels_in} channels, but the standard "
+                          f"layout (audio.inputs left empty) uses inputs 1-{top}: the "
+                          f"reference, {M} error mics and {Q} interior mics; map them in "
+                          f"audio.inputs")
+    if not a.outputs.sources and a.channels_out is not None:
+        top = M + (1 if a.outputs.primary is None else 0)
+        if top > a.channels_out:
+            errors.append(f"audio.channels_out: {a.channels_out} channels, but the standard "
+                          f"layout (audio.outputs left empty) uses outputs 1-{top}; map them "
+                          f"in audio.outputs")
+
+
 def _audio_checks(cfg: Config, errors: list[str]) -> None:
     g, a, sig, ctl = cfg.geometry, cfg.audio, cfg.signal, cfg.control
     n_int = len(g.interior_mics)
@@ -178,6 +198,7 @@ def _audio_checks(cfg: Config, errors: list[str]) -> None:
             ch = max(used)
             errors.append(f"audio.{side}.{used[ch]}: channel {ch + 1} is beyond "
                           f"audio.{count} = {limit}")
+    _standard_layout_checks(cfg, errors)
     nyq = cfg.fs / 2.0
     if sig.kind == "tone" and sig.frequency_hz >= nyq:
         errors.append(f"signal.frequency_hz: must be below fs/2 = {nyq:g} Hz, "
