@@ -54,3 +54,74 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path):
         raise RuntimeError("crash")
     assert json.loads(p.read_text())["a"] == [0, 1, 2]
     assert [q.name for q in tmp_path.iterdir()] == ["r.json"]
+
+
+def test_files_follow_the_umask(tmp_path):
+    import os
+    old = os.umask(0o027)
+    try:
+        atomic_write_json(tmp_path / "a.json", {"x": 1})
+        assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
+        os.umask(0o002)
+        atomic_write_json(tmp_path / "b.json", {"x": 1})
+        assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o664
+    finally:
+        os.umask(old)
+
+
+def test_a_killed_writers_temporary_is_removed_at_the_next_write(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    target = tmp_path / "paths.npz"
+    code = ("import sys, time; from bpc_rt.store import atomic_writer\n"
+            "with atomic_writer(sys.argv[1]) as f:\n"
+            "    f.write(b'half'); f.flush(); print('ready', flush=True); time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(target)], stdout=subprocess.PIPE,
+                            text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    stale = [q.name for q in tmp_path.iterdir()]
+    assert len(stale) == 1 and stale[0].startswith(f".paths.npz.{proc.pid}.")
+    live_other = tmp_path / f".paths.npz.{os.getppid()}.abcd.tmp"   # a live process's
+    live_other.write_bytes(b"")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    save_paths(target, np.ones((1, 1, 4)), fs=1.0, block=1, meta={})
+    assert sorted(q.name for q in tmp_path.iterdir()) == sorted(["paths.npz", live_other.name])
+
+
+@pytest.mark.parametrize("g, msg", [
+    (np.zeros((4, 3, 20)), "all zero"),
+    (np.full((4, 3, 20), 1e30), r"largest tap is 1e\+30"),
+    (np.arange(240).reshape(4, 3, 20), "dtype int64"),
+    (np.full((4, 3, 20), "x"), "dtype <U1"),
+])
+def test_a_model_of_no_use_is_refused(tmp_path, g, msg):
+    p = tmp_path / "paths.npz"
+    np.savez(p, g_hat=g, fs=2048.0, block=32, format="bpc-rt-paths/1", meta="{}")
+    with pytest.raises(PathModelError, match=msg) as info:
+        load_paths(p, plan=_Plan(), trust=True)
+    assert "\n" not in str(info.value) and "allow_pickle" not in str(info.value)
+
+
+def test_never_the_pickle_hint(tmp_path):
+    p = tmp_path / "paths.npz"
+    p.write_text("0.1 0.2\n0.3 0.4\n")
+    with pytest.raises(PathModelError, match="not a bpc-rt secondary-path file") as info:
+        load_paths(p, plan=_Plan())
+    np.savez(p, g_hat=np.ones((4, 3, 20)), meta=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(PathModelError, match="Python objects") as info:
+        load_paths(p, plan=_Plan())
+    assert "allow_pickle" not in str(info.value)
+
+
+def test_missing_metadata_needs_trust(tmp_path):
+    g = np.zeros((4, 3, 20))
+    g[:, :, 3] = 0.5
+    p = tmp_path / "paths.npz"
+    np.savez(p, g_hat=g)
+    with pytest.raises(PathModelError, match=r"lacks the metadata .*fs, block, format.*"
+                                             r"--trust-paths"):
+        load_paths(p, plan=_Plan())
+    np.testing.assert_array_equal(load_paths(p, plan=_Plan(), trust=True), g)

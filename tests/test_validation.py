@@ -97,3 +97,47 @@ def test_loop_delay_beyond_path_taps():
         loads_config("audio: {block: 64}\nloopback: {latency_blocks: 3}")
     # a real card: its loop delay is measured by identify, not known here
     loads_config("audio: {backend: device}\ncontrol: {path_taps: 40}")
+
+
+SMALL = """
+fs: 2048
+geometry: {n_mics: 6, mic_layout: fibonacci}
+control: {duration_s: 4, off_s: 1, fade_s: 0.2, measure_s: 1}
+identify: {duration_s: 2, silence_s: 0.5, repetitions: 2, min_snr_db: 200}
+"""
+
+
+def test_weak_paths_are_marked_and_refused_by_control(tmp_path, write_yaml, capsys):
+    """Gates failed without --strict: the file is written, marked weak, and control needs
+    --accept-weak-paths; the report, written after the paths, names the file."""
+    import json
+
+    from bpc_rt.cli import main
+    from bpc_rt.store import read_paths
+    cfg = write_yaml(SMALL)
+    out, rep = tmp_path / "p.npz", tmp_path / "r.json"
+    assert main(["identify", "--config", str(cfg), "--out", str(out),
+                 "--report", str(rep)]) == 0
+    assert "WEAK:" in capsys.readouterr().out
+    meta = read_paths(out)[1]
+    assert "below their gates" in meta["weak"]
+    assert rep.stat().st_mtime_ns >= out.stat().st_mtime_ns
+    assert json.loads(rep.read_text())["paths_file"] == str(out)
+    assert main(["control", "--config", str(cfg), "--paths", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--accept-weak-paths" in err
+    assert main(["control", "--config", str(cfg), "--paths", str(out),
+                 "--accept-weak-paths"]) == 0
+
+
+def test_resource_estimate_names_the_fields(monkeypatch):
+    from bpc_rt import preflight
+    cfg = loads_config("acoustics: {ir_fft_size: 4194304}")
+    est = preflight.estimate(cfg, "control")
+    assert est.largest().fields[-1] == "acoustics.ir_fft_size"
+    assert est.nbytes > 100 * 2 ** 30
+    monkeypatch.setattr(preflight, "available_bytes", lambda: (8 * 2.0 ** 30, "test"))
+    with pytest.raises(preflight.ResourceError, match=r"control would need about .* GiB .*"
+                                                      r"acoustics.ir_fft_size"):
+        preflight.check_resources(cfg, "control")
+    preflight.check_resources(loads_config(""), "identify")   # the default fits in 8 GiB
