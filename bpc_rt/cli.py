@@ -158,9 +158,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def terminate_cleanly() -> None:
+    """SIGTERM becomes SystemExit in the main thread, so that every ``with`` and ``finally``
+    runs (the stream stopped, temporary files removed); only if nobody else handles it."""
+    import signal
+    import threading
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL):
+        def _raise(signum, frame):
+            raise SystemExit(128 + signum)
+        signal.signal(signal.SIGTERM, _raise)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    terminate_cleanly()
     if not hasattr(args, "func"):
         sub = {"config": "config", "simulate": "simulate"}.get(args.command)
         if sub:

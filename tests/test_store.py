@@ -125,3 +125,20 @@ def test_missing_metadata_needs_trust(tmp_path):
                                              r"--trust-paths"):
         load_paths(p, plan=_Plan())
     np.testing.assert_array_equal(load_paths(p, plan=_Plan(), trust=True), g)
+
+
+def test_sigterm_removes_the_temporary(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    code = ("import sys, time; from bpc_rt.cli import terminate_cleanly\n"
+            "from bpc_rt.store import atomic_writer\nterminate_cleanly()\n"
+            "with atomic_writer(sys.argv[1]) as f:\n"
+            "    f.write(b'half'); f.flush(); print('ready', flush=True); time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "r.json")],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    assert len(list(tmp_path.iterdir())) == 1
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 128 + signal.SIGTERM
+    assert list(tmp_path.iterdir()) == []

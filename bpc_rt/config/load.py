@@ -130,6 +130,10 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
     c = min(cfg.acoustics.speed_of_sound, lb.plant_speed_of_sound or math.inf)
     flight = (g.sphere_radius + g.source_radius) / c * cfg.fs
     loop = lb.latency_blocks * cfg.audio.block + lb.converter_delay
+    if not math.isfinite(flight) or flight > 1e9:
+        errors.append(f"geometry.source_radius: {g.source_radius:g} m puts the sources "
+                      f"{flight:.3g} samples of flight away; no model holds that")
+        return
     peak = math.ceil(loop + flight)
     taps = cfg.control.path_taps
     if peak + PEAK_MARGIN_TAPS > taps:
