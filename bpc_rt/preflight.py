@@ -180,10 +180,10 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
         items.append(Item("the controller's working set", float(ws) + 8.0 * M * J * I,
                           ("geometry.n_mics", "control.path_taps", "control.filter_taps",
                            "audio.block")))
-        n_blocks = math.ceil(duration * fs / B) + 16
-        items.append(Item("the recorder's ring and the per-block timings",
-                          4.0 * n_rec * max(8 * B, 4 * fs) + 8.0 * n_blocks,
-                          ("fs", "audio.block", "control.duration_s")))
+        n_timing = _pow2(max(16.0, 64.0 * fs / B))   # the engine's 64 s timing ring
+        items.append(Item("the recorder's ring and the callback timings",
+                          4.0 * n_rec * max(8 * B, 4 * fs) + 8.0 * n_timing,
+                          ("fs", "audio.block", "geometry.n_mics")))
         items.append(Item("the measurement windows", 8.0 * n_rec * fs
                           * (c.off_s + c.measure_s + 1.0) + 8.0 * n_rec * B,
                           ("control.off_s", "control.measure_s", "geometry.n_mics")))
@@ -195,9 +195,11 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
                 f"second of sound ({realtime:.1f} x what a fast machine does), driven by fs, "
                 f"geometry.n_mics (and groups), control.path_taps = {I}, "
                 f"control.filter_taps = {L}")
-        seconds = duration * realtime
-        time_fields = ("control.duration_s", "geometry.n_mics", "control.path_taps",
-                       "control.filter_taps")
+        # a real card (or a paced loopback) runs in real time: only a simulation computes
+        simulated = loopback and not cfg.loopback.paced
+        seconds = duration * realtime if simulated else 0.0
+        time_fields = ("control.duration_s (--duration)", "geometry.n_mics",
+                       "control.path_taps", "control.filter_taps")
     elif command == "identify":
         idf = cfg.identify
         n_total = (idf.silence_s + idf.duration_s) * fs + idf.repetitions * J * I + I + 4 * B
@@ -280,14 +282,14 @@ def check_finite_args(**named) -> None:
 
 
 def check_duration(duration, cfg) -> None:
-    """``--duration``: finite, positive, and longer than control off + fade."""
+    """``--duration``: finite, >= 0 (0: until stopped), and longer than control off + fade."""
     if duration is None:
         return
     c = cfg.control
-    if not math.isfinite(duration) or not duration > 0:
-        raise ConfigError([f"--duration: must be a finite number of seconds > 0, "
-                           f"got {duration}"])
-    if not duration > c.off_s + c.fade_s:
+    if not math.isfinite(duration) or duration < 0:
+        raise ConfigError([f"--duration: must be a finite number of seconds >= 0 (0: until "
+                           f"stopped), got {duration}"])
+    if duration and not duration > c.off_s + c.fade_s:
         raise ConfigError([f"--duration: {duration:g} s leaves no time to adapt after "
                            f"control.off_s + control.fade_s = {c.off_s + c.fade_s:g} s"])
 
