@@ -5,7 +5,7 @@ import pytest
 
 from bpc_rt.audio.loopback import LoopbackBackend
 from bpc_rt.audio.plant import build_plant, model_paths
-from bpc_rt.config import loads_config
+from bpc_rt.config import loads_config, validate_data
 from bpc_rt.geometry import build_geometry
 from bpc_rt.modes.plan import make_plan
 from bpc_rt.signals import band_noise, make_primary, render
@@ -20,7 +20,10 @@ control: {path_taps: 96}
 
 
 def _setup(lat=2, extra=""):
-    cfg = loads_config(CFG.replace("LAT", str(lat)) + extra)
+    import yaml
+    data = yaml.safe_load(CFG.replace("LAT", str(lat)))
+    data.update(yaml.safe_load(extra) or {})   # a section in extra replaces CFG's
+    cfg = validate_data(data)
     geo = build_geometry(cfg.geometry)
     plan = make_plan(cfg, geo)
     return cfg, geo, plan
