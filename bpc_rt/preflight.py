@@ -32,8 +32,8 @@ __all__ = ["Estimate", "ResourceError", "OutputError", "available_bytes", "check
 #: memory the interpreter, numba's compiled kernels and the BLAS threads take on top
 #: of the arrays (measured: VmSize of ``bpc-rt control`` after warm-up minus its arrays)
 RUNTIME_RESERVE = 768 << 20
-#: a deliberately fast machine (multiply-adds per second): time estimates are lower bounds
-OPTIMISTIC_MAC_RATE = 2e10
+#: a many-core workstation (multiply-adds per second): time estimates are lower bounds
+OPTIMISTIC_MAC_RATE = 1e11
 #: a run whose lower-bound time exceeds this is refused (a typo, not an experiment)
 MAX_SECONDS = 24 * 3600.0
 
@@ -205,15 +205,17 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
         n_total = (idf.silence_s + idf.duration_s) * fs + idf.repetitions * J * I + I + 4 * B
         items.append(Item("the excitation and the recordings", 8.0 * (J + 2 * M) * n_total,
                           ("identify.duration_s", "fs", "geometry.n_mics")))
-        if idf.excitation == "noise":
-            Jp, seg = J, idf.duration_s * fs / idf.repetitions
-        else:
-            Jp, seg = 1, idf.duration_s * fs / (idf.repetitions * J) + I
-        nfft = _pow2(seg + I)
-        items.append(Item("identification's Gram matrices and correlations",
-                          4 * 8.0 * (Jp * I) ** 2 + (Jp * Jp + Jp * M)
-                          * (8.0 * nfft + 16.0 * (nfft // 2 + 1)),
-                          ("geometry.n_mics", "control.path_taps", "identify.duration_s"),
+        Jp = J if idf.excitation == "noise" else 1   # sources excited at once
+        # kernels.lsq: FFT chunks of about 8 I; the dense normal equations up to J'I = 3072,
+        # conjugate gradients on the cross-spectra above
+        nfft = _pow2(max(8 * I, 256))
+        F = nfft // 2 + 1
+        dense = Jp * I <= 3072
+        stats = 16.0 * F * Jp * (Jp + M) + 8.0 * Jp * Jp * nfft
+        work = (4 * 8.0 * (Jp * I) ** 2 if dense else 0.0) + 8.0 * 8 * (2 * Jp + M) * nfft
+        items.append(Item("identification's correlations and normal equations",
+                          (idf.repetitions + 1) * stats + work,
+                          ("geometry.n_mics", "control.path_taps", "identify.repetitions"),
                           True))
         items.append(Item("the per-repetition models", 8.0 * (idf.repetitions + 3) * M * J * I,
                           ("identify.repetitions", "geometry.n_mics", "control.path_taps")))
@@ -222,7 +224,8 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
                               ("geometry.n_mics", "acoustics.ir_fft_size"), True))
         n_seg = idf.repetitions * (1 if Jp > 1 else J)
         n_solve = n_seg + (1 if Jp > 1 else J)
-        seconds = (n_solve * (Jp * I) ** 3 / 3 + 4 * n_seg * (Jp * I) ** 2) / OPTIMISTIC_MAC_RATE
+        per_solve = (Jp * I) ** 3 / 3 if dense else 500 * F * Jp * (Jp + M)
+        seconds = n_solve * per_solve / OPTIMISTIC_MAC_RATE
         time_fields = ("geometry.n_mics", "control.path_taps", "identify.duration_s")
     else:
         raise ValueError(f"unknown command {command!r}")

@@ -69,15 +69,19 @@ def _channels_text(chans) -> str:
 def _group_checks(g, errors: list[str]) -> None:
     """Every mic and every source in exactly one group; one line per kind of mistake."""
     n = g.n_mics
+    # error mics: the sphere's, a second layer's, and the interior mics weighted into the error
+    n_err_all = (n * (2 if getattr(g, "double_layer", None) is not None else 1)
+                 + sum(1 for m in g.interior_mics if getattr(m, "weight", 0) > 0))
     beyond_of: dict[str, dict[int, list[int]]] = {}
     lines: list[str] = []
     for kind in ("mics", "sources"):
+        limit = n_err_all if kind == "mics" else n
         seen: dict[int, int] = {}
         beyond: dict[int, list[int]] = {}
         twice: dict[int, list[int]] = {}
         for gi, grp in enumerate(g.groups):
             for v in getattr(grp, kind):
-                if v >= n:
+                if v >= limit:
                     beyond.setdefault(gi, []).append(v + 1)
                 elif v in seen:
                     twice.setdefault(gi, []).append(v + 1)
@@ -173,9 +177,17 @@ def _audio_checks(cfg: Config, errors: list[str]) -> None:
     g, a, sig, ctl = cfg.geometry, cfg.audio, cfg.signal, cfg.control
     n_int = len(g.interior_mics)
     ins, outs = a.inputs, a.outputs
-    if ins.error_mics and len(ins.error_mics) != g.n_mics:
+    n_err = g.n_mics * (2 if g.double_layer is not None else 1)
+    if ins.error_mics and len(ins.error_mics) != n_err:
         errors.append(f"audio.inputs.error_mics: {len(ins.error_mics)} channels for "
-                      f"geometry.n_mics = {g.n_mics} mics")
+                      f"{n_err} error mics (geometry.n_mics = {g.n_mics}"
+                      + (", twice with geometry.double_layer)" if g.double_layer else ")"))
+    if any(m.weight > 0 for m in g.interior_mics) and ins.error_mics and \
+            not ins.interior_mics:
+        errors.append("geometry.interior_mics: a mic with a weight is an error mic too: give "
+                      "its channel in audio.inputs.interior_mics")
+    if g.double_layer is not None and g.double_layer.radius == g.sphere_radius:
+        errors.append("geometry.double_layer.radius: must differ from geometry.sphere_radius")
     if ins.interior_mics and len(ins.interior_mics) != n_int:
         errors.append(f"audio.inputs.interior_mics: {len(ins.interior_mics)} channels for "
                       f"{n_int} geometry.interior_mics")

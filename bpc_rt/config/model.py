@@ -86,11 +86,21 @@ class PrimaryConfig:
 
 @dataclass(frozen=True)
 class InteriorMicConfig:
-    """A measurement microphone inside the sphere (not used for control)."""
+    """A microphone inside the sphere: observation only (weight 0), or also an error mic
+    with this weight in the cost (a remedy for the interior Dirichlet resonances)."""
     name: str = spec()
     radius_fraction: float = spec(0.0, range=(0.0, 1.0), doc="distance from centre / radius")
     azimuth_deg: float = spec(0.0, range=(-360.0, 360.0))
     elevation_deg: float = spec(0.0, range=(-90.0, 90.0))
+    weight: float = spec(0.0, range=(0.0, 100.0),
+                         doc="its weight in the cost; 0: observation only")
+
+
+@dataclass(frozen=True)
+class DoubleLayerConfig:
+    """A second, concentric layer of boundary mics: pressure and its normal derivative
+    both controlled, which makes the interior problem unique (no Dirichlet resonance)."""
+    radius: float = spec(gt=0.0, doc="radius of the second layer, m")
 
 
 @dataclass(frozen=True)
@@ -121,6 +131,8 @@ class GeometryConfig:
     interior_mics: tuple[InteriorMicConfig, ...] = spec(_DEFAULT_INTERIOR)
     groups: tuple[GroupConfig, ...] | None = spec(
         None, doc="block-diagonal groups; null = one group of everything")
+    double_layer: DoubleLayerConfig | None = spec(
+        None, doc="a second layer of n_mics error mics at this radius (mics n_mics+1..2 n_mics)")
 
 
 @dataclass(frozen=True)
@@ -232,6 +244,19 @@ class FaultsConfig:
 
 
 @dataclass(frozen=True)
+class RoomConfig:
+    """A shoebox room around the array (image sources by pyroomacoustics)."""
+    dimensions: tuple[float, float, float] = spec((10.0, 7.0, 4.0), doc="room size x, y, z, m")
+    array_position: tuple[float, float, float] = spec(
+        (4.5, 3.3, 1.7), doc="where the mic sphere's centre sits in the room, m")
+    absorption: float = spec(0.5, range=(0.01, 1.0),
+                             doc="energy absorption of every wall (1: anechoic)")
+    rt60: float | None = spec(None, gt=0.0, doc="reverberation time, s; overrides "
+                                                "absorption (Sabine)")
+    max_order: int = spec(3, range=(0, 50), doc="image-source order")
+
+
+@dataclass(frozen=True)
 class LoopbackConfig:
     """The simulated sound card: the free-field plant of the geometry."""
     latency_blocks: int = spec(1, range=(1, 64), doc="I/O latency of the card, in blocks")
@@ -245,6 +270,7 @@ class LoopbackConfig:
     paced: bool = spec(False, doc="pace blocks to real time (else as fast as the CPU allows)")
     seed: int = spec(1, range=(0, None))
     faults: FaultsConfig = spec(FaultsConfig())
+    room: RoomConfig | None = spec(None, doc="a shoebox room; null: free field")
 
 
 @dataclass(frozen=True)
@@ -259,6 +285,37 @@ class SignalConfig:
     reference: Literal["internal", "input"] = spec(
         "internal", doc="internal: the command signal itself; input: read back from "
                         "audio.inputs.reference")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The divergence detector (every block, in the engine) and what a trip does.
+
+    Config can narrow these limits, never remove them: every one is finite and
+    bounded."""
+    short_s: float = spec(0.05, range=(0.005, 1.0), doc="short window of the error power, s")
+    long_s: float = spec(1.0, range=(0.1, 30.0), doc="long window of the error power, s")
+    mic_db: float = spec(30.0, range=(3.0, 60.0),
+                         doc="trip when one mic's short-window power rises this far above "
+                             "its control-off power")
+    slow_db: float = spec(1.0, range=(-10.0, 20.0),
+                          doc="trip when the long-window error power stays this far above "
+                              "control off (0: louder than with no control at all) ...")
+    slow_s: float = spec(3.0, range=(0.2, 30.0), doc="... for this long, s")
+    clip_s: float = spec(0.05, range=(0.005, 0.5),
+                         doc="trip when the limiter engages in every block for this long, s")
+    weight_growth_db: float = spec(30.0, range=(5.0, 80.0),
+                                   doc="trip when the weights' norm grows this far above its "
+                                       "value at the best attenuation while the mics are not "
+                                       "quieter than control off")
+    on_trip: Literal["recover", "stop"] = spec(
+        "recover", doc="recover: fade out, roll the weights back to the last good copy, "
+                       "multiply the step by step_factor, resume; stop: end the run (exit 3)")
+    step_factor: float = spec(0.5, range=(0.01, 1.0), doc="step multiplier after a trip")
+    resume_s: float = spec(1.0, range=(0.1, 60.0), doc="muted time before resuming, s")
+    max_trips: int = spec(3, range=(1, 100), doc="this many trips within trip_window_s "
+                                                  "stop the run (exit 3)")
+    trip_window_s: float = spec(600.0, range=(1.0, 86400.0))
 
 
 @dataclass(frozen=True)
@@ -282,9 +339,12 @@ class ControlConfig:
     off_s: float = spec(2.0, gt=0.0, doc="control-off measurement, s")
     fade_s: float = spec(0.5, range=(0.0, None), doc="fade-in of the control outputs, s")
     measure_s: float = spec(4.0, gt=0.0, doc="control-on measurement at the end, s")
-    output_limit: float = spec(1.0, gt=0.0, doc="limiter: largest output sample")
-    divergence_db: float = spec(20.0, gt=0.0,
-                                doc="trip if the error power rises this far above control-off")
+    output_limit: float = spec(1.0, gt=0.0, range=(None, 1.0),
+                               doc="limiter: largest output sample (at most full scale, 1.0)")
+    divergence_db: float = spec(20.0, range=(1.0, 40.0),
+                                doc="trip if the short-window error power rises this far above "
+                                    "control off")
+    safety: SafetyConfig = spec(SafetyConfig())
 
 
 @dataclass(frozen=True)
@@ -324,10 +384,18 @@ class ServiceConfig:
 
 
 @dataclass(frozen=True)
+class ReproduceConfig:
+    """Soundfield reproduction: the target the boundary pressure is driven to."""
+    target: str | None = spec(None, doc="target file (.wav/.flac + .json sidecar; the CLI's "
+                                        "--target)")
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole bpc-rt configuration file."""
-    mode: Literal["identify", "control"] = spec(
-        "control", doc="what `bpc-rt run` does: identify the paths, or control")
+    mode: Literal["identify", "control", "reproduce"] = spec(
+        "control", doc="what `bpc-rt run` does: identify the paths, control (noise "
+                       "cancellation), or reproduce a target")
     fs: float = spec(2048.0, range=(1.0, 384000.0), doc="sampling rate, Hz")
     geometry: GeometryConfig = spec(GeometryConfig())
     acoustics: AcousticsConfig = spec(AcousticsConfig())
@@ -338,3 +406,4 @@ class Config:
     control: ControlConfig = spec(ControlConfig())
     identify: IdentifyConfig = spec(IdentifyConfig())
     service: ServiceConfig = spec(ServiceConfig())
+    reproduce: ReproduceConfig = spec(ReproduceConfig())

@@ -138,6 +138,9 @@ def _convert(tp, value, path: str, errors: list[str]):
 def _check_constraints(f: dataclasses.Field, value, path: str, errors: list[str]) -> None:
     if value is None or isinstance(value, bool):
         return
+    if isinstance(value, float) and not math.isfinite(value):
+        errors.append(f"{path}: must be a finite number, got {value}")
+        return
     rng = f.metadata.get("range")
     if rng is not None and isinstance(value, (int, float)):
         lo, hi = rng

@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..acoustics.margin import require_convergent
 from ..audio.factory import make_backend
 from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
-from ..kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
+from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER, D_RATIO_L, P_OFF_RATIO
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
+from ..progress import SlowNotice
 from ..signals import make_primary
 from ..service.state import array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
@@ -28,6 +30,7 @@ from ..store import atomic_write_json
 from .engine import (C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, RingReader,
                      audio_thread_first)
 from .plan import Plan, make_plan
+from .safety import Safety
 
 __all__ = ["ControlResult", "ControlRun", "run_control", "build_controller", "load_model",
            "service_for"]
@@ -119,8 +122,8 @@ class ControlRun:
     one of the last second, and the engine's rings.
     """
 
-    def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None,
-                 trust_paths=False, accept_weak_paths=False):
+    def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None, force=False,
+                 target=None, trust_paths=False, accept_weak_paths=False):
         c = cfg.control
         self.cfg = cfg
         self.log = log
@@ -131,11 +134,25 @@ class ControlRun:
                                f"control.off_s + control.fade_s = {c.off_s + c.fade_s:g} s"])
         self.geo = geo = build_geometry(cfg.geometry)
         self.plan = plan = make_plan(cfg, geo)
-        self.primary = primary = make_primary(cfg.signal, plan.fs)
+        self.target = target
+        if target is None:
+            self.primary = primary = make_primary(cfg.signal, plan.fs)
+        else:   # reproduction: the reference is the virtual source's drive
+            from ..signals import KIND_TABLE, PrimarySignal
+            self.primary = primary = PrimarySignal(
+                KIND_TABLE, np.ascontiguousarray(target.reference), 0.0, 1.0,
+                f"target {target.meta.get('description', '')}".strip(), False, 0.0)
         self.g_hat, self.model_label = load_model(cfg, geo, plan, paths, trust=trust_paths,
                                                   accept_weak=accept_weak_paths)
+        require_convergent(cfg, self.g_hat, plan, primary,
+                           duration=np.inf if forever else duration, force=force, out=log)
         self.paths_sha256 = _model_checksum(cfg, paths, self.g_hat)
-        self.ctl = build_controller(cfg, self.g_hat, plan, primary.power)
+        _warn_dirichlet(cfg, geo, primary, plan.fs, log)
+        w = geo.mic_weights if geo.mic_weights is not None else np.ones(plan.n_mics)
+        gain = np.sqrt(w[:plan.n_mics])
+        # weighted error mics: rows of the model and of the error scaled by sqrt(weight)
+        g_ctl = self.g_hat if np.all(gain == 1.0) else self.g_hat * gain[:, None, None]
+        self.ctl = build_controller(cfg, g_ctl, plan, primary.power)
         fs, B = plan.fs, plan.block
         self.fs, self.B = fs, B
         self.per_s = max(1, int(round(fs / B)))
@@ -144,10 +161,14 @@ class ControlRun:
         measure_s = c.measure_s if forever else min(c.measure_s, duration - c.off_s - c.fade_s)
         measure_n = int(measure_s * fs)
         self.engine = Engine(plan, self.ctl, primary, output_limit=c.output_limit,
-                             ring_seconds=4.0)
+                             ring_seconds=4.0,
+                             target=None if target is None else target.pressure,
+                             play_primary=target is None, error_gain=gain)
         t_warm = time.perf_counter()
         self.ctl.warm_up()
-        self.engine.warm_up()
+        with SlowNotice("compiling the control callback (first run after an install or an "
+                        "edit)", after_s=2.0):
+            self.engine.warm_up()
         self.warm_s = time.perf_counter() - t_warm
         self.warm_from = None
         if warm is not None:
@@ -160,13 +181,19 @@ class ControlRun:
         self.ring = RingReader(self.engine.rec, self.engine.blocks_done)
         self.lines = deque(maxlen=64)
         self.off_power = None
-        self.tripped = None
         self.mic_sl = slice(1, 1 + plan.n_mics)
         self.int_sl = slice(1 + plan.n_mics, n_ch)
         self.step = c.step
         self.leakage = c.leakage
         self.divergence_db = c.divergence_db
         self.fade_s = min(0.2, max(c.fade_s, 0.05))
+        self._apply_safety(cfg)
+        self.safety = Safety(self, c.safety, log=log)
+        self.silent_mics: set[int] = set()
+        self.history = _History(plan.n_mics, plan.n_interior)
+        self.step_events = [e for e in cfg.loopback.faults.events if e.kind == "step_spike"] \
+            if cfg.audio.backend == "loopback" else []
+        self._spiked = {}
         self.a_mics_each = np.zeros(plan.n_mics)
         self.a_mics = 0.0
         self.a_int = np.zeros(plan.n_interior)
@@ -188,10 +215,44 @@ class ControlRun:
                 self.on_win.push(blk[:, take * self.B:])
             self.sec_win.push(blk)
         if self.off_power is None and k >= self.n_off:
-            self.off_power = np.maximum(rms(self.off_win.get()[self.mic_sl]) ** 2, 1e-30)
+            off = self.off_win.get()
+            self.off_power = np.maximum(rms(off[self.mic_sl]) ** 2, 1e-30)
+            p_x = max(float(rms(off[0:1])[0] ** 2), 1e-30)
+            self.engine.arm(float(np.mean(self.off_power)) / p_x, self.off_power / p_x)
             self.engine.start_control(self.cfg.control.fade_s)
-        if self.engine.counters[C_TRIP]:
-            self.tripped = "non-finite controller output (NaN guard)"
+        self._step_events(k)
+        self.safety.poll(k)
+
+    @property
+    def tripped(self):
+        """The trip that ended the run (None while it runs, or if none did)."""
+        return self.safety.final
+
+    def set_step(self, step: float) -> None:
+        self.step = float(step)
+        self.ctl.set_tunables(step=self.step)
+
+    def _apply_safety(self, cfg) -> None:
+        s, c = cfg.control.safety, cfg.control
+        self.engine.limit = c.output_limit
+        self.engine.set_safety(short_s=s.short_s, long_s=s.long_s, fast_db=c.divergence_db,
+                               mic_db=s.mic_db, slow_db=s.slow_db, slow_s=s.slow_s,
+                               clip_s=s.clip_s)
+
+    def _step_events(self, k) -> None:
+        """Loopback fault ``step_spike``: the step multiplied for a while (a test of safety)."""
+        for i, ev in enumerate(self.step_events):
+            start = int(round(ev.at_s * self.fs / self.B))
+            stop = None if ev.duration_s is None else start + int(np.ceil(
+                ev.duration_s * self.fs / self.B))
+            if i not in self._spiked and k >= start:
+                self._spiked[i] = self.step
+                self.set_step(self.step * ev.factor)
+                self.log(f"FAULT at t={k * self.B / self.fs:.2f} s: step x{ev.factor:g} -> "
+                         f"{self.step:g}")
+            elif stop is not None and k >= stop and self._spiked.get(i) is not None:
+                self.set_step(self._spiked[i])
+                self._spiked[i] = None
 
     def second(self, k):
         now = self.sec_win.get()
@@ -200,12 +261,20 @@ class ControlRun:
         if self.off_power is not None and k > self.n_off and now.shape[1]:
             p_now = np.maximum(rms(now[self.mic_sl]) ** 2, 1e-30)
             self.a_mics_each = 10 * np.log10(self.off_power / p_now)
-            self.a_mics = float(np.mean(self.a_mics_each))
+            self.a_mics = float(10 * np.log10(self.off_power.sum() / p_now.sum()))
             self.a_int = db_ratio(rms(self.off_win.get()[self.int_sl]), rms(now[self.int_sl]))
-            if np.mean(10 * np.log10(p_now / self.off_power)) > self.divergence_db:
-                self.tripped = (f"divergence: error power {-self.a_mics:.1f} dB above control "
-                                f"off (limit {self.divergence_db:g} dB)")
-            state = "adapt"
+            ratio_db = self.error_vs_off_db()
+            silent = np.flatnonzero(p_now < 1e-7 * self.off_power)
+            for m in silent:
+                if int(m) not in self.silent_mics:
+                    self.silent_mics.add(int(m))
+                    self.log(f"WARNING at t={t:.1f} s: mic {m + 1} reads almost nothing "
+                             f"({self.a_mics_each[m]:.0f} dB below control off, beyond what "
+                             f"control can do): a dead input? Its attenuation is not "
+                             f"believable, and the field there is not controlled")
+            self.safety.note_good(k, self.weights_snapshot, ratio_db)
+            self.safety.check_weights(k, self.weights_snapshot(), ratio_db)
+            state = "adapt" if self.safety.recovering is None else "trip "
         else:
             state = "off  "
         n = min(self.per_s, self.engine.blockstat.shape[0])
@@ -214,14 +283,23 @@ class ControlRun:
         line = (f"t={t:6.1f} s  {state}  mics {self.a_mics:5.1f} dB  {parts}  "
                 f"out peak {self.peak:.3f}  xruns {int(self.engine.counters[C_XRUN])}")
         self.lines.append(line)
+        if self.off_power is not None and k > self.n_off:
+            self.history.add(t, self.a_mics, self.a_mics_each, self.a_int, self.peak,
+                             self.step)
         return line
 
     def finished(self, k):
         return self.tripped is not None or (self.total_blocks is not None
                                             and k >= self.total_blocks)
 
+    def error_vs_off_db(self) -> float:
+        """The detector's long-window error power against control off, dB (> 0: louder)."""
+        e = self.engine
+        return float(10.0 * np.log10(max(e.det[D_RATIO_L], 1e-30)
+                                     / max(e.detp[P_OFF_RATIO], 1e-30)))
+
     def mode_name(self) -> str:
-        if self.tripped:
+        if self.tripped or self.safety.recovering is not None:
             return "tripped"
         if self.off_power is None:
             return "off"
@@ -241,8 +319,11 @@ class ControlRun:
             "output_peak": self.peak,
             "step": self.step,
             "leakage": self.leakage,
-            "trips": int(e.counters[C_NAN]) + (1 if self.tripped else 0),
+            "trips": self.safety.n_trips,
             "tripped": self.tripped,
+            "last_trip": self.safety.events[-1] if self.safety.events else None,
+            "error_vs_off_db": self.error_vs_off_db() if self.off_power is not None else None,
+            "output_peak_per_source": np.sqrt(np.maximum(e.ysrc, 0.0)),
             "xruns": int(e.counters[C_XRUN]),
             "clipped_samples": int(e.counters[C_CLIPPED]),
             "callback_ms": e.timing_ms(),
@@ -278,15 +359,17 @@ class ControlRun:
         from ..config import to_plain
         old_c, new_c = self.cfg.control, new.control
         out = []
-        live = ("step", "leakage", "output_limit", "divergence_db")
-        for name in live:
+        live = ("step", "leakage", "output_limit", "divergence_db", "safety")
+        for name in live[:4]:
             a, b = getattr(old_c, name), getattr(new_c, name)
             if a != b:
                 out.append(f"control.{name}: {a:g} -> {b:g}")
         self.step, self.leakage = new_c.step, new_c.leakage
         self.ctl.set_tunables(step=new_c.step, leakage=new_c.leakage)
-        self.engine.limit = float(new_c.output_limit)
         self.divergence_db = new_c.divergence_db
+        self._apply_safety(new)
+        if new_c.safety != old_c.safety:
+            out.append("control.safety: the new limits are in force")
         ignored = _differences(to_plain(self.cfg), to_plain(new),
                                skip={f"control.{n}" for n in live})
         if ignored:
@@ -296,6 +379,38 @@ class ControlRun:
             out.append("no change")
         self.cfg = _replace_control(self.cfg, new_c, live)
         return out
+
+
+class _History:
+    """Per-second attenuation, bounded: when full, every other entry is dropped and the
+    interval doubles (a week's run keeps its whole shape in a fixed size)."""
+
+    def __init__(self, n_mics, n_int, size=2048):
+        self.size = size
+        self.every = 1
+        self.seen = 0
+        self.t, self.mics, self.peak, self.step = [], [], [], []
+        self.per_mic, self.interior = [], []
+
+    def add(self, t, a, per_mic, interior, peak, step):
+        self.seen += 1
+        if (self.seen - 1) % self.every:
+            return
+        self.t.append(float(t))
+        self.mics.append(float(a))
+        self.per_mic.append(np.round(np.asarray(per_mic, float), 2))
+        self.interior.append(np.round(np.asarray(interior, float), 2))
+        self.peak.append(float(peak))
+        self.step.append(float(step))
+        if len(self.t) >= self.size:
+            for name in ("t", "mics", "peak", "step", "per_mic", "interior"):
+                setattr(self, name, getattr(self, name)[::2])
+            self.every *= 2
+
+    def to_dict(self):
+        return {"t_s": self.t, "mics_db": self.mics, "per_mic_db": self.per_mic,
+                "interior_db": self.interior, "output_peak": self.peak, "step": self.step,
+                "every_s": self.every}
 
 
 def _differences(a, b, *, skip, prefix=""):
@@ -317,6 +432,32 @@ def _replace_control(cfg, new_c, names):
     return dataclasses.replace(cfg, control=c)
 
 
+def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:
+    """Say so when the signal's band holds a Dirichlet eigenfrequency of this geometry."""
+    from ..acoustics import sphere_eigenfrequencies
+    from ..acoustics.margin import band_of_signal
+    if cfg.geometry.double_layer is not None:
+        return                       # the second layer makes the interior problem unique
+    freqs, label = band_of_signal(primary, fs)
+    c = cfg.acoustics.speed_of_sound
+    eig = sphere_eigenfrequencies(geo.sphere_radius, c, float(np.max(freqs)) * 1.05)
+    lo, hi = float(np.min(freqs)), float(np.max(freqs))
+    tol = 0.03 if primary.is_tone else 0.0
+    hit = [f for f in eig if lo * (1 - tol) <= f <= hi * (1 + tol)]
+    if not hit:
+        return
+    shown = ", ".join(f"{f:.1f}" for f in hit[:4]) + (" ..." if len(hit) > 4 else "")
+    have = [m.name for m in cfg.geometry.interior_mics if m.weight > 0]
+    remedies = ["a second layer of error mics (geometry.double_layer: {radius: R})"]
+    if not have:
+        remedies.insert(0, "an interior error mic (geometry.interior_mics[*].weight > 0)")
+    log(f"WARNING: {label} holds the interior Dirichlet eigenfrequencies {shown} Hz of this "
+        f"geometry (r = {geo.sphere_radius:g} m, c = {c:g} m/s): there the field inside the "
+        f"sphere is not controlled by the boundary and can grow. Remedies: "
+        + "; ".join(remedies) + (f" (weighted interior mics here: {', '.join(have)})"
+                                 if have else ""))
+
+
 def _model_checksum(cfg, paths_arg, g_hat) -> str:
     src = paths_arg or cfg.control.paths
     if src == "from-plant":
@@ -334,7 +475,8 @@ def service_for(cfg, *, state_dir=None, config_path=None, signals=True) -> Servi
 
 def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backend=None,
                 state_dir=None, warm_start=None, config_path=None, service=None,
-                trust_paths=False, accept_weak_paths=False) -> ControlResult:
+                force=False, target=None, trust_paths=False,
+                accept_weak_paths=False) -> ControlResult:
     """Run the control loop on the configured backend; return (and write) the report.
 
     With a state directory (``state_dir`` or ``service.state_dir``) the weights
@@ -363,8 +505,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             else:
                 sha = file_sha256(probe_paths) if Path(probe_paths).is_file() else "?"
             warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
-        run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm,
-                         trust_paths=trust_paths, accept_weak_paths=accept_weak_paths)
+        run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm, force=force,
+                         target=target, trust_paths=trust_paths,
+                         accept_weak_paths=accept_weak_paths)
         plan, c = run.plan, cfg.control
         be = backend or make_backend(cfg, run.geo, plan, run.primary)
         out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
@@ -387,6 +530,13 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["stopped_by"] = info.signal
         rep["warm_start"] = None if warm is None else warm["path"]
         rep["step_in_force"] = run.step
+        rep["trips"] = run.safety.events
+        rep["suspect_mics"] = sorted(m + 1 for m in run.silent_mics)
+        rep["history"] = run.history.to_dict()
+        rep["trip_count"] = run.safety.n_trips
+        _outcome(rep, run, info)
+        if target is not None:
+            _reproduction_fields(rep, target)
         targets = [Path(report)] if report else []
         if svc.state is not None:
             targets.append(svc.state.path / "report.json")
@@ -400,17 +550,66 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         if info.checkpoint:
             out(f"checkpoint {info.checkpoint}")
         names = plan.interior_names
-        out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean), "
+        out(f"OUTCOME: {rep['outcome']}" + (f": {rep['outcome_reason']}"
+                                             if rep.get("outcome_reason") else ""))
+        out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean, "
+            f"broadband)" + (f", {rep['tone']['mean_attenuation_mics_db']:.1f} dB at "
+                             f"{rep['tone']['frequency_hz']:g} Hz" if rep["tone"] else "")
+            + "; interior: "
             + ", ".join(f"{nm} {a:.1f} dB" for nm, a in zip(names, rep["attenuation_interior_db"],
                                                              strict=True))
             + f"; xruns {rep['xruns']}; callback median {rep['callback_ms']['median']:.3f} ms, "
             f"p99.9 {rep['callback_ms']['p999']:.3f} ms of {rep['block_period_ms']:.2f} ms"
             + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
-    if run.tripped:
-        raise SafetyTrip(f"{run.tripped}; control stopped after "
+    if rep["outcome"] in ("tripped", "diverged"):
+        raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}; control stopped after "
                          f"{info.blocks * plan.block / plan.fs:.1f} s"
                          + (f", report in {report}" if report else ""))
     return ControlResult(report=rep, lines=list(run.lines))
+
+
+def _reproduction_fields(rep, target) -> None:
+    """Reproduction error E = 10 log10(|p - p_target|^2 / |p_target|^2) = -attenuation:
+    with the sources silent (control off) the error is the target itself."""
+    rep["mode"] = "reproduce"
+    rep["target"] = target.meta.get("description")
+    rep["reproduction_error_mics_db"] = [-a for a in rep["attenuation_mics_db"]]
+    rep["mean_reproduction_error_mics_db"] = -rep["mean_attenuation_mics_db"]
+    if target.interior is not None:
+        rep["reproduction_error_interior_db"] = dict(zip(
+            rep["interior_mic_names"], (-float(a) for a in rep["attenuation_interior_db"]),
+            strict=True))
+    else:
+        rep["reproduction_error_interior_db"] = None   # no interior target to compare with
+    h = rep["history"]
+    rep["history"]["reproduction_error_mics_db"] = [-a for a in h["mics_db"]]
+    if "spectrum" in rep:
+        sp = rep["spectrum"]
+        sp["reproduction_error_mics_db"] = -np.asarray(sp["attenuation_mics_db"])
+        if target.interior is not None:
+            sp["reproduction_error_interior_db"] = -np.asarray(sp["attenuation_interior_db"])
+
+
+def _outcome(rep, run, info) -> None:
+    """``outcome``: converged | tripped | diverged | stopped, said first, never flattering.
+
+    A run that ended on a trip reports, as its headline, no better than the
+    error at the trip; one whose mics end louder than control off is
+    ``diverged`` whatever ended it.
+    """
+    head = rep["mean_attenuation_mics_db"]
+    if run.tripped:
+        at = run.safety.events[-1]["error_vs_off_db"] if run.safety.events else 0.0
+        rep["mean_attenuation_mics_db"] = min(head, -at)
+        rep["outcome"], rep["outcome_reason"] = "tripped", run.tripped
+    elif head <= 0.0:
+        rep["outcome"] = "diverged"
+        rep["outcome_reason"] = (f"the error mics ended {-head:.1f} dB louder than with "
+                                 f"control off")
+    elif info.signal:
+        rep["outcome"], rep["outcome_reason"] = "stopped", f"by {info.signal}"
+    else:
+        rep["outcome"], rep["outcome_reason"] = "converged", None
 
 
 def _save_weights(path: Path, ctl, rep) -> None:
@@ -423,14 +622,21 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
     fs, B = plan.fs, plan.block
     M, Q = plan.n_mics, plan.n_interior
     mic_sl, int_sl = slice(1, 1 + M), slice(1 + M, 1 + M + Q)
+    # the headline: broadband power, control off against the last measure_s of control on,
+    # summed over the error mics (one mic much louder is not averaged away)
+    att = db_ratio(rms(off), rms(on))
+    p_off, p_on = rms(off[mic_sl]) ** 2, rms(on[mic_sl]) ** 2
+    headline = float(10 * np.log10(max(p_off.sum(), 1e-30) / max(p_on.sum(), 1e-30)))
+    measure = ("broadband power at the error mics, control off / on over the last "
+               "measure_s, summed over the mics")
+    tone = None
     if primary.is_tone:
         f0 = primary.frequency_hz
-        a_off, a_on = tone_amplitude(off, f0, fs), tone_amplitude(on, f0, fs)
-        measure = f"amplitude at {f0:g} Hz (Hann lock-in)"
-    else:
-        a_off, a_on = rms(off), rms(on)
-        measure = "broadband rms"
-    att = db_ratio(a_off, a_on)
+        t_att = db_ratio(tone_amplitude(off, f0, fs), tone_amplitude(on, f0, fs))
+        tone = {"frequency_hz": f0, "measure": f"amplitude at {f0:g} Hz (Hann lock-in)",
+                "attenuation_mics_db": t_att[mic_sl],
+                "mean_attenuation_mics_db": float(np.mean(t_att[mic_sl])),
+                "attenuation_interior_db": t_att[int_sl]}
     rep = {
         "bpc_rt_version": __version__,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -452,7 +658,8 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         "wall_s": wall,
         "warm_up_s": warm_s,
         "attenuation_mics_db": att[mic_sl],
-        "mean_attenuation_mics_db": float(np.mean(att[mic_sl])),
+        "mean_attenuation_mics_db": headline,
+        "paper_mean_attenuation_mics_db": float(np.mean(att[mic_sl])),
         "attenuation_interior_db": att[int_sl],
         "interior_mic_names": list(plan.interior_names),
         "xruns": int(engine.counters[C_XRUN]),
@@ -464,15 +671,26 @@ def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, 
         "recorder_lost_blocks": int(lost),
         "nan_trips": int(engine.counters[C_NAN]),
         "clipped_samples": int(engine.counters[C_CLIPPED]),
+        "samples_over_full_scale": int(engine.counters[C_OVER]),
+        "clipped_per_source": engine.srcclip,
         "tripped": tripped,
+        "tone": tone,
         "callback_ms": engine.timing_ms(),
         "block_period_ms": 1e3 * B / fs,
         "backend": backend,
         "channels": plan.describe(),
     }
     if not primary.is_tone and off.shape[1] >= 64 and on.shape[1] >= 64:
+        from scipy.signal import welch
         f, a = welch_attenuation(off, on, fs, nperseg=256)
+        nper = int(min(256, off.shape[-1], on.shape[-1]))
+        _, p_off = welch(off, fs=fs, nperseg=nper, axis=-1)
+        _, p_on = welch(on, fs=fs, nperseg=nper, axis=-1)
         rep["spectrum"] = {"frequency_hz": f, "attenuation_mics_db": a[mic_sl].mean(axis=0),
-                           "attenuation_interior_db": a[int_sl]}
+                           "attenuation_interior_db": a[int_sl],
+                           "psd_off_mics": p_off[mic_sl].mean(axis=0),
+                           "psd_on_mics": p_on[mic_sl].mean(axis=0),
+                           "psd_off_interior": p_off[int_sl], "psd_on_interior": p_on[int_sl],
+                           "psd_unit": "1/Hz (full scale squared per Hz)"}
     return rep
 
