@@ -96,7 +96,7 @@ def test_a_flipped_source_in_the_paths_file_is_named_and_exits_3(tmp_path, capsy
     paths = tmp_path / "flipped.npz"
     save_paths(paths, g, fs=plan.fs, block=plan.block, meta={})
     report = tmp_path / "r.json"
-    assert main(["control", "--paths", str(paths), "--duration", "150",
+    assert main(["control", "--paths", str(paths), "--trust-paths", "--duration", "150",
                  "--report", str(report)]) == 3
     cap = capsys.readouterr()
     err = cap.err.strip()
