@@ -15,7 +15,10 @@ PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
 
 def _cmd_config_validate(args) -> int:
     from .config import load_config
-    load_config(args.file)
+    from .preflight import check_resources
+    cfg = load_config(args.file)
+    for command in ("control", "identify", "simulate freq"):
+        check_resources(cfg, command)
     print("ok")
     return 0
 
@@ -23,7 +26,11 @@ def _cmd_config_validate(args) -> int:
 def _cmd_simulate_freq(args) -> int:
     from .config import load_config
     from .modes.simulate_freq import run_freq_study, summary_table, write_freq_outputs
+    from .preflight import check_finite_args, check_output_dir, check_resources
     cfg = load_config(args.config)
+    check_finite_args(beta=args.beta, fmin=args.fmin, fmax=args.fmax, fstep=args.fstep)
+    check_output_dir(args.out, "--out")
+    check_resources(cfg, "simulate freq", fmin=args.fmin, fmax=args.fmax, fstep=args.fstep)
     res = run_freq_study(cfg, beta=args.beta, fmin=args.fmin, fmax=args.fmax,
                          fstep=args.fstep, progress=True)
     paths = write_freq_outputs(res, args.out)
@@ -76,11 +83,17 @@ def _cmd_control(args) -> int:
     from .config import load_config
     from .modes.control import run_control
     path = Path(args.config) if args.config else _default_config()
+    from .preflight import check_duration, check_output_file, check_resources
     cfg = load_config(path)
+    check_duration(args.duration, cfg)
+    if args.report:
+        check_output_file(args.report, "--report")
+    check_resources(cfg, "control", duration=args.duration)
     run_control(cfg, paths=args.paths, duration=_duration_arg(args.duration),
                 report=args.report, state_dir=args.state_dir,
                 warm_start=True if args.warm_start else None,
-                config_path=path if args.config else None, force=args.force)
+                config_path=path if args.config else None, force=args.force,
+                trust_paths=args.trust_paths, accept_weak_paths=args.accept_weak_paths)
     return 0
 
 
@@ -93,7 +106,15 @@ def _cmd_identify(args) -> int:
     from .config import load_config
     from .modes.identify import run_identify
     path = Path(args.config) if args.config else _default_config()
+    from .preflight import check_output_file, check_resources
     cfg = load_config(path)
+    g = cfg.geometry
+    n = 30 if g.mic_layout == "paper" else g.n_mics
+    check_output_file(args.out or cfg.identify.out, "--out" if args.out else "identify.out",
+                      need_bytes=3 * 8.0 * n * n * cfg.control.path_taps)
+    if args.report:
+        check_output_file(args.report, "--report")
+    check_resources(cfg, "identify")
     run_identify(cfg, out=args.out, report=args.report, strict=args.strict,
                  sofa=args.sofa or None,
                  service=_identify_service(cfg, args.state_dir, path if args.config else None))
@@ -105,8 +126,12 @@ def _cmd_run(args) -> int:
     from .config import load_config
     from .errors import PathModelError
     import os
+    from .preflight import check_output_file, check_resources
     path = Path(args.config)
     cfg = load_config(path)
+    if args.report:
+        check_output_file(args.report, "--report")
+    check_resources(cfg, "identify" if cfg.mode == "identify" else "control")
     # under systemd, StateDirectory= names the state directory when the config does not
     args.state_dir = args.state_dir or cfg.service.state_dir or os.environ.get("STATE_DIRECTORY")
     if cfg.mode == "identify":
@@ -271,6 +296,12 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--duration", type=float,
                     help="seconds (overrides control.duration_s); 0: until SIGTERM/SIGINT")
     pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
+    pk.add_argument("--trust-paths", action="store_true",
+                    help="accept a paths file that lacks its metadata (fs, block, positions, "
+                         "channel maps), unchecked")
+    pk.add_argument("--accept-weak-paths", action="store_true",
+                    help="accept a paths file that identify marked weak (paths below their "
+                         "gates, wiring findings)")
     _service_args(pk)
     pk.add_argument("--force", action="store_true",
                     help="run a grouping whose convergence margin is negative in the signal's "
@@ -364,6 +395,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def terminate_cleanly():
+    """SIGTERM becomes SystemExit in the main thread, so that every ``with`` and ``finally``
+    runs (the stream stopped, temporary files removed); only if nobody else handles it.
+
+    Returns a function that puts the previous handler back.
+    """
+    import signal
+    import threading
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL):
+        return lambda: None
+
+    def _raise(signum, frame):
+        raise SystemExit(128 + signum)
+    signal.signal(signal.SIGTERM, _raise)
+    return lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -373,6 +422,7 @@ def main(argv=None) -> int:
             parser.parse_args([sub, "--help"])
         parser.print_help()
         return 1
+    restore = terminate_cleanly()
     try:
         return int(args.func(args) or 0)
     except SafetyTrip as exc:
@@ -388,6 +438,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    finally:
+        restore()
 
 
 if __name__ == "__main__":

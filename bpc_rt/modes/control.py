@@ -68,7 +68,7 @@ class ControlResult:
     lines: list = field(default_factory=list)
 
 
-def load_model(cfg, geo, plan: Plan, paths_arg):
+def load_model(cfg, geo, plan: Plan, paths_arg, *, trust=False, accept_weak=False):
     """G_hat (M, J, I) and its label: from the plant, or from a paths file."""
     src = paths_arg or cfg.control.paths
     if src == "from-plant":
@@ -80,7 +80,7 @@ def load_model(cfg, geo, plan: Plan, paths_arg):
         from ..audio.plant import model_paths
         return model_paths(cfg, geo, plan), "from-plant (the simulated plant's own responses)"
     from ..store import load_paths
-    g = load_paths(src, plan=plan, geo=geo)
+    g = load_paths(src, plan=plan, geo=geo, trust=trust, accept_weak=accept_weak)
     return g, f"identified: {src}"
 
 
@@ -123,7 +123,7 @@ class ControlRun:
     """
 
     def __init__(self, cfg, *, paths=None, duration=None, log=print, warm=None, force=False,
-                 target=None):
+                 target=None, trust_paths=False, accept_weak_paths=False):
         c = cfg.control
         self.cfg = cfg
         self.log = log
@@ -142,7 +142,8 @@ class ControlRun:
             self.primary = primary = PrimarySignal(
                 KIND_TABLE, np.ascontiguousarray(target.reference), 0.0, 1.0,
                 f"target {target.meta.get('description', '')}".strip(), False, 0.0)
-        self.g_hat, self.model_label = load_model(cfg, geo, plan, paths)
+        self.g_hat, self.model_label = load_model(cfg, geo, plan, paths, trust=trust_paths,
+                                                  accept_weak=accept_weak_paths)
         require_convergent(cfg, self.g_hat, plan, primary,
                            duration=np.inf if forever else duration, force=force, out=log)
         self.paths_sha256 = _model_checksum(cfg, paths, self.g_hat)
@@ -478,7 +479,8 @@ def service_for(cfg, *, state_dir=None, config_path=None, signals=True) -> Servi
 
 def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backend=None,
                 state_dir=None, warm_start=None, config_path=None, service=None,
-                force=False, target=None) -> ControlResult:
+                force=False, target=None, trust_paths=False,
+                accept_weak_paths=False) -> ControlResult:
     """Run the control loop on the configured backend; return (and write) the report.
 
     With a state directory (``state_dir`` or ``service.state_dir``) the weights
@@ -508,7 +510,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                 sha = file_sha256(probe_paths) if Path(probe_paths).is_file() else "?"
             warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
         run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm, force=force,
-                         target=target)
+                         target=target, trust_paths=trust_paths,
+                         accept_weak_paths=accept_weak_paths)
         plan, c = run.plan, cfg.control
         be = backend or make_backend(cfg, run.geo, plan, run.primary)
         out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
