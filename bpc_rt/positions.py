@@ -169,7 +169,8 @@ def check_counts(cfg, geo) -> None:
     """The geometry's counts against the channel maps and the groups (one-line error)."""
     src = cfg.geometry.positions_file or "geometry"
     a = cfg.audio
-    for what, n, chans in (("error mics", geo.n_mics, a.inputs.error_mics),
+    n_err = geo.n_physical if geo.n_physical is not None else geo.n_mics   # not the weighted
+    for what, n, chans in (("error mics", n_err, a.inputs.error_mics),      # interior ones
                            ("sources", geo.n_sources, a.outputs.sources),
                            ("interior mics", len(geo.interior), a.inputs.interior_mics)):
         if chans and len(chans) != n:
