@@ -43,6 +43,7 @@ C_BLOCKS, C_NAN, C_CLIPPED, C_ADAPT, C_TRIP, C_XRUN, C_BADFRAMES = 0, 1, 2, 3, 4
 C_TRIPS, C_TRIP_ACK, C_TRIP_BLOCK, C_FIRST_CLIP, C_CLIP_RUN, C_SLOW_RUN = 8, 9, 10, 11, 12, 13
 C_BADIN, C_OVER, C_ARMED, C_LOAD_REQ, C_LOAD_DONE, C_TRIP_CH, C_CLIP_BLOCKS, C_BADIN_CH = \
     14, 15, 16, 17, 18, 19, 20, 21
+C_HOLD = 22   # main thread: outputs on, adaptation frozen (the stop's fade-out)
 N_COUNTERS = 24
 
 # trip codes (counters[C_TRIP])
@@ -413,7 +414,7 @@ def _make_control_block():
         tripped = counters[C_TRIPS] != counters[C_TRIP_ACK]
         if not tripped and counters[C_TRIP] != 0:
             counters[C_TRIP] = 0            # the main thread acknowledged
-        adapt = counters[C_ADAPT] != 0 and not tripped
+        adapt = counters[C_ADAPT] != 0 and not tripped and counters[C_HOLD] == 0
         if stamp < 0:  # never: keeps the stamp in the cache key
             return
         if adapt:

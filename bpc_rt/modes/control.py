@@ -178,6 +178,9 @@ class ControlRun:
         if warm is not None:
             self.ctl.set_weights(warm["weights"])
             self.warm_from = warm
+        # while control is off the kernel runs on a zero error: without leakage it holds
+        # the weights (a warm start's) instead of shrinking them; restored at the start
+        self.ctl.set_tunables(leakage=0.0)
         n_ch = self.engine.n_rec
         self.off_win = _Window(np.zeros((n_ch, self.n_off * B)))
         self.on_win = _Window(np.zeros((n_ch, max(measure_n, B))), rolling=True)
@@ -223,6 +226,7 @@ class ControlRun:
             self.off_power = np.maximum(rms(off[self.mic_sl]) ** 2, 1e-30)
             p_x = max(float(rms(off[0:1])[0] ** 2), 1e-30)
             self.engine.arm(float(np.mean(self.off_power)) / p_x, self.off_power / p_x)
+            self.ctl.set_tunables(leakage=self.leakage)
             self.engine.start_control(self.cfg.control.fade_s)
         self._step_events(k)
         self.safety.poll(k)

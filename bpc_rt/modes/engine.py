@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_LOAD_DONE,
+from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_HOLD, C_LOAD_DONE,
                                  C_LOAD_REQ, C_TRIP, C_TRIP_ACK, C_TRIPS, C_XRUN, N_COUNTERS,
                                  N_DET, N_DETP, P_A_LONG, P_A_SHORT, P_CEILING, P_CLIP_BLOCKS,
                                  P_FAST, P_MIC, P_OFF_RATIO, P_SLOW, P_SLOW_BLOCKS,
@@ -305,8 +305,8 @@ class Engine:
             if not tripped and c[C_TRIP]:
                 c[C_TRIP] = 0
             active = c[C_ADAPT]
-            self.ctl.process(self.x, self.e if active and not tripped else self._e0,
-                             out=self.y)
+            learn = active and not tripped and not c[C_HOLD]
+            self.ctl.process(self.x, self.e if learn else self._e0, out=self.y)
             clipped = io_out(outdata, self.y, self.cmd, self.blockstat, c, self.gain, p.src_out,
                              self._pri_out, self._limit, active, self._ysq, self.srcclip,
                              self.detp[P_TRIP_STEP])
@@ -346,6 +346,10 @@ class Engine:
         self.gain[2] = 1.0 / n
         self.gain[1] = 1.0
         self.counters[C_ADAPT] = 1
+
+    def hold(self, on: bool = True) -> None:
+        """Freeze adaptation, outputs on (so that a fade-out does not teach the weights)."""
+        self.counters[C_HOLD] = 1 if on else 0
 
     def fade_out(self, seconds: float = 0.05) -> None:
         self.gain[2] = 1.0 / max(1.0, seconds * self.plan.fs)

@@ -214,6 +214,8 @@ class Supervisor:
         """Fade the control outputs to zero (at most MAX_FADE_S of stream) and play it."""
         eng = self.run.engine
         fade = min(MAX_FADE_S, max(0.0, float(getattr(self.run, "fade_s", 0.05))))
+        if hasattr(eng, "hold"):
+            eng.hold()          # the weights learnt so far, not those of a fading output
         eng.fade_out(fade)
         n = int(fade * self.fs / self.B) + 2
         try:
