@@ -175,6 +175,7 @@ class ControlRun:
             self.engine.warm_up()
         self.warm_s = time.perf_counter() - t_warm
         self.warm_from = None
+        self._release = None
         if warm is not None:
             self.ctl.set_weights(warm["weights"])
             self.warm_from = warm
@@ -227,7 +228,15 @@ class ControlRun:
             p_x = max(float(rms(off[0:1])[0] ** 2), 1e-30)
             self.engine.arm(float(np.mean(self.off_power)) / p_x, self.off_power / p_x)
             self.ctl.set_tunables(leakage=self.leakage)
+            if self.warm_from is not None:
+                # warm weights: hold them while the outputs fade in (adapting then would
+                # teach them the fade, as a cold start's zero weights do not mind)
+                self.engine.hold(True)
+                self._release = k + int(np.ceil(self.cfg.control.fade_s * self.fs / self.B))
             self.engine.start_control(self.cfg.control.fade_s)
+        if self._release is not None and k >= self._release:
+            self.engine.hold(False)
+            self._release = None
         self._step_events(k)
         self.safety.poll(k)
 
