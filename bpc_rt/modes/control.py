@@ -22,6 +22,7 @@ from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
 from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER, D_RATIO_L, P_OFF_RATIO
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
+from ..plots import write_control_plot
 from ..signals import make_primary
 from ..service.state import array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
@@ -496,6 +497,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             wpath = Path(report).with_suffix(".weights.npz")
             _save_weights(wpath, run.ctl, rep)
             out(f"wrote {report} and {wpath}")
+            write_control_plot(rep, report, cfg, log=out, background=bool(info.signal))
         sup.finish(final_checkpoint=not run.tripped)
         if info.checkpoint:
             out(f"checkpoint {info.checkpoint}")
