@@ -128,6 +128,12 @@ def _cmd_status(args) -> int:
         from .errors import ConfigError
         raise ConfigError(["--state-dir: which state directory? (or --config with "
                            "service.state_dir, or $STATE_DIRECTORY)"])
+    if args.watch:
+        from .live import watch_status
+        return watch_status(sd)
+    if args.serve:
+        from .live import serve_status
+        return serve_status(sd, args.serve)
     st, age = read_status(sd)
     running, why = judge(st, age)
     if args.json:
@@ -221,6 +227,11 @@ def build_parser() -> argparse.ArgumentParser:
                                         "service.state_dir of --config, or $STATE_DIRECTORY)")
     pt.add_argument("--config", help="take the state directory from this config")
     pt.add_argument("--json", action="store_true", help="the status as JSON")
+    pt.add_argument("--watch", action="store_true",
+                    help="redraw the table about once a second until Ctrl-C")
+    pt.add_argument("--serve", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
+                    help="serve a live read-only page of the status (default "
+                         "127.0.0.1:8765; GET/HEAD only) until Ctrl-C")
     pt.set_defaults(func=_cmd_status)
 
     pi = sub.add_parser("identify", help="measure the secondary paths into FIR filters")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["judge", "format_status", "STALE_S"]
+__all__ = ["judge", "format_status", "status_rows", "STALE_S"]
 
 STALE_S = 5.0   # a status older than this (or 3 status periods) means the run is stuck or gone
 
@@ -42,6 +42,13 @@ def _f(v, fmt="{:.1f}", unit=""):
 
 def format_status(st: dict, age: float, state_dir) -> str:
     """The status as a short two-column table."""
+    rows = status_rows(st, age, state_dir)
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def status_rows(st: dict, age: float, state_dir) -> list[tuple[str, str]]:
+    """The status as (name, value) rows, for the table and the live view."""
     cb = st.get("callback_ms") or {}
     att = st.get("attenuation_mics_db") or []
     rows = [
@@ -80,5 +87,4 @@ def format_status(st: dict, age: float, state_dir) -> str:
         ("checkpoint", f"{st.get('checkpoint') or '-'} "
                        f"({_f(st.get('checkpoint_age_s'), '{:.0f}', ' s old')})"),
     ]
-    w = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+    return rows
