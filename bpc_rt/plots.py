@@ -300,6 +300,11 @@ def control_figure(report: dict, *, radius: float | None = None, c: float | None
     ax_t = fig.add_subplot(gs[0, :])
     draw_history(ax_t, hist, interior_names=names, trips=trips)
     ax_t.set_title("attenuation over time, control off / on per second (broadband power)")
+    fx = report.get("first_xrun") or {}
+    if fx.get("t_s") is not None:
+        ax_t.axvline(fx["t_s"], color="0.2", ls=(0, (1, 2)), lw=1.4,
+                     label=f"first xrun ({report.get('xruns', '?')} in all)")
+        ax_t.legend(loc="lower right", fontsize=8, ncol=2)
     ax_o = fig.add_subplot(gs[1, :], sharex=ax_t)
     draw_output(ax_o, hist, trips=trips, limit=output_limit)
     ax_b = fig.add_subplot(gs[2, 0])

@@ -137,16 +137,28 @@ def main(argv=None) -> int:
         print(line.strip())
         base = line.split()[1].rstrip("/")
         port = int(base.rsplit(":", 1)[1])
-        seen, stop = {}, threading.Event()
+        # every status the controller writes, read straight from the file (cheap, 10 a
+        # second), and `bpc-rt status --json` as often as it runs (about a second each):
+        # the page must equal the file's status of the same updated_unix, and so must the
+        # CLI's, so the page shows what `bpc-rt status --json` says
+        files, seen, stop = {}, {}, threading.Event()
+
+        def tail():
+            while not stop.is_set():
+                try:
+                    st = json.loads((d / "status.json").read_text())
+                    files.setdefault(st["updated_unix"], st)
+                except (OSError, ValueError):
+                    pass
+                time.sleep(0.1)
 
         def poll():
             while not stop.is_set():
                 st = _status_json(d)
                 if st:
                     seen[st["updated_unix"]] = st
-        # `bpc-rt status --json` takes about a second to start: four pollers, staggered,
-        # catch every once-a-second status
-        ths = [threading.Thread(target=poll, daemon=True) for _ in range(4)]
+        ths = [threading.Thread(target=tail, daemon=True)]
+        ths += [threading.Thread(target=poll, daemon=True) for _ in range(2)]
         for th in ths:
             th.start()
             time.sleep(0.3)
@@ -165,21 +177,25 @@ def main(argv=None) -> int:
         shown = []
         for dom, shot in shots:
             u = float(dom.updated) if dom.updated else None
-            st = seen.get(u)
+            st = files.get(u)
             print(f"{shot}: updated_unix {u}, state {dom.text.get('state')!r}, mean "
                   f"{dom.text.get('mean_attenuation_mics_db')!r}, worst "
                   f"{dom.text.get('worst')!r}, uptime {dom.text.get('uptime_s')!r}")
             if st is None:
-                print(f"  FAIL: no `bpc-rt status --json` snapshot with updated_unix {u} "
-                      f"(have {len(seen)})")
+                print(f"  FAIL: no status with updated_unix {u} seen in the file")
                 ok = False
                 continue
             bad = {k: (dom.text.get(k), v) for k, v in _expect(st).items()
                    if (dom.text.get(k) or "").strip() != v}
-            print(f"  matches bpc-rt status --json: {not bad}"
+            print(f"  matches the status of that second: {not bad}"
                   + (f"; differs: {dict(list(bad.items())[:5])}" if bad else ""))
             ok &= not bad
             shown.append(dom.text)
+        both = [u for u in seen if u in files]
+        agree = [u for u in both if all(seen[u].get(k) == files[u].get(k) for k in files[u])]
+        print(f"`bpc-rt status --json`: {len(seen)} snapshots, {len(agree)} of {len(both)} "
+              f"equal, field for field, to status.json of the same second")
+        ok &= len(both) >= 2 and len(agree) == len(both)
         if len(shown) == 2:
             changed = [k for k in shown[0] if k.startswith(("mic-", "uptime", "updated"))
                        and shown[0][k] != shown[1].get(k)]
