@@ -358,14 +358,27 @@ def plot_control_report(report: dict, path, *, radius: float | None = None,
     return True
 
 
+# the background drawer: at the lowest priority, it waits for the run to exit (its parent
+# changes) before it imports anything heavy, so the run's stop keeps its one second
+_AFTER_EXIT = """import os, sys, time
+os.nice(19)
+parent, t0 = os.getppid(), time.monotonic()
+while os.getppid() == parent and time.monotonic() - t0 < 60:
+    time.sleep(0.05)
+from bpc_rt.plots import _main
+sys.exit(_main(sys.argv[1:]))
+"""
+
+
 def write_control_plot(report: dict, report_path, cfg, *, log=print,
                        background: bool = False):
     """Draw ``report`` beside ``report_path`` (``R.json`` -> ``R.png``); never raise.
 
     The geometry's radius and speed of sound come from ``cfg``. With
     ``background`` (a run stopped by a signal, which must exit within a
-    second) the figure is drawn by a detached ``python -m bpc_rt.plots``
-    from the report file already on disk. Returns the PNG path, or None.
+    second) the figure is drawn from the report file already on disk by a
+    detached process that starts its work once the run has exited. Returns
+    the PNG path, or None.
     """
     png = Path(report_path).with_suffix(".png")
     kw = dict(radius=cfg.geometry.sphere_radius, c=cfg.acoustics.speed_of_sound,
@@ -374,11 +387,14 @@ def write_control_plot(report: dict, report_path, cfg, *, log=print,
         if background:
             import subprocess
             import sys
-            cmd = [sys.executable, "-m", "bpc_rt.plots", str(report_path), str(png)]
+            import time
+            cmd = [sys.executable, "-c", _AFTER_EXIT, str(report_path), str(png)]
             cmd += [a for k, v in kw.items() for a in (f"--{k.replace('_', '-')}", str(v))]
+            t0 = time.perf_counter()
             p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.DEVNULL, start_new_session=True)
-            log(f"plot {png}: drawn in the background (pid {p.pid})")
+            log(f"plot {png}: drawn in the background (pid {p.pid}, started in "
+                f"{1e3 * (time.perf_counter() - t0):.0f} ms)")
             return png
         if not plot_control_report(report, png, **kw):
             log("no plot: matplotlib is not installed (pip install 'bpc-rt[plot]')")
