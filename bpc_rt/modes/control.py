@@ -20,17 +20,18 @@ from ..acoustics.margin import require_convergent
 from ..audio.factory import make_backend
 from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
-from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER, D_RATIO_L, P_OFF_RATIO
-from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
+from ..kernels.engine_io import C_CLIPPED, D_RATIO_L, P_OFF_RATIO
+from ..metrics import db_ratio, rms
 from ..plots import write_control_plot
 from ..progress import SlowNotice
 from ..signals import make_primary
 from ..service.state import array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
 from ..store import atomic_write_json
-from .engine import (C_BADFRAMES, C_FIRST_XRUN, C_XRUN, Engine, RingReader,
+from .engine import (C_XRUN, Engine, RingReader,
                      audio_thread_first)
 from .plan import Plan, make_plan
+from .report import History, build_report, outcome, reproduction_fields, save_weights
 from .safety import Safety
 
 __all__ = ["ControlResult", "ControlRun", "run_control", "build_controller", "load_model",
@@ -199,7 +200,7 @@ class ControlRun:
         self._apply_safety(cfg)
         self.safety = Safety(self, c.safety, log=log)
         self.silent_mics: set[int] = set()
-        self.history = _History(plan.n_mics, plan.n_interior)
+        self.history = History(plan.n_mics, plan.n_interior)
         self.step_events = [e for e in cfg.loopback.faults.events if e.kind == "step_spike"] \
             if cfg.audio.backend == "loopback" else []
         self._spiked = {}
@@ -399,38 +400,6 @@ class ControlRun:
         return out
 
 
-class _History:
-    """Per-second attenuation, bounded: when full, every other entry is dropped and the
-    interval doubles (a week's run keeps its whole shape in a fixed size)."""
-
-    def __init__(self, n_mics, n_int, size=2048):
-        self.size = size
-        self.every = 1
-        self.seen = 0
-        self.t, self.mics, self.peak, self.step = [], [], [], []
-        self.per_mic, self.interior = [], []
-
-    def add(self, t, a, per_mic, interior, peak, step):
-        self.seen += 1
-        if (self.seen - 1) % self.every:
-            return
-        self.t.append(float(t))
-        self.mics.append(float(a))
-        self.per_mic.append(np.round(np.asarray(per_mic, float), 2))
-        self.interior.append(np.round(np.asarray(interior, float), 2))
-        self.peak.append(float(peak))
-        self.step.append(float(step))
-        if len(self.t) >= self.size:
-            for name in ("t", "mics", "peak", "step", "per_mic", "interior"):
-                setattr(self, name, getattr(self, name)[::2])
-            self.every *= 2
-
-    def to_dict(self):
-        return {"t_s": self.t, "mics_db": self.mics, "per_mic_db": self.per_mic,
-                "interior_db": self.interior, "output_peak": self.peak, "step": self.step,
-                "every_s": self.every}
-
-
 def _differences(a, b, *, skip, prefix=""):
     """Dotted paths where two plain config trees differ."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -541,7 +510,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         with audio_thread_first(realtime=cfg.audio.backend == "device"):
             info = sup.run_loop()
         run.engine.stop_control()
-        rep = _report(cfg, plan, run.engine, run.primary, run.off_win.get(), run.on_win.get(),
+        rep = build_report(cfg, plan, run.engine, run.primary, run.off_win.get(), run.on_win.get(),
                       run.model_label, duration_done=info.blocks * plan.block / plan.fs,
                       wall=info.wall_s, warm_s=run.warm_s, lost=run.ring.lost,
                       backend=be.describe(), tripped=run.tripped, g_hat=run.g_hat)
@@ -552,9 +521,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["suspect_mics"] = sorted(m + 1 for m in run.silent_mics)
         rep["history"] = run.history.to_dict()
         rep["trip_count"] = run.safety.n_trips
-        _outcome(rep, run, info)
+        outcome(rep, run, info)
         if target is not None:
-            _reproduction_fields(rep, target)
+            reproduction_fields(rep, target)
         targets = [Path(report)] if report else []
         if svc.state is not None:
             targets.append(svc.state.path / "report.json")
@@ -562,7 +531,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             atomic_write_json(t, rep)
         if report:
             wpath = Path(report).with_suffix(".weights.npz")
-            _save_weights(wpath, run.ctl, rep)
+            save_weights(wpath, run.ctl, rep)
             out(f"wrote {report} and {wpath}")
             write_control_plot(rep, report, cfg, log=out, background=bool(info.signal))
         sup.finish(final_checkpoint=not run.tripped)
@@ -585,131 +554,3 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                          f"{info.blocks * plan.block / plan.fs:.1f} s"
                          + (f", report in {report}" if report else ""))
     return ControlResult(report=rep, lines=list(run.lines))
-
-
-def _reproduction_fields(rep, target) -> None:
-    """Reproduction error E = 10 log10(|p - p_target|^2 / |p_target|^2) = -attenuation:
-    with the sources silent (control off) the error is the target itself."""
-    rep["mode"] = "reproduce"
-    rep["target"] = target.meta.get("description")
-    rep["reproduction_error_mics_db"] = [-a for a in rep["attenuation_mics_db"]]
-    rep["mean_reproduction_error_mics_db"] = -rep["mean_attenuation_mics_db"]
-    if target.interior is not None:
-        rep["reproduction_error_interior_db"] = dict(zip(
-            rep["interior_mic_names"], (-float(a) for a in rep["attenuation_interior_db"]),
-            strict=True))
-    else:
-        rep["reproduction_error_interior_db"] = None   # no interior target to compare with
-    h = rep["history"]
-    rep["history"]["reproduction_error_mics_db"] = [-a for a in h["mics_db"]]
-    if "spectrum" in rep:
-        sp = rep["spectrum"]
-        sp["reproduction_error_mics_db"] = -np.asarray(sp["attenuation_mics_db"])
-        if target.interior is not None:
-            sp["reproduction_error_interior_db"] = -np.asarray(sp["attenuation_interior_db"])
-
-
-def _outcome(rep, run, info) -> None:
-    """``outcome``: converged | tripped | diverged | stopped, said first, never flattering.
-
-    A run that ended on a trip reports, as its headline, no better than the
-    error at the trip; one whose mics end louder than control off is
-    ``diverged`` whatever ended it.
-    """
-    head = rep["mean_attenuation_mics_db"]
-    if run.tripped:
-        at = run.safety.events[-1]["error_vs_off_db"] if run.safety.events else 0.0
-        rep["mean_attenuation_mics_db"] = min(head, -at)
-        rep["outcome"], rep["outcome_reason"] = "tripped", run.tripped
-    elif head <= 0.0:
-        rep["outcome"] = "diverged"
-        rep["outcome_reason"] = (f"the error mics ended {-head:.1f} dB louder than with "
-                                 f"control off")
-    elif info.signal:
-        rep["outcome"], rep["outcome_reason"] = "stopped", f"by {info.signal}"
-    else:
-        rep["outcome"], rep["outcome_reason"] = "converged", None
-
-
-def _save_weights(path: Path, ctl, rep) -> None:
-    from ..store import atomic_savez
-    atomic_savez(path, weights=ctl.weights, fs=rep["fs"], bpc_rt_version=__version__)
-
-
-def _report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, wall, warm_s,
-            lost, backend, tripped, g_hat) -> dict:
-    fs, B = plan.fs, plan.block
-    M, Q = plan.n_mics, plan.n_interior
-    mic_sl, int_sl = slice(1, 1 + M), slice(1 + M, 1 + M + Q)
-    # the headline: broadband power, control off against the last measure_s of control on,
-    # summed over the error mics (one mic much louder is not averaged away)
-    att = db_ratio(rms(off), rms(on))
-    p_off, p_on = rms(off[mic_sl]) ** 2, rms(on[mic_sl]) ** 2
-    headline = float(10 * np.log10(max(p_off.sum(), 1e-30) / max(p_on.sum(), 1e-30)))
-    measure = ("broadband power at the error mics, control off / on over the last "
-               "measure_s, summed over the mics")
-    tone = None
-    if primary.is_tone:
-        f0 = primary.frequency_hz
-        t_att = db_ratio(tone_amplitude(off, f0, fs), tone_amplitude(on, f0, fs))
-        tone = {"frequency_hz": f0, "measure": f"amplitude at {f0:g} Hz (Hann lock-in)",
-                "attenuation_mics_db": t_att[mic_sl],
-                "mean_attenuation_mics_db": float(np.mean(t_att[mic_sl])),
-                "attenuation_interior_db": t_att[int_sl]}
-    rep = {
-        "bpc_rt_version": __version__,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "paths": model_label,
-        "signal": primary.description,
-        "measure": measure,
-        "fs": fs,
-        "block": B,
-        "groups": [[[int(v) + 1 for v in m], [int(v) + 1 for v in s]] for m, s in plan.groups],
-        "path_taps": int(g_hat.shape[-1]),
-        "filter_taps": cfg.control.filter_taps,
-        "step": cfg.control.step,
-        "leakage": cfg.control.leakage,
-        "normalized": cfg.control.normalized,
-        "variant": cfg.control.variant,
-        "duration_s": duration_done,
-        "off_s": off.shape[1] / fs,
-        "on_window_s": on.shape[1] / fs,
-        "wall_s": wall,
-        "warm_up_s": warm_s,
-        "attenuation_mics_db": att[mic_sl],
-        "mean_attenuation_mics_db": headline,
-        "paper_mean_attenuation_mics_db": float(np.mean(att[mic_sl])),
-        "attenuation_interior_db": att[int_sl],
-        "interior_mic_names": list(plan.interior_names),
-        "xruns": int(engine.counters[C_XRUN]),
-        "first_xrun": None if not engine.counters[C_XRUN] else {
-            "block": int(engine.counters[C_FIRST_XRUN]),
-            "t_s": float(engine.counters[C_FIRST_XRUN] * B / fs),
-            "flags": str(engine.first_status)},
-        "bad_frames": int(engine.counters[C_BADFRAMES]),
-        "recorder_lost_blocks": int(lost),
-        "nan_trips": int(engine.counters[C_NAN]),
-        "clipped_samples": int(engine.counters[C_CLIPPED]),
-        "samples_over_full_scale": int(engine.counters[C_OVER]),
-        "clipped_per_source": engine.srcclip,
-        "tripped": tripped,
-        "tone": tone,
-        "callback_ms": engine.timing_ms(),
-        "block_period_ms": 1e3 * B / fs,
-        "backend": backend,
-        "channels": plan.describe(),
-    }
-    if not primary.is_tone and off.shape[1] >= 64 and on.shape[1] >= 64:
-        from scipy.signal import welch
-        f, a = welch_attenuation(off, on, fs, nperseg=256)
-        nper = int(min(256, off.shape[-1], on.shape[-1]))
-        _, p_off = welch(off, fs=fs, nperseg=nper, axis=-1)
-        _, p_on = welch(on, fs=fs, nperseg=nper, axis=-1)
-        rep["spectrum"] = {"frequency_hz": f, "attenuation_mics_db": a[mic_sl].mean(axis=0),
-                           "attenuation_interior_db": a[int_sl],
-                           "psd_off_mics": p_off[mic_sl].mean(axis=0),
-                           "psd_on_mics": p_on[mic_sl].mean(axis=0),
-                           "psd_off_interior": p_off[int_sl], "psd_on_interior": p_on[int_sl],
-                           "psd_unit": "1/Hz (full scale squared per Hz)"}
-    return rep
-
