@@ -195,7 +195,6 @@ class ControlRun:
         self.int_sl = slice(1 + plan.n_mics, n_ch)
         self.step = c.step
         self.leakage = c.leakage
-        self.divergence_db = c.divergence_db
         self.fade_s = min(0.2, max(c.fade_s, 0.05))
         self._apply_safety(cfg)
         self.safety = Safety(self, c.safety, log=log)
@@ -378,17 +377,19 @@ class ControlRun:
         from ..config import to_plain
         old_c, new_c = self.cfg.control, new.control
         out = []
-        live = ("step", "leakage", "output_limit", "divergence_db", "safety")
-        for name in live[:4]:
+        scalars = ("step", "leakage", "output_limit", "divergence_db")
+        live = scalars + ("safety",)
+        for name in scalars:
             a, b = getattr(old_c, name), getattr(new_c, name)
             if a != b:
                 out.append(f"control.{name}: {a:g} -> {b:g}")
+        out += [f"control.safety.{n}: {getattr(old_c.safety, n)} -> "
+                f"{getattr(new_c.safety, n)}"
+                for n in _differences(to_plain(old_c.safety), to_plain(new_c.safety), skip=set())]
         self.step, self.leakage = new_c.step, new_c.leakage
         self.ctl.set_tunables(step=new_c.step, leakage=new_c.leakage)
-        self.divergence_db = new_c.divergence_db
         self._apply_safety(new)
-        if new_c.safety != old_c.safety:
-            out.append("control.safety: the new limits are in force")
+        self.safety.cfg = new_c.safety          # trips, step factor, resume: live too
         ignored = _differences(to_plain(self.cfg), to_plain(new),
                                skip={f"control.{n}" for n in live})
         if ignored:

@@ -40,6 +40,7 @@ _DIGEST_EXCLUDE = {
     ("control", "paths"), ("control", "duration_s"), ("control", "off_s"),
     ("control", "fade_s"), ("control", "measure_s"), ("control", "step"),
     ("control", "leakage"), ("control", "output_limit"), ("control", "divergence_db"),
+    ("control", "safety"), ("control", "eps_rel"),
     ("loopback", "paced"), ("loopback", "faults"),
 }
 
