@@ -42,12 +42,7 @@ def _cmd_simulate_freq(args) -> int:
     eig = ", ".join(f"{f:.1f}" for f in res.eigenfrequencies_hz[:6])
     print(f"Dirichlet eigenfrequencies (Hz): {eig or 'none in range'}")
     print(summary_table(res))
-    for p in paths.values():
-        print(f"wrote {p}")
-    if "png" not in paths:
-        print("no plot: matplotlib is not installed (pip install 'bpc-rt[plot]')",
-              file=sys.stderr)
-    return 0
+    return _print_written(paths)
 
 
 def _cmd_simulate_time(args) -> int:
@@ -58,6 +53,10 @@ def _cmd_simulate_time(args) -> int:
                          workers=args.workers, dask=args.dask, progress=True)
     paths = write_time_outputs(res, args.out)
     print(time_summary(res))
+    return _print_written(paths)
+
+
+def _print_written(paths: dict) -> int:
     for p in paths.values():
         print(f"wrote {p}")
     if "png" not in paths:
@@ -79,21 +78,26 @@ def _duration_arg(v):
     return v
 
 
-def _cmd_control(args) -> int:
-    from .config import load_config
-    from .modes.control import run_control
-    path = Path(args.config) if args.config else _default_config()
+def _realtime_kwargs(args, cfg, path) -> dict:
+    """The checks before the stream and the keyword arguments that control and reproduce
+    share (``run_control``'s)."""
     from .preflight import check_duration, check_output_file, check_resources
-    cfg = load_config(path)
     check_duration(args.duration, cfg)
     if args.report:
         check_output_file(args.report, "--report")
     check_resources(cfg, "control", duration=args.duration)
-    run_control(cfg, paths=args.paths, duration=_duration_arg(args.duration),
-                report=args.report, state_dir=args.state_dir,
-                warm_start=True if args.warm_start else None,
+    return dict(paths=args.paths, duration=_duration_arg(args.duration), report=args.report,
+                state_dir=args.state_dir, warm_start=True if args.warm_start else None,
                 config_path=path if args.config else None, force=args.force,
                 trust_paths=args.trust_paths, accept_weak_paths=args.accept_weak_paths)
+
+
+def _cmd_control(args) -> int:
+    from .config import load_config
+    from .modes.control import run_control
+    path = Path(args.config) if args.config else _default_config()
+    cfg = load_config(path)
+    run_control(cfg, **_realtime_kwargs(args, cfg, path))
     return 0
 
 
@@ -209,10 +213,7 @@ def _cmd_reproduce(args) -> int:
         from .errors import ConfigError
         raise ConfigError(["--target: which target file? (or reproduce.target in the "
                            "config; make one with bpc-rt target)"])
-    run_reproduce(cfg, target=target, paths=args.paths, duration=_duration_arg(args.duration),
-                  report=args.report, state_dir=args.state_dir,
-                  warm_start=True if args.warm_start else None,
-                  config_path=path if args.config else None, force=args.force)
+    run_reproduce(cfg, target=target, **_realtime_kwargs(args, cfg, path))
     return 0
 
 
@@ -248,6 +249,15 @@ def _cmd_devices(args) -> int:
         print(f"{d['index']:3d}  {d['name']:<40.40s} {d['host_api']:<12.12s} "
               f"{d['inputs']:3d} in {d['outputs']:3d} out  {d['default_samplerate']:g} Hz")
     return 0
+
+
+def _paths_args(p) -> None:
+    p.add_argument("--trust-paths", action="store_true",
+                   help="accept a paths file that lacks its metadata (fs, block, positions, "
+                        "channel maps), unchecked")
+    p.add_argument("--accept-weak-paths", action="store_true",
+                   help="accept a paths file that identify marked weak (paths below their "
+                        "gates, wiring findings)")
 
 
 def _service_args(p) -> None:
@@ -302,12 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--duration", type=float,
                     help="seconds (overrides control.duration_s); 0: until SIGTERM/SIGINT")
     pk.add_argument("--report", help="write the report JSON here (and the weights beside it)")
-    pk.add_argument("--trust-paths", action="store_true",
-                    help="accept a paths file that lacks its metadata (fs, block, positions, "
-                         "channel maps), unchecked")
-    pk.add_argument("--accept-weak-paths", action="store_true",
-                    help="accept a paths file that identify marked weak (paths below their "
-                         "gates, wiring findings)")
+    _paths_args(pk)
     _service_args(pk)
     pk.add_argument("--force", action="store_true",
                     help="run a grouping whose convergence margin is negative in the signal's "
@@ -324,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--report", help="write the report JSON here")
     pp.add_argument("--force", action="store_true",
                     help="run a grouping whose convergence margin is negative")
+    _paths_args(pp)
     _service_args(pp)
     pp.set_defaults(func=_cmd_reproduce)
 
@@ -453,5 +459,16 @@ def main(argv=None) -> int:
         restore()
 
 
+def entry() -> None:
+    """The ``bpc-rt`` command: :func:`main`, then leave without tearing the interpreter
+    down (numba's and matplotlib's modules take about 0.6 s to unload, which a service's
+    1 s stop cannot spare). Every file was written and closed by then."""
+    import os
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
