@@ -148,7 +148,8 @@ def draw_output(ax, hist: dict, *, trips=(), limit=None) -> None:
 
 
 def draw_bars(ax, mics_db, interior_db=(), interior_names=(), *, tone=None,
-              headline=None, ylabel="attenuation at the end (dB)") -> None:
+              headline=None, ylabel="attenuation at the end (dB)",
+              higher_is_better: bool = True) -> None:
     """Bars per error mic (1..M) then hatched bars per interior mic; worst mic named.
 
     Parameters
@@ -174,7 +175,7 @@ def draw_bars(ax, mics_db, interior_db=(), interior_names=(), *, tone=None,
     if headline is not None:
         ax.axhline(headline, color="k", ls="--", lw=1.0, label=f"headline {headline:.1f} dB")
     if a.size and np.isfinite(a).any():
-        w = int(np.nanargmin(a))
+        w = int(np.nanargmin(a) if higher_is_better else np.nanargmax(a))
         ax.bar(m_x[w], a[w], color="k", edgecolor="k", lw=0.4,
                label=f"worst: mic {w + 1}, {a[w]:.1f} dB")
     ticks = list(m_x[::max(1, len(a) // 15)]) + list(q_x)
@@ -207,7 +208,9 @@ def draw_history_map(fig, ax, hist: dict, *, trips=(), label="attenuation (dB)")
     ax.set_ylabel("error mic number")
 
 
-def draw_attenuation_spectrum(ax, spec: dict, *, interior_names=(), eig=None) -> None:
+def draw_attenuation_spectrum(ax, spec: dict, *, interior_names=(), eig=None,
+                              ylabel="attenuation (dB)",
+                              title="attenuation against frequency (Welch, off / on)") -> None:
     """Attenuation against frequency: error-mic mean and each interior mic."""
     f = _arr(spec.get("frequency_hz"))
     ax.plot(f, _arr(spec.get("attenuation_mics_db")), color="k", lw=2.0,
@@ -222,13 +225,14 @@ def draw_attenuation_spectrum(ax, spec: dict, *, interior_names=(), eig=None) ->
         mark_eigenfrequencies(ax, *eig)
     ax.axhline(0.0, color="k", lw=0.7)
     ax.set_xlabel("frequency (Hz)")
-    ax.set_ylabel("attenuation (dB)")
-    ax.set_title("attenuation against frequency (Welch, off / on)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower left", fontsize=8)
 
 
-def draw_psd(ax, spec: dict, *, interior_names=(), eig=None) -> None:
+def draw_psd(ax, spec: dict, *, interior_names=(), eig=None, off="off", on="on",
+             title="spectra with control off (solid) and on (dashed)") -> None:
     """Power spectral density with control off (solid) and on (dashed)."""
     f = _arr(spec.get("frequency_hz"))
 
@@ -236,9 +240,9 @@ def draw_psd(ax, spec: dict, *, interior_names=(), eig=None) -> None:
         return 10 * np.log10(np.maximum(_arr(p), 1e-30))
 
     ax.plot(f, db(spec.get("psd_off_mics")), color="k", ls="-", lw=1.6,
-            label="error mics, off")
+            label=f"error mics, {off}")
     ax.plot(f, db(spec.get("psd_on_mics")), color="k", ls="--", lw=1.6,
-            label="error mics, on")
+            label=f"error mics, {on}")
     off_i = _arr(spec.get("psd_off_interior"), 2)
     on_i = _arr(spec.get("psd_on_interior"), 2)
     every = max(1, len(f) // 16)
@@ -247,14 +251,14 @@ def draw_psd(ax, spec: dict, *, interior_names=(), eig=None) -> None:
         st = _istyle(q)
         ax.plot(f, 10 * np.log10(np.maximum(off_i[q], 1e-30)), color=st["color"], ls="-",
                 marker=st["marker"], mfc="none", markevery=every, ms=4, lw=0.9,
-                label=f"{name}, off")
+                label=f"{name}, {off}")
         ax.plot(f, 10 * np.log10(np.maximum(on_i[q], 1e-30)), color=st["color"], ls="--",
-                marker=st["marker"], markevery=every, ms=4, lw=0.9, label=f"{name}, on")
+                marker=st["marker"], markevery=every, ms=4, lw=0.9, label=f"{name}, {on}")
     if eig is not None:
         mark_eigenfrequencies(ax, *eig, annotate=False)
     ax.set_xlabel("frequency (Hz)")
     ax.set_ylabel(f"PSD (dB re {spec.get('psd_unit', 'FS^2/Hz').split(' (')[0]})")
-    ax.set_title("spectra with control off (solid) and on (dashed)")
+    ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower left", fontsize=7, ncol=2)
 
@@ -290,6 +294,8 @@ def control_figure(report: dict, *, radius: float | None = None, c: float | None
     import matplotlib.pyplot as plt
     from .store import to_jsonable
     report = to_jsonable(report)     # arrays as lists, NaN as None: one shape to read
+    if report.get("mode") == "reproduce":
+        return _reproduction_figure(report, radius=radius, c=c, output_limit=output_limit)
     hist = report.get("history") or {}
     trips = report.get("trips") or []
     names = report.get("interior_mic_names") or []
@@ -324,6 +330,70 @@ def control_figure(report: dict, *, radius: float | None = None, c: float | None
         ax_p = fig.add_subplot(gs[3, 1], sharex=ax_s)
         draw_psd(ax_p, spec, interior_names=names, eig=eig)
     fig.suptitle(figure_title(report, what=what), fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _negated(d: dict, keys) -> dict:
+    """``d`` with the listed entries sign-flipped (attenuation -> reproduction error)."""
+    out = dict(d)
+    for k in keys:
+        if out.get(k) is not None:
+            out[k] = (-np.asarray(_arr(out[k], np.ndim(out[k]) or 1))).tolist()
+    return out
+
+
+def _reproduction_figure(report: dict, *, radius=None, c=None, output_limit=None):
+    """A reproduce report's figure: E = 10 log10(|p - p_target|^2 / |p_target|^2), lower is
+    better, over time, per mic, over frequency; the target's and the error's spectra."""
+    import matplotlib.pyplot as plt
+    hist = _negated(report.get("history") or {}, ("mics_db", "per_mic_db", "interior_db"))
+    trips = report.get("trips") or []
+    names = report.get("interior_mic_names") or []
+    spec = report.get("spectrum")
+    rows = [3.2, 1.3, 3.0] + ([3.2] if spec else [])
+    fig = plt.figure(figsize=(14, sum(rows) + 1.2), dpi=90)
+    gs = fig.add_gridspec(len(rows), 2, height_ratios=rows)
+    lab = "reproduction error E (dB)"
+    ax_t = fig.add_subplot(gs[0, :])
+    draw_history(ax_t, hist, interior_names=names, trips=trips, ylabel=lab,
+                 headline_label="error mics (broadband, summed)")
+    ax_t.legend(loc="upper right", fontsize=8, ncol=2)
+    ax_t.set_title("reproduction error over time, |p - target|^2 / |target|^2 per second "
+                   "(lower is better)")
+    ax_o = fig.add_subplot(gs[1, :], sharex=ax_t)
+    draw_output(ax_o, hist, trips=trips, limit=output_limit)
+    inner = report.get("reproduction_error_interior_db") or {}
+    ax_b = fig.add_subplot(gs[2, 0])
+    draw_bars(ax_b, [-a for a in report.get("attenuation_mics_db") or []],
+              [inner[n] for n in names if n in inner], names,
+              headline=report.get("mean_reproduction_error_mics_db"), ylabel=lab,
+              higher_is_better=False)
+    ax_b.set_title(f"at the end (last {report.get('on_window_s', 0):.3g} s)")
+    ax_m = fig.add_subplot(gs[2, 1])
+    draw_history_map(fig, ax_m, hist, trips=trips, label=lab)
+    ax_m.set_title("per-mic reproduction error over time")
+    if spec:
+        f = _arr(spec.get("frequency_hz"))
+        eig = None
+        if radius and c and f.size:
+            eig = eigenfrequencies_for(radius=radius, c=c, f_max=float(f.max()))
+        sp = _negated(spec, ("attenuation_mics_db", "attenuation_interior_db"))
+        bd = report.get("reproduction_error_mics_band_db")
+        ax_s = fig.add_subplot(gs[3, 0])
+        draw_attenuation_spectrum(ax_s, sp, interior_names=names, eig=eig, ylabel=lab,
+                                  title="reproduction error against frequency" + (
+                                      "" if not bd else " ({:.1f} dB over {:g}-{:g} Hz)".format(
+                                          bd["db"], *bd["band_hz"])))
+        if bd:
+            ax_s.axvspan(*bd["band_hz"], color="0.9", zorder=0)
+        ax_p = fig.add_subplot(gs[3, 1], sharex=ax_s)
+        draw_psd(ax_p, spec, interior_names=names, eig=eig, off="target", on="error",
+                 title="target (solid) and what is left of it, p - target (dashed)")
+    fig.suptitle(figure_title(report, what="bpc-rt reproduce").replace(
+        "headline", "reproduction error").replace(
+        f"{report.get('mean_attenuation_mics_db', 0):.1f} dB at",
+        f"{-(report.get('mean_attenuation_mics_db') or 0):.1f} dB at"), fontsize=10)
     fig.tight_layout()
     return fig
 

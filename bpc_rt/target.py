@@ -29,7 +29,7 @@ import numpy as np
 from .errors import BpcError
 
 __all__ = ["Target", "TargetError", "synthesise", "write_target", "read_target",
-           "load_target_for"]
+           "load_target_for", "prewhiten"]
 
 FORMAT = "bpc-rt-target/1"
 
@@ -310,3 +310,71 @@ def load_target_for(path, cfg, geo) -> Target:
     if problems:
         raise TargetError(f"{p} does not fit this config: " + "; ".join(problems))
     return t
+
+
+def _levinson(r: np.ndarray, order: int) -> np.ndarray:
+    """Prediction-error filter ``a`` (``a[0] = 1``) of the autocorrelation ``r``."""
+    a = np.zeros(order + 1)
+    a[0] = 1.0
+    err = r[0]
+    for i in range(1, order + 1):
+        k = -(r[i] + a[1:i] @ r[i - 1:0:-1]) / err
+        a[1:i + 1] = a[1:i + 1] + k * a[i - 1::-1][:i]
+        err *= 1.0 - k * k
+    return a
+
+
+def _spread_db(x: np.ndarray, floor_db: float) -> float:
+    """How uneven the spectrum of ``x`` is: the 90th minus the 10th percentile, in dB,
+    of the power of the bins within ``-floor_db`` of the strongest."""
+    p = np.abs(np.fft.rfft(x)) ** 2
+    keep = p >= p.max() * 10 ** (floor_db / 10)
+    lv = 10 * np.log10(p[keep])
+    return float(np.percentile(lv, 90) - np.percentile(lv, 10))
+
+
+def prewhiten(x: np.ndarray, *, order: int, floor_db: float) -> tuple[np.ndarray, dict]:
+    """Whiten a periodic reference with a linear-prediction (minimum-phase) filter.
+
+    FXLMS adapts each frequency at a rate proportional to the reference's power
+    there; a reference whose spectrum falls steeply (an N-wave: about 40 dB from
+    50 to 500 Hz) leaves its weak band converging orders of magnitude slower.
+    Filtering the reference by its prediction-error filter ``A(z)`` flattens it;
+    the controller then learns ``W / A``, which is causal because ``A`` is
+    minimum phase (its inverse is the stable all-pole predictor), so nothing
+    is lost but a little filter length. The autocorrelation is taken from the
+    power spectrum raised by a floor ``floor_db`` below its peak, which bounds
+    how far a weak band is raised (and keeps the recursion well conditioned).
+    The table is periodic, so the filtering is circular and exact.
+
+    Parameters
+    ----------
+    x : (N,) ndarray
+        One period of the reference.
+    order : int
+        Prediction order (0 returns ``x`` unchanged).
+    floor_db : float
+        Spectral floor, dB (< 0) relative to the strongest bin.
+
+    Returns
+    -------
+    xw : (N,) ndarray
+        The whitened reference, scaled to the rms of ``x``.
+    info : dict
+        ``order``, ``floor_db``, ``a`` (the filter), and the spectrum's
+        spread (dB, see :func:`_spread_db`) before and after.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    rms = float(np.sqrt(np.mean(x * x)))
+    if order <= 0 or not rms > 0:
+        return x, {"order": 0}
+    order = min(int(order), len(x) // 4)
+    X = np.fft.rfft(x)
+    p = np.abs(X) ** 2
+    r = np.fft.irfft(p + p.max() * 10 ** (floor_db / 10), n=len(x))[:order + 1]
+    a = _levinson(r, order)
+    xw = np.fft.irfft(X * np.fft.rfft(a, n=len(x)), n=len(x))
+    xw *= rms / float(np.sqrt(np.mean(xw * xw)))
+    return xw, {"order": order, "floor_db": float(floor_db), "a": a.tolist(),
+                "spread_db_before": round(_spread_db(x, floor_db), 2),
+                "spread_db_after": round(_spread_db(xw, floor_db), 2)}

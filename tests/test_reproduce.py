@@ -13,9 +13,9 @@ from bpc_rt.cli import main
 from bpc_rt.config import load_config, validate_data
 from bpc_rt.geometry import build_geometry
 from bpc_rt.modes.control import run_control
-from bpc_rt.modes.reproduce import run_reproduce
 from bpc_rt.modes.simulate_freq import run_freq_study
-from bpc_rt.target import read_target, synthesise, write_target
+from bpc_rt.plots import control_figure
+from bpc_rt.target import prewhiten, read_target, synthesise, write_target
 
 
 def _data(name="loopback.yaml", **sections):
@@ -63,26 +63,55 @@ def test_target_is_what_a_far_source_through_the_card_gives():
     assert np.allclose(np.angle(np.exp(1j * (ph - expect))), 0.0, atol=1e-3)
 
 
-def test_band_limited_n_wave(tmp_path):
-    data = _data("loopback-broadband.yaml", geometry={"groups": None},
-                 control={"leakage": 1e-6, "step": 0.05})
-    cfg = validate_data(data)
-    geo = build_geometry(cfg.geometry)
-    t = synthesise(cfg, geo, kind="n-wave", duration_ms=100, band=(20, 500), level=0.3,
-                   seconds=1.0)
-    write_target(tmp_path / "nw.wav", t)
-    rep = run_reproduce(cfg, target=tmp_path / "nw.wav", duration=60,
-                        out=lambda s: None).report
+def test_band_limited_n_wave(tmp_path, capsys):
+    # the issue's check on the reproduction config: E <= -15 dB over 50-500 Hz
+    cfg_path = str(CONFIGS / "reproduce-broadband.yaml")
+    t = tmp_path / "nw.wav"
+    assert main(["target", "--config", cfg_path, "--kind", "n-wave", "--duration-ms", "100",
+                 "--band", "20", "500", "--out", str(t)]) == 0
+    rep_path = tmp_path / "r.json"
+    assert main(["reproduce", "--config", cfg_path, "--target", str(t), "--duration", "60",
+                 "--report", str(rep_path)]) == 0
+    rep = json.loads(rep_path.read_text())
     sp = rep["spectrum"]
     f = np.asarray(sp["frequency_hz"])
     band = (f >= 50) & (f <= 500)
     e_band = 10 * np.log10(np.sum(np.asarray(sp["psd_on_mics"])[band])
                            / np.sum(np.asarray(sp["psd_off_mics"])[band]))
-    # measured -9 to -10 dB here: the issue asks <= -15 dB (see the note: the
-    # N-wave's 1/f^2 spectrum makes its upper band converge ~100x slower)
-    assert e_band <= -6.0
-    assert rep["mean_reproduction_error_mics_db"] <= -10.0
-    assert rep["trip_count"] == 0
+    assert e_band <= -15.0                              # measured -16.6 dB
+    assert rep["reproduction_error_mics_band_db"]["band_hz"] == [20.0, 500.0]
+    assert rep["reproduction_error_mics_band_db"]["db"] <= -15.0
+    assert rep["prewhiten"]["order"] == 8
+    assert rep["prewhiten"]["spread_db_after"] < rep["prewhiten"]["spread_db_before"]
+    assert rep["outcome"] == "converged" and rep["trip_count"] == 0
+    assert "pre-whitened (order 8" in capsys.readouterr().out
+    # its picture speaks of the reproduction error (lower is better), not attenuation
+    assert rep_path.with_suffix(".png").stat().st_size > 10_000
+    fig = control_figure(rep)
+    assert fig.axes[0].get_ylabel() == "reproduction error E (dB)"
+    worst = max(rep["reproduction_error_mics_db"])
+    assert any(f"{worst:.1f} dB" in t.get_text() and "worst: mic" in t.get_text()
+               for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts())
+
+
+@pytest.mark.parametrize("order", [4, 8, 24])
+def test_prewhitening_is_minimum_phase_and_flattens(order):
+    cfg = load_config(CONFIGS / "reproduce-broadband.yaml")
+    geo = build_geometry(cfg.geometry)
+    x = synthesise(cfg, geo, kind="n-wave", duration_ms=80, band=(20, 400), level=0.2,
+                   seconds=1.0).reference
+    xw, info = prewhiten(x, order=order, floor_db=-40)
+    assert info["order"] == order and len(info["a"]) == order + 1
+    assert np.isclose(np.sqrt(np.mean(xw ** 2)), np.sqrt(np.mean(x ** 2)))
+    # minimum phase: A's zeros inside the unit circle, so the controller's W / A is causal
+    assert np.max(np.abs(np.roots(info["a"]))) < 1.0
+    assert info["spread_db_after"] < info["spread_db_before"] - 2.0
+    # the whitened reference is x filtered by A (periodic): undoing A gives x back
+    a = np.fft.rfft(info["a"], n=len(x))
+    back = np.fft.irfft(np.fft.rfft(xw) / a, n=len(x))
+    assert np.allclose(back / np.std(back), x / np.std(x), atol=1e-9)
+    same, off = prewhiten(x, order=0, floor_db=-40)
+    assert off == {"order": 0} and np.array_equal(same, x)
 
 
 @pytest.mark.parametrize("damage, want", [

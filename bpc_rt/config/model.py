@@ -426,6 +426,16 @@ class ReproduceConfig:
     """Soundfield reproduction: the target the boundary pressure is driven to."""
     target: str | None = spec(None, doc="target file (.wav/.flac + .json sidecar; the CLI's "
                                         "--target)")
+    prewhiten_order: int = spec(
+        8, range=(0, 256),
+        doc="order of the linear-prediction filter that whitens the target's reference "
+            "before it reaches the controller (0 = off): FXLMS converges at each frequency "
+            "in proportion to the reference's power there, so a steep spectrum (an N-wave "
+            "falls ~40 dB over 50-500 Hz) leaves the upper band ~100x slower")
+    prewhiten_floor_db: float = spec(
+        -40.0, range=(-120.0, -3.0),
+        doc="the whitening's spectral floor, dB below the reference's strongest bin: "
+            "how much a weak band may be raised at most")
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,8 @@ def reproduction_fields(rep, target) -> None:
     with the sources silent (control off) the error is the target itself."""
     rep["mode"] = "reproduce"
     rep["target"] = target.meta.get("description")
+    pw = target.meta.get("prewhiten")
+    rep["prewhiten"] = None if pw is None else {k: v for k, v in pw.items() if k != "a"}
     rep["reproduction_error_mics_db"] = [-a for a in rep["attenuation_mics_db"]]
     rep["mean_reproduction_error_mics_db"] = -rep["mean_attenuation_mics_db"]
     if target.interior is not None:
@@ -68,9 +70,21 @@ def reproduction_fields(rep, target) -> None:
         rep["reproduction_error_interior_db"] = None   # no interior target to compare with
     h = rep["history"]
     rep["history"]["reproduction_error_mics_db"] = [-a for a in h["mics_db"]]
+    rep["reproduction_error_mics_band_db"] = None
     if "spectrum" in rep:
         sp = rep["spectrum"]
         sp["reproduction_error_mics_db"] = -np.asarray(sp["attenuation_mics_db"])
+        band = target.meta.get("band_hz")
+        if band is not None:
+            # the target's own band: sum of |p - p_target|^2 over sum of |p_target|^2
+            f = np.asarray(sp["frequency_hz"])
+            sel = (f >= band[0]) & (f <= band[1])
+            off = float(np.sum(np.asarray(sp["psd_off_mics"])[sel]))
+            if sel.any() and off > 0:
+                on = float(np.sum(np.asarray(sp["psd_on_mics"])[sel]))
+                rep["reproduction_error_mics_band_db"] = {
+                    "band_hz": [float(band[0]), float(band[1])],
+                    "db": 10 * np.log10(max(on, 1e-300) / off)}
         if target.interior is not None:
             sp["reproduction_error_interior_db"] = -np.asarray(sp["attenuation_interior_db"])
 

@@ -8,8 +8,10 @@ reference as the FXLMS reference and the primary output silent.
 
 from __future__ import annotations
 
+import dataclasses
+
 from ..geometry import build_geometry
-from ..target import load_target_for
+from ..target import load_target_for, prewhiten
 from .control import run_control
 
 __all__ = ["run_reproduce"]
@@ -28,10 +30,19 @@ def run_reproduce(cfg, *, target, **kw):
     out = kw.get("out") or (lambda s: print(s, flush=True))
     kw["out"] = out
     out(f"reproduce: {t.meta.get('description', target)} from {target}")
+    rc = cfg.reproduce
+    ref, info = prewhiten(t.reference, order=rc.prewhiten_order, floor_db=rc.prewhiten_floor_db)
+    if info["order"]:
+        out(f"reference pre-whitened (order {info['order']}, floor {info['floor_db']:g} dB): "
+            f"spectral spread {info['spread_db_before']:.1f} -> {info['spread_db_after']:.1f} dB")
+        t = dataclasses.replace(t, reference=ref, meta={**t.meta, "prewhiten": info})
     res = run_control(cfg, target=t, **kw)
     r = res.report
     inner = r["reproduction_error_interior_db"]
+    bd = r.get("reproduction_error_mics_band_db")
     out(f"reproduction error: error mics {r['mean_reproduction_error_mics_db']:.1f} dB"
+        + ("" if bd is None else " ({:.1f} dB over the target's {:g}-{:g} Hz)".format(
+            bd["db"], *bd["band_hz"]))
         + ("" if inner is None else "; interior: " + ", ".join(
             f"{k} {v:.1f} dB" for k, v in inner.items())))
     return res
