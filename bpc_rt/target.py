@@ -352,7 +352,8 @@ def prewhiten(x: np.ndarray, *, order: int, floor_db: float) -> tuple[np.ndarray
     x : (N,) ndarray
         One period of the reference.
     order : int
-        Prediction order (0 returns ``x`` unchanged).
+        Prediction order (0 returns ``x`` unchanged, as does a spectrum already
+        flat within 1 dB, such as a tone's).
     floor_db : float
         Spectral floor, dB (< 0) relative to the strongest bin.
 
@@ -372,9 +373,12 @@ def prewhiten(x: np.ndarray, *, order: int, floor_db: float) -> tuple[np.ndarray
     X = np.fft.rfft(x)
     p = np.abs(X) ** 2
     r = np.fft.irfft(p + p.max() * 10 ** (floor_db / 10), n=len(x))[:order + 1]
+    before = _spread_db(x, floor_db)
+    if before < 1.0:                      # a tone, or already white: nothing to gain
+        return x, {"order": 0, "spread_db_before": round(before, 2)}
     a = _levinson(r, order)
     xw = np.fft.irfft(X * np.fft.rfft(a, n=len(x)), n=len(x))
     xw *= rms / float(np.sqrt(np.mean(xw * xw)))
     return xw, {"order": order, "floor_db": float(floor_db), "a": a.tolist(),
-                "spread_db_before": round(_spread_db(x, floor_db), 2),
+                "spread_db_before": round(before, 2),
                 "spread_db_after": round(_spread_db(xw, floor_db), 2)}

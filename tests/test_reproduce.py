@@ -112,6 +112,9 @@ def test_prewhitening_is_minimum_phase_and_flattens(order):
     assert np.allclose(back / np.std(back), x / np.std(x), atol=1e-9)
     same, off = prewhiten(x, order=0, floor_db=-40)
     assert off == {"order": 0} and np.array_equal(same, x)
+    tone = np.sin(2 * np.pi * 37 * np.arange(len(x)) / len(x))   # one bin: already white
+    same, info = prewhiten(tone, order=order, floor_db=-40)
+    assert info["order"] == 0 and np.array_equal(same, tone)
 
 
 @pytest.mark.parametrize("damage, want", [
