@@ -277,7 +277,12 @@ def require_convergent(cfg, g_hat: np.ndarray, plan, primary, *, duration: float
     efold = np.inf if worst <= 0 else 1.0 / worst
     head = (f"{len(plan.groups)} group(s) on {label}: margin {res.worst:+.4f} at "
             f"{res.worst_hz:.1f} Hz (an eigenvalue of G_bd^H G with a negative real part: "
-            f"no step fixes it), a mode grows e-fold every {efold:.3g} s")
+            f"no step fixes it)")
+    if not np.isfinite(efold):
+        out(f"warning: {head}, but the leakage ({c.leakage:g}) outweighs that mode's growth "
+            f"at this step and signal power, by the linear estimate: running")
+        return res
+    head += f", a mode grows e-fold every {efold:.3g} s"
     if efold > adapt:
         out(f"warning: {head}, slower than this run's {adapt:g} s of adaptation: running "
             f"(a longer run will diverge)")
