@@ -175,6 +175,8 @@ def test_warm_start_resumes_converged(tmp_path):
     lines = []
     res = run_control(cfg, duration=5.0, state_dir=sd, warm_start=True, out=lines.append)
     assert any(s.startswith("warm start from ") for s in lines)
+    # a run with only a state directory (the service) still leaves its picture there
+    assert (sd / "report.json").is_file() and (sd / "report.png").stat().st_size > 10_000
     assert res.report["warm_start"].endswith(".npz")
     # control starts at off_s = 2 s; within 2 s of it the mics are at >= 30 dB
     at4 = [s for s in lines if s.startswith("t=   4.0 s")]

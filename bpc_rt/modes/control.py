@@ -535,6 +535,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             save_weights(wpath, run.ctl, rep)
             out(f"wrote {report} and {wpath}")
             write_control_plot(rep, report, cfg, log=out, background=bool(info.signal))
+        elif svc.state is not None:     # a service run: its picture beside its report
+            write_control_plot(rep, svc.state.path / "report.json", cfg, log=out,
+                               background=bool(info.signal))
         sup.finish(final_checkpoint=not run.tripped)
         if info.checkpoint:
             out(f"checkpoint {info.checkpoint}")
