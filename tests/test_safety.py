@@ -162,3 +162,18 @@ def test_a_dead_mic_is_named_not_believed():
     rep = run_control(cfg, duration=12, out=lines.append).report
     assert rep["suspect_mics"] == [3]
     assert any(s.startswith("WARNING") and "mic 3 reads almost nothing" in s for s in lines)
+
+
+def test_a_clipping_mic_is_named():
+    # mic 7's input saturates at +/-0.004 (the card's float32) from 6 s on
+    cfg = _cfg()
+    probe = run_control(cfg, duration=4, out=lambda s: None).report
+    assert probe["clipping_mics"] == {}                 # a healthy run names none
+    cfg = _cfg(loopback=_faults({"kind": "clip_mic", "at_s": 6.0, "channel": 7,
+                                 "level": 0.004}))
+    lines = []
+    rep = run_control(cfg, duration=10, out=lines.append).report
+    assert list(rep["clipping_mics"]) == ["7"]
+    assert rep["clipping_mics"]["7"] == pytest.approx(0.004, rel=1e-6)
+    warn = [s for s in lines if s.startswith("WARNING") and "mic 7 clips at" in s]
+    assert len(warn) == 1 and 6.0 <= float(warn[0].split("t=")[1].split(" s")[0]) <= 8.0

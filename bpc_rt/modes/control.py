@@ -199,6 +199,7 @@ class ControlRun:
         self._apply_safety(cfg)
         self.safety = Safety(self, c.safety, log=log)
         self.silent_mics: set[int] = set()
+        self.clipping_mics: dict[int, float] = {}
         self.history = History(plan.n_mics, plan.n_interior)
         self.step_events = [e for e in cfg.loopback.faults.events if e.kind == "step_spike"] \
             if cfg.audio.backend == "loopback" else []
@@ -290,6 +291,8 @@ class ControlRun:
                              f"({self.a_mics_each[m]:.0f} dB below control off, beyond what "
                              f"control can do): a dead input? Its attenuation is not "
                              f"believable, and the field there is not controlled")
+            if self.target is None:
+                self._clipping_mics(now[self.mic_sl], t)
             self.safety.note_good(k, self.weights_snapshot, ratio_db)
             self.safety.check_weights(k, self.weights_snapshot(), ratio_db)
             state = "adapt" if self.safety.recovering is None else "trip "
@@ -305,6 +308,25 @@ class ControlRun:
             self.history.add(t, self.a_mics, self.a_mics_each, self.a_int, self.peak,
                              self.step)
         return line
+
+    def _clipping_mics(self, seg: np.ndarray, t: float) -> None:
+        """Name a mic whose input sits at its own peak, to the bit, on many samples.
+
+        A converter or preamp that saturates returns the same extreme value for
+        every sample beyond it; a signal with any noise repeats its exact peak
+        practically never. (Reproduce records measured minus target, where this
+        signature is gone: there the check is off.)
+        """
+        a = np.abs(seg)
+        peak = a.max(axis=1)
+        n_at = (a == peak[:, None]).sum(axis=1)
+        for m in np.flatnonzero((peak > 0) & (n_at >= max(4, 0.002 * seg.shape[1]))):
+            if int(m) not in self.clipping_mics:
+                self.clipping_mics[int(m)] = float(peak[m])
+                self.log(f"WARNING at t={t:.1f} s: mic {m + 1} clips at +/-{peak[m]:.4g} "
+                         f"({int(n_at[m])} samples of the last second at exactly that "
+                         f"value): its preamp or converter saturates, and the controller "
+                         f"sees a distorted error there; lower that input's gain")
 
     def finished(self, k):
         return self.tripped is not None or (self.total_blocks is not None
@@ -520,6 +542,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["step_in_force"] = run.step
         rep["trips"] = run.safety.events
         rep["suspect_mics"] = sorted(m + 1 for m in run.silent_mics)
+        rep["clipping_mics"] = {str(m + 1): v for m, v in sorted(run.clipping_mics.items())}
         rep["history"] = run.history.to_dict()
         rep["trip_count"] = run.safety.n_trips
         outcome(rep, run, info)
