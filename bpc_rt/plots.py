@@ -286,6 +286,19 @@ def figure_title(report: dict, *, what: str = "bpc-rt control") -> str:
     return l1 + "\n" + l2
 
 
+def _grid(plt, spec, radius, c):
+    """A report figure's grid (history, output, bars and map, spectra when there are) and
+    the eigenfrequencies to mark on its spectra (None without a geometry)."""
+    rows = [3.2, 1.3, 3.0] + ([3.2] if spec else [])
+    fig = plt.figure(figsize=(14, sum(rows) + 1.2), dpi=90)
+    gs = fig.add_gridspec(len(rows), 2, height_ratios=rows)
+    eig = None
+    f = _arr((spec or {}).get("frequency_hz"))
+    if spec and radius and c and f.size:
+        eig = eigenfrequencies_for(radius=radius, c=c, f_max=float(f.max()))
+    return fig, gs, eig
+
+
 def control_figure(report: dict, *, radius: float | None = None, c: float | None = None,
                    output_limit: float | None = None, what: str = "bpc-rt control"):
     """The matplotlib figure of a control report (see ``plot_control_report``)."""
@@ -300,9 +313,7 @@ def control_figure(report: dict, *, radius: float | None = None, c: float | None
     trips = report.get("trips") or []
     names = report.get("interior_mic_names") or []
     spec = report.get("spectrum")
-    rows = [3.2, 1.3, 3.0] + ([3.2] if spec else [])
-    fig = plt.figure(figsize=(14, sum(rows) + 1.2), dpi=90)
-    gs = fig.add_gridspec(len(rows), 2, height_ratios=rows)
+    fig, gs, eig = _grid(plt, spec, radius, c)
     ax_t = fig.add_subplot(gs[0, :])
     draw_history(ax_t, hist, interior_names=names, trips=trips)
     ax_t.set_title("attenuation over time, control off / on per second (broadband power)")
@@ -321,10 +332,6 @@ def control_figure(report: dict, *, radius: float | None = None, c: float | None
     draw_history_map(fig, ax_m, hist, trips=trips)
     ax_m.set_title("per-mic attenuation over time (which mic is the weak one)")
     if spec:
-        f = _arr(spec.get("frequency_hz"))
-        eig = None
-        if radius and c and f.size:
-            eig = eigenfrequencies_for(radius=radius, c=c, f_max=float(f.max()))
         ax_s = fig.add_subplot(gs[3, 0])
         draw_attenuation_spectrum(ax_s, spec, interior_names=names, eig=eig)
         ax_p = fig.add_subplot(gs[3, 1], sharex=ax_s)
@@ -351,9 +358,7 @@ def _reproduction_figure(report: dict, *, radius=None, c=None, output_limit=None
     trips = report.get("trips") or []
     names = report.get("interior_mic_names") or []
     spec = report.get("spectrum")
-    rows = [3.2, 1.3, 3.0] + ([3.2] if spec else [])
-    fig = plt.figure(figsize=(14, sum(rows) + 1.2), dpi=90)
-    gs = fig.add_gridspec(len(rows), 2, height_ratios=rows)
+    fig, gs, eig = _grid(plt, spec, radius, c)
     lab = "reproduction error E (dB)"
     ax_t = fig.add_subplot(gs[0, :])
     draw_history(ax_t, hist, interior_names=names, trips=trips, ylabel=lab,
@@ -374,10 +379,6 @@ def _reproduction_figure(report: dict, *, radius=None, c=None, output_limit=None
     draw_history_map(fig, ax_m, hist, trips=trips, label=lab)
     ax_m.set_title("per-mic reproduction error over time")
     if spec:
-        f = _arr(spec.get("frequency_hz"))
-        eig = None
-        if radius and c and f.size:
-            eig = eigenfrequencies_for(radius=radius, c=c, f_max=float(f.max()))
         sp = _negated(spec, ("attenuation_mics_db", "attenuation_interior_db"))
         bd = report.get("reproduction_error_mics_band_db")
         ax_s = fig.add_subplot(gs[3, 0])
