@@ -362,10 +362,12 @@ class FxlmsController:
     dtype : {"float64", "float32", "auto"}
         State and arithmetic precision. ``"auto"`` takes float32 when the
         float64 working set would not fit the per-core L2 cache.
-    variant : {"sample", "block"}, keyword-only
+    variant : {"sample", "block", "fd-block"}, keyword-only
         ``"sample"``: the paper's sample-by-sample update. ``"block"``: weights
         frozen over the block and one summed update per block (a different,
-        cheaper algorithm for high sampling rates).
+        cheaper algorithm for high sampling rates). ``"fd-block"``: the block
+        variant computed by FFTs (an :class:`~bpc_rt.fd_controller.FdBlockController`,
+        serial only; for long blocks and filters).
     parallel : bool, keyword-only
         Run the work on several cores: the calling thread and ``n_threads - 1``
         spinning worker threads (see the module docstring). Groups, and within
@@ -397,6 +399,13 @@ class FxlmsController:
         As given.
     """
 
+    def __new__(cls, *args, variant="sample", **kwargs):
+        # variant "fd-block": the same block update by FFTs, its own class and state
+        if cls is FxlmsController and variant == "fd-block":
+            from .fd_controller import FdBlockController
+            cls = FdBlockController
+        return super().__new__(cls)
+
     def __init__(self, g_hat, n_taps, step, leakage, groups=None, n_refs=1, normalized=False,
                  dtype="float64", *, variant="sample", parallel=False, max_block=256,
                  eps=1e-6, n_threads=None, spin_s=0.25):
@@ -409,7 +418,8 @@ class FxlmsController:
         self.leakage = self._check_float(leakage, "leakage", 0.0, False)
         self.eps = self._check_float(eps, "eps", 0.0, True)
         if variant not in ("sample", "block"):
-            raise ConfigError(f"variant: expected 'sample' or 'block', got {variant!r}")
+            raise ConfigError(f"variant: expected 'sample' or 'block', got {variant!r} "
+                              f"(or 'fd-block': the block update by FFTs)")
         self.variant = variant
         self.normalized = bool(normalized)
         self.parallel = bool(parallel)

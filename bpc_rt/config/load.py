@@ -42,6 +42,9 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
         _group_checks(g, errors)
     _audio_checks(cfg, errors)
     _delay_checks(cfg, errors)
+    if cfg.control.variant == "fd-block" and cfg.control.parallel:
+        errors.append("control.parallel: the fd-block variant runs on one thread; "
+                      "set control.parallel: false (or control.variant: block)")
     f = cfg.simulate.freq
     if f.fmax < f.fmin:
         errors.append(f"simulate.freq.fmax: must be >= simulate.freq.fmin ({f.fmin}), "

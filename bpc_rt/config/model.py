@@ -368,7 +368,10 @@ class ControlConfig:
     normalized: bool = spec(True, doc="divide the step by the filtered-reference power")
     eps_rel: float = spec(0.01, gt=0.0, doc="normalised: floor of that power, relative to "
                                            "its nominal value for the primary signal")
-    variant: Literal["sample", "block"] = spec("sample")
+    variant: Literal["sample", "block", "fd-block"] = spec(
+        "sample", doc="sample: per-sample update (the paper's); block: weights frozen over "
+                      "the block, one update per block; fd-block: the block update by FFTs "
+                      "(serial; for long blocks and filters, e.g. 48 kHz)")
     parallel: bool = spec(False, doc="run the groups on separate cores")
     dtype: Literal["float64", "float32"] = spec("float64")
     duration_s: float = spec(20.0, range=(0.0, None),

@@ -378,7 +378,39 @@ def io_play_record(indata, outdata, table, counters, src_out, rec_in, rec):
     counters[C_BLOCKS] += 1
 
 
+@njit(cache=True, nogil=True)
+def block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table, sig,
+             freq_norm, level, sargs, targs, w):
+    """The first half of :func:`control_block`: staged weights into ``w``, the card's
+    input into ``x`` and ``e``, the trip acknowledgement. Returns ``(bad_in, adapt)``."""
+    wstage = sargs[8]
+    load_staged(counters, wstage, w)
+    bad_in = io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table,
+                   sig, freq_norm, level)
+    if bad_in > 0:
+        _trip(counters, TRIP_BAD_INPUT, counters[C_BADIN_CH])
+    shape_errors(counters, e, rec, targs[0], targs[1])
+    tripped = counters[C_TRIPS] != counters[C_TRIP_ACK]
+    if not tripped and counters[C_TRIP] != 0:
+        counters[C_TRIP] = 0            # the main thread acknowledged
+    adapt = counters[C_ADAPT] != 0 and not tripped and counters[C_HOLD] == 0
+    return bad_in, adapt
+
+
+@njit(cache=True, nogil=True)
+def block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, x,
+              e, bad_in, sargs):
+    """The second half of :func:`control_block`: the controller's output to the card,
+    then the safety detector."""
+    det, detp, emic, offmic, ysrc, srcclip, esq, ysq, _ = sargs
+    clipped = io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
+                     counters[C_ADAPT], ysq, srcclip, detp[P_TRIP_STEP])
+    detect_block(counters, indata.shape[0], bad_in, clipped, x, det, detp, emic, offmic,
+                 ysrc, esq, ysq, e)
+
+
 _fxlms_block = None  # the FXLMS kernel, set by _make_control_block
+_fd_block = None     # the fd-block kernel, set by _make_control_block_fd
 
 
 def _make_control_block():
@@ -404,29 +436,45 @@ def _make_control_block():
         While control is off, or tripped, the controller runs on the zero error
         ``e0`` (its histories stay full; its weights only leak).
         """
-        det, detp, emic, offmic, ysrc, srcclip, esq, ysq, wstage = sargs
-        load_staged(counters, wstage, kargs[4])
-        bad_in = io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table,
-                       sig, freq_norm, level)
-        if bad_in > 0:
-            _trip(counters, TRIP_BAD_INPUT, counters[C_BADIN_CH])
-        shape_errors(counters, e, rec, targs[0], targs[1])
-        tripped = counters[C_TRIPS] != counters[C_TRIP_ACK]
-        if not tripped and counters[C_TRIP] != 0:
-            counters[C_TRIP] = 0            # the main thread acknowledged
-        adapt = counters[C_ADAPT] != 0 and not tripped and counters[C_HOLD] == 0
+        bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
+                                 kind, table, sig, freq_norm, level, sargs, targs, kargs[4])
         if stamp < 0:  # never: keeps the stamp in the cache key
             return
         if adapt:
             _fxlms_block(x, e, y, *kargs)
         else:
             _fxlms_block(x, e0, y, *kargs)
-        clipped = io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
-                         counters[C_ADAPT], ysq, srcclip, detp[P_TRIP_STEP])
-        detect_block(counters, indata.shape[0], bad_in, clipped, x, det, detp, emic, offmic,
-                     ysrc, esq, ysq, e)
+        block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
+                  x, e, bad_in, sargs)
 
     return control_block
 
 
+def _make_control_block_fd():
+    global _fd_block
+    from .fdblock import SOURCE_STAMP, fd_block
+    _fd_block = fd_block
+    stamp = SOURCE_STAMP
+
+    @njit(cache=True, nogil=True)
+    def control_block_fd(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
+                         ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig,
+                         freq_norm, level, limit, kargs, sargs, targs):
+        """:func:`control_block` with the fd-block kernel (``kargs`` its state tuple,
+        weights ``kargs[1]``; see :mod:`bpc_rt.kernels.fdblock`)."""
+        bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
+                                 kind, table, sig, freq_norm, level, sargs, targs, kargs[1])
+        if stamp < 0:  # never: keeps the stamp in the cache key
+            return
+        if adapt:
+            _fd_block(x, e, y, *kargs)
+        else:
+            _fd_block(x, e0, y, *kargs)
+        block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
+                  x, e, bad_in, sargs)
+
+    return control_block_fd
+
+
 control_block = _make_control_block()
+control_block_fd = _make_control_block_fd()

@@ -33,8 +33,8 @@ from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_HOLD
                                  C_LOAD_REQ, C_TRIP, C_TRIP_ACK, C_TRIPS, C_XRUN, N_COUNTERS,
                                  N_DET, N_DETP, P_A_LONG, P_A_SHORT, P_CEILING, P_CLIP_BLOCKS,
                                  P_FAST, P_MIC, P_OFF_RATIO, P_SLOW, P_SLOW_BLOCKS,
-                                 P_TRIP_STEP, control_block, detect_block, io_in, io_out,
-                                 load_staged, shape_errors)
+                                 P_TRIP_STEP, control_block, control_block_fd, detect_block,
+                                 io_in, io_out, load_staged, shape_errors)
 from ..signals import PrimarySignal
 from .plan import Plan
 
@@ -195,6 +195,9 @@ class Engine:
         fused = (kargs is not None and getattr(controller, "max_block", 0) >= B
                  and dt == controller.dtype and controller.n_refs == 1)
         self._kargs = kargs if fused else None
+        # the fd-block controller's kernel has its own fused call
+        self._cblock = (control_block_fd if getattr(controller, "variant", None) == "fd-block"
+                        else control_block)
         self._sargs = (self.det, self.detp, self.emic, self.offmic, self.ysrc, self.srcclip,
                        self._esq, self._ysq, self.wstage)
         self._targs = (self.tgt, self.egain)
@@ -291,7 +294,7 @@ class Engine:
         # off, the controller still runs on a zero error: its reference and
         # filtered-reference histories are full when adaptation starts
         if self._kargs is not None:
-            control_block(indata, outdata, self.cmd, self.x, self.e, self._e0, self.y,
+            self._cblock(indata, outdata, self.cmd, self.x, self.e, self._e0, self.y,
                           self.rec, self.blockstat, c, self.gain, self.ref_in, p.mic_in,
                           p.int_in, p.src_out, self._pri_out, self._kind, self._table,
                           self.sig, self._fn, self._lvl, self._limit, self._kargs, self._sargs,

@@ -1,0 +1,297 @@
+"""The frequency-domain block FXLMS controller (``variant="fd-block"``).
+
+``FxlmsController(..., variant="fd-block")`` returns one of these: the same
+algorithm as ``variant="block"`` (weights frozen over the block, one summed
+update per block, the same normalisation and leakage), computed to float
+rounding with FFTs by :mod:`bpc_rt.kernels.fdblock`. Its cost per block grows
+with ``log`` of the block and filter lengths instead of their product, which
+is what a 48 kHz set-up with blocks of hundreds of samples needs.
+
+Supported: any sizes, groups, ``n_refs``, and block lengths up to
+``max_block`` (each call may have its own length, as for the other variants).
+Refused with a :class:`ConfigError`: ``parallel=True`` (the kernel runs on the
+calling thread only). The arithmetic is float64 whatever ``dtype`` is (it sets
+the dtype of the blocks the controller takes and gives).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .controller import FxlmsController, _check_groups
+from .errors import ConfigError
+from .kernels.fdblock import fd_block
+from .kernels.fft import rfft_plan
+
+__all__ = ["FdBlockController", "fd_sizes"]
+
+
+def _pow2(n):
+    return 1 << max(2, int(n - 1).bit_length())
+
+
+def fd_sizes(n_path, n_taps, max_block):
+    """FFT sizes ``(N_o, N_g)`` of the output and of the gradient.
+
+    ``N_o`` is the power of two ``>= max_block + L - 1``, ``N_g`` the one
+    ``>= max_block + I + L - 2``: the shortest for which no circular
+    correlation wraps, so that the update is the block variant's exactly.
+    """
+    return _pow2(max_block + n_taps - 1), _pow2(max_block + n_path + n_taps - 2)
+
+
+def power_weights(g_hat, groups, n_taps, max_block):
+    """``pe`` (G, I, 2 Bmax + L + I - 2): running sums of the normalisation's weights.
+
+    For group ``g`` and lag ``tau``: ``D(i) = sum_{(m,j) in g} G[m,j,i]
+    G[m,j,i+tau]``, ``E(a) = (2 - [tau = 0]) sum_{l<L, l+i=a} D(i)`` and
+    ``pe[g, tau, Bmax + u] = sum_{a<=u} E(a)`` (0 for ``u < 0``), so that the
+    block's summed power is ``sum_tau sum_u x(T-u) x(T-u-tau) (pe(u) -
+    pe(u-B))`` (see :mod:`bpc_rt.kernels.fdblock`).
+    """
+    _, _, n_path = g_hat.shape
+    L, bmax = n_taps, max_block
+    width = 2 * bmax + L + n_path - 2
+    pe = np.zeros((len(groups), n_path, width))
+    for g, (mics, srcs) in enumerate(groups):
+        gm = g_hat[np.ix_(mics, srcs)].reshape(-1, n_path)
+        q = gm.T @ gm
+        for tau in range(n_path):
+            d = np.diagonal(q, tau)                       # (I - tau,)
+            e = np.convolve(d, np.ones(L)) * (1.0 if tau == 0 else 2.0)
+            c = np.cumsum(e)
+            pe[g, tau, bmax:bmax + c.size] = c
+            pe[g, tau, bmax + c.size:] = c[-1]
+    return pe
+
+
+class FdBlockController(FxlmsController):
+    """Leaky multichannel FXLMS, block variant, by FFTs (see the module docstring).
+
+    Parameters and attributes are those of :class:`FxlmsController`, with
+    ``variant="fd-block"``; ``parallel`` must be False.
+    """
+
+    def __init__(self, g_hat, n_taps, step, leakage, groups=None, n_refs=1, normalized=False,
+                 dtype="float64", *, variant="fd-block", parallel=False, max_block=256,
+                 eps=1e-6, n_threads=None, spin_s=0.25):
+        if variant != "fd-block":
+            raise ConfigError(f"variant: FdBlockController runs 'fd-block', got {variant!r}")
+        if parallel:
+            raise ConfigError("parallel: the fd-block variant runs on one thread "
+                              "(set control.parallel: false)")
+        g = self._check_model(g_hat)
+        self.n_mics, self.n_sources, self.n_path = (int(s) for s in g.shape)
+        self.n_taps = self._check_int(n_taps, "n_taps", 1)
+        self.n_refs = self._check_int(n_refs, "n_refs", 1)
+        self.max_block = self._check_int(max_block, "max_block", 1)
+        self.step = self._check_float(step, "step", 0.0, False)
+        self.leakage = self._check_float(leakage, "leakage", 0.0, False)
+        self.eps = self._check_float(eps, "eps", 0.0, True)
+        self.variant = "fd-block"
+        self.normalized = bool(normalized)
+        self.parallel = False
+        self.n_threads = 1
+        self.spin_s = float(spin_s)
+        self.groups = _check_groups(groups, self.n_mics, self.n_sources)
+        if dtype == "auto":
+            dtype = "float64"
+        if dtype not in ("float64", "float32"):
+            raise ConfigError(f"dtype: expected 'float64', 'float32' or 'auto', got {dtype!r}")
+        self.dtype = np.dtype(dtype)
+        self._g64 = g
+        self._pool = None
+        self._build_fd()
+
+    def _build_fd(self):
+        M, J, K, I, L = self.n_mics, self.n_sources, self.n_refs, self.n_path, self.n_taps
+        B = self.max_block
+        no, ng = fd_sizes(I, L, B)
+        self.fft_sizes = (no, ng)
+        po, pg = rfft_plan(no), rfft_plan(ng)
+        nbo, nbg = no // 2 + 1, ng // 2 + 1
+        grp, srcs, mics = [], [], []
+        pairs = []
+        for mg, sg in self.groups:
+            grp.append([len(srcs), len(sg), len(mics), len(mg), len(pairs)])
+            for j in sg:
+                for m in mg:
+                    pairs.append((m, j))
+            srcs.extend(sg)
+            mics.extend(mg)
+        buf = np.zeros(ng)
+        gf = np.zeros((len(pairs), nbg), np.complex128)
+        for p, (m, j) in enumerate(pairs):
+            buf[:] = 0.0
+            buf[:I] = self._g64[m, j]
+            gf[p] = np.fft.rfft(buf)
+        a = {
+            "xh": np.zeros((K, ng)),
+            "w": np.zeros((J, K, L)),
+            "gf": gf,
+            "ef": np.zeros((len(mics), nbg), np.complex128),
+            "xg": np.zeros((K, nbg), np.complex128),
+            "xo": np.zeros((K, nbo), np.complex128),
+            "et": np.zeros(nbg, np.complex128),
+            "so": np.zeros(nbo, np.complex128),
+            "sg": np.zeros(nbg, np.complex128),
+            "bo": np.zeros(no),
+            "bg": np.zeros(ng),
+            "xr": np.zeros(ng),
+            "wko": po.work(),
+            "wkg": pg.work(),
+            "pe": (power_weights(self._g64, self.groups, L, B) if self.normalized
+                   else np.zeros((len(self.groups), 1, 1))),
+            "psum": np.zeros(len(self.groups)),
+        }
+        self._a = a
+        self._grp = np.array(grp, np.int64).reshape(len(self.groups), 5)
+        self._srcs = np.array(srcs, np.int64)
+        self._mics = np.array(mics, np.int64)
+        self._par = np.array([self.step, self.leakage, self.eps])
+        self._ipar = np.array([L, int(self.normalized), I, B], np.int64)
+        self._args = (a["xh"], a["w"], a["gf"], a["ef"], a["xg"], a["xo"], a["et"], a["so"],
+                      a["sg"], a["bo"], a["bg"], a["xr"], a["wko"], a["wkg"], po.rev, po.tw,
+                      po.split, pg.rev, pg.tw, pg.split, a["pe"], a["psum"], self._grp,
+                      self._srcs, self._mics, self._par, self._ipar)
+        dt = self.dtype
+        self._stage_x = np.zeros(K * B, dt)
+        self._stage_e = np.zeros(M * B, dt)
+        self._stage_y = np.zeros(J * B, dt)
+
+    # ---------------------------------------------------------------- public
+    @property
+    def memory(self):
+        """Bytes by role: ``state`` (history, weights), ``model`` (spectra, power
+        weights), ``scratch``."""
+        a = self._a
+        state = a["xh"].nbytes + a["w"].nbytes
+        model = a["gf"].nbytes + a["pe"].nbytes
+        total = sum(v.nbytes for v in a.values())
+        return {"state": state, "model": model, "scratch": total - state - model}
+
+    @property
+    def state_bytes(self):
+        """Bytes of every array the per-block path touches."""
+        return int(sum(self.memory.values()))
+
+    @property
+    def tasks(self):
+        """One thread, the groups in order: [[(group, sources), ...]]."""
+        return [[(g, list(s)) for g, (_, s) in enumerate(self.groups)]]
+
+    @property
+    def serial_kernel_args(self):
+        """The state tuple of ``fd_block(x, e, y, *args)`` (its weights are ``args[1]``),
+        for the engine's one jitted call per block (``engine_io.control_block_fd``)."""
+        return self._args
+
+    @property
+    def weights(self):
+        """(J, K, L) ndarray: a copy of the control filters ``W[j, k, l]``."""
+        return self._a["w"].copy()
+
+    @property
+    def weight_state(self):
+        """The kernel's own weight array, (J, K, L) float64."""
+        return self._a["w"]
+
+    def pack_weights(self, weights, out=None):
+        """(J, K, L) weights into the kernel's layout (``out``, or a new array)."""
+        w = np.asarray(weights, dtype=np.float64)
+        want = (self.n_sources, self.n_refs, self.n_taps)
+        if w.shape != want:
+            raise ConfigError(f"set_weights: expected shape (J, K, L) = {want}, got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ConfigError("set_weights: weights contain NaN or infinity")
+        out = np.zeros_like(self._a["w"]) if out is None else out
+        out[:] = w
+        return out
+
+    def set_tunables(self, *, step=None, leakage=None):
+        """Change the step and the leakage live (the kernel reads them every block)."""
+        if step is not None:
+            self.step = self._check_float(step, "step", 0.0, False)
+            self._par[0] = self.step
+        if leakage is not None:
+            self.leakage = self._check_float(leakage, "leakage", 0.0, False)
+            self._par[1] = self.leakage
+
+    def reset(self):
+        """Zero the weights and the history (the model is kept)."""
+        for k in ("xh", "w", "ef", "xg", "xo", "et", "so", "sg", "bo", "bg", "xr", "psum"):
+            self._a[k][...] = 0
+
+    def warm_up(self):
+        """Compile (or load) the kernel for this controller's dtype; no effect on its state."""
+        from .progress import SlowNotice
+        with SlowNotice("compiling the fd-block FXLMS kernel (first run after an install or "
+                        "an edit; cached for the next runs)", after_s=2.0):
+            warm_up_fd(dtypes=(self.dtype.name,))
+
+    def process(self, x, e, out=None):
+        """Run one block: output with the current weights, then adapt.
+
+        Parameters
+        ----------
+        x : (K, B) ndarray
+            Reference block, in the controller's dtype, ``B <= max_block``.
+        e : (M, B) ndarray
+            Error-mic block, measured during the same samples.
+        out : (J, B) ndarray, optional
+            Caller-owned output; with it nothing is allocated.
+
+        Returns
+        -------
+        y : (J, B) ndarray
+        """
+        from .controller import BlockError
+        x = self._block_arg(x, self.n_refs, "x", self._stage_x)
+        nb = x.shape[1]
+        if nb < 1 or nb > self.max_block:
+            raise BlockError(f"x: block length {nb} not in 1..max_block={self.max_block}")
+        e = self._block_arg(e, self.n_mics, "e", self._stage_e)
+        if e.shape[1] != nb:
+            raise BlockError(f"e: block length {e.shape[1]} differs from x's {nb}")
+        if out is None:
+            y = np.empty((self.n_sources, nb), self.dtype)
+            target = y
+        else:
+            if not isinstance(out, np.ndarray) or out.dtype != self.dtype:
+                raise BlockError(f"out: expected a {self.dtype} ndarray, got "
+                                 f"{getattr(out, 'dtype', type(out).__name__)}")
+            if out.shape != (self.n_sources, nb):
+                raise BlockError(f"out: expected shape (J, B) = {(self.n_sources, nb)}, "
+                                 f"got {out.shape}")
+            if not out.flags.writeable:
+                raise BlockError("out: array is read-only")
+            y = out
+            target = out if (out.flags.c_contiguous and out.flags.aligned) else \
+                self._stage_y[:out.size].reshape(out.shape)
+        fd_block(x, e, target, *self._args)
+        if target is not y:
+            y[...] = target
+        return y
+
+    def close(self):
+        """Nothing to stop (no threads)."""
+
+
+def warm_up_fd(dtypes=("float64", "float32")):
+    """Compile (or load from numba's disk cache) the fd-block kernel for each dtype.
+
+    Returns
+    -------
+    n : int
+        Number of combinations run.
+    """
+    n = 0
+    g = np.full((2, 2, 3), 0.1)
+    for dt in dtypes:
+        for norm in (False, True):
+            ctl = FdBlockController(g, n_taps=3, step=1e-3, leakage=1e-3, normalized=norm,
+                                    groups=[([0], [0]), ([1], [1])], dtype=dt, max_block=4)
+            ctl.process(np.ones((1, 4), ctl.dtype), np.ones((2, 4), ctl.dtype),
+                        out=np.empty((2, 4), ctl.dtype))
+            n += 1
+    return n
