@@ -128,11 +128,14 @@ class FdBlockController(FxlmsController):
         a = {
             "xh": np.zeros((K, ng)),
             "w": np.zeros((J, K, L)),
-            "gf": gf,
-            "ef": np.zeros((len(mics), nbg), np.complex128),
+            "gre": np.ascontiguousarray(gf.real),
+            "gim": np.ascontiguousarray(gf.imag),
+            "ere": np.zeros((len(mics), nbg)),
+            "eim": np.zeros((len(mics), nbg)),
             "xg": np.zeros((K, nbg), np.complex128),
             "xo": np.zeros((K, nbo), np.complex128),
-            "et": np.zeros(nbg, np.complex128),
+            "etr": np.zeros(nbg),
+            "eti": np.zeros(nbg),
             "so": np.zeros(nbo, np.complex128),
             "sg": np.zeros(nbg, np.complex128),
             "bo": np.zeros(no),
@@ -150,8 +153,9 @@ class FdBlockController(FxlmsController):
         self._mics = np.array(mics, np.int64)
         self._par = np.array([self.step, self.leakage, self.eps])
         self._ipar = np.array([L, int(self.normalized), I, B], np.int64)
-        self._args = (a["xh"], a["w"], a["gf"], a["ef"], a["xg"], a["xo"], a["et"], a["so"],
-                      a["sg"], a["bo"], a["bg"], a["xr"], a["wko"], a["wkg"], po.rev, po.tw,
+        self._args = (a["xh"], a["w"], a["gre"], a["gim"], a["ere"], a["eim"], a["xg"], a["xo"],
+                      a["etr"], a["eti"], a["so"], a["sg"], a["bo"], a["bg"], a["xr"], a["wko"],
+                      a["wkg"], po.rev, po.tw,
                       po.split, pg.rev, pg.tw, pg.split, a["pe"], a["psum"], self._grp,
                       self._srcs, self._mics, self._par, self._ipar)
         dt = self.dtype
@@ -166,7 +170,7 @@ class FdBlockController(FxlmsController):
         weights), ``scratch``."""
         a = self._a
         state = a["xh"].nbytes + a["w"].nbytes
-        model = a["gf"].nbytes + a["pe"].nbytes
+        model = a["gre"].nbytes + a["gim"].nbytes + a["pe"].nbytes
         total = sum(v.nbytes for v in a.values())
         return {"state": state, "model": model, "scratch": total - state - model}
 
@@ -219,7 +223,8 @@ class FdBlockController(FxlmsController):
 
     def reset(self):
         """Zero the weights and the history (the model is kept)."""
-        for k in ("xh", "w", "ef", "xg", "xo", "et", "so", "sg", "bo", "bg", "xr", "psum"):
+        for k in ("xh", "w", "ere", "eim", "xg", "xo", "etr", "eti", "so", "sg", "bo", "bg",
+                  "xr", "psum"):
             self._a[k][...] = 0
 
     def warm_up(self):

@@ -47,9 +47,10 @@ N_g/2 + 1``, ``nbo = N_o/2 + 1``, ``P`` the number of (mic, source) pairs in
 groups, ``Mg`` the number of mics in groups)
 ----------------------------------------------------------------------------
 ``xh`` (K, N_g) reference history, newest sample last; ``w`` (J, K, L)
-weights; ``gf`` (P, nbg) complex model spectra, pair ``p = pair0[g] + jl *
-n_mic + ml``; ``ef`` (Mg, nbg), ``xg`` (K, nbg), ``xo`` (K, nbo), ``et``
-(nbg,), ``so`` (nbo,), ``sg`` (nbg,) complex scratch; ``bo`` (N_o,), ``bg``
+weights; ``gre``, ``gim`` (P, nbg) the model spectra's real and imaginary
+parts, pair ``p = pair0[g] + jl * n_mic + ml``; ``ere``, ``eim`` (Mg, nbg) the
+errors', ``etr``, ``eti`` (nbg,) the filtered error's; ``xg`` (K, nbg), ``xo``
+(K, nbo), ``so`` (nbo,), ``sg`` (nbg,) complex scratch; ``bo`` (N_o,), ``bg``
 (N_g,), ``xr`` (N_g,) float scratch; ``wko`` (N_o/2,), ``wkg`` (N_g/2,)
 complex FFT work; the two plans' tables; ``pe`` (G, I, 2 Bmax + L + I - 2);
 ``psum`` (G,) float; ``grp`` (G, 5) int64: ``src_off, n_src, mic_off, n_mic,
@@ -110,21 +111,54 @@ def _power_sums(xh, xr, pe, nb, ll, bmax, psum):
 
 
 @njit(**JIT)
-def _spectrum_mac(acc, a, b, conj_a):
-    """``acc += a * b`` (``conj(a) * b`` with ``conj_a``), elementwise over bins."""
-    if conj_a:
-        for f in range(acc.shape[0]):
-            acc[f] += a[f].conjugate() * b[f]
-    else:
-        for f in range(acc.shape[0]):
-            acc[f] += a[f] * b[f]
+def _spectrum_mac(acc, a, b):
+    """``acc += a * b`` elementwise over bins (complex)."""
+    for f in range(acc.shape[0]):
+        acc[f] += a[f] * b[f]
 
 
 @njit(**JIT)
-def _mul_conj(out, a, b):
-    """``out = a * conj(b)`` elementwise."""
+def _split(re, im, z):
+    """``re, im = z.real, z.imag`` (the filtered error's loop wants separate planes)."""
+    for f in range(z.shape[0]):
+        v = z[f]
+        re[f] = v.real
+        im[f] = v.imag
+
+
+@njit(**JIT)
+def _filtered_error(etr, eti, gre, gim, p0, ere, eim, m0, nm):
+    """``E~ = sum_{ml < nm} conj(G_f[p0 + ml]) E_f[m0 + ml]``, real and imaginary planes.
+
+    Two mics a pass, so that the accumulators are loaded and stored half as often.
+    """
+    nf = etr.shape[0]
+    for f in range(nf):
+        etr[f] = 0.0
+        eti[f] = 0.0
+    ml = 0
+    while ml + 1 < nm:
+        ga, gb = gre[p0 + ml], gim[p0 + ml]
+        gc, gd = gre[p0 + ml + 1], gim[p0 + ml + 1]
+        ea, eb = ere[m0 + ml], eim[m0 + ml]
+        ec, ed = ere[m0 + ml + 1], eim[m0 + ml + 1]
+        for f in range(nf):
+            etr[f] += ga[f] * ea[f] + gb[f] * eb[f] + gc[f] * ec[f] + gd[f] * ed[f]
+            eti[f] += ga[f] * eb[f] - gb[f] * ea[f] + gc[f] * ed[f] - gd[f] * ec[f]
+        ml += 2
+    if ml < nm:
+        ga, gb = gre[p0 + ml], gim[p0 + ml]
+        ea, eb = ere[m0 + ml], eim[m0 + ml]
+        for f in range(nf):
+            etr[f] += ga[f] * ea[f] + gb[f] * eb[f]
+            eti[f] += ga[f] * eb[f] - gb[f] * ea[f]
+
+
+@njit(**JIT)
+def _mul_conj(out, ar, ai, b):
+    """``out = (ar + 1j ai) * conj(b)`` elementwise."""
     for f in range(out.shape[0]):
-        out[f] = a[f] * b[f].conjugate()
+        out[f] = complex(ar[f], ai[f]) * b[f].conjugate()
 
 
 @njit(**JIT)
@@ -163,8 +197,9 @@ def _make_fd_block():
     stamp = _fft_stamp()
 
     @njit(**JIT)
-    def fd_block(x, e, y, xh, w, gf, ef, xg, xo, et, so, sg, bo, bg, xr, wko, wkg, rev_o,
-                 tw_o, split_o, rev_g, tw_g, split_g, pe, psum, grp, srcs, mics, par, ipar):
+    def fd_block(x, e, y, xh, w, gre, gim, ere, eim, xg, xo, etr, eti, so, sg, bo, bg, xr,
+                 wko, wkg, rev_o, tw_o, split_o, rev_g, tw_g, split_g, pe, psum, grp, srcs, mics,
+                 par, ipar):
         """One block of the frequency-domain block FXLMS (output, then update).
 
         Parameters
@@ -195,7 +230,7 @@ def _make_fd_block():
             for k in range(kk):
                 _load_taps(bo, w[j, k], ll)
                 rfft(bo, sg[:so.shape[0]], wko, rev_o, tw_o, split_o)
-                _spectrum_mac(so, sg[:so.shape[0]], xo[k], False)
+                _spectrum_mac(so, sg[:so.shape[0]], xo[k])
             irfft(so, bo, wko, rev_o, tw_o, split_o)
             for b in range(nb):
                 y[j, b] = bo[no - nb + b]
@@ -210,14 +245,13 @@ def _make_fd_block():
             lam = 1.0 - mu * nb * par[P_BETA]
             for ml in range(nm):
                 _load_error(bg, e[mics[m0 + ml]], nb)
-                rfft(bg, ef[m0 + ml], wkg, rev_g, tw_g, split_g)
+                rfft(bg, sg, wkg, rev_g, tw_g, split_g)
+                _split(ere[m0 + ml], eim[m0 + ml], sg)
             for jl in range(ns):
                 j = srcs[s0 + jl]
-                _zero_c(et)
-                for ml in range(nm):
-                    _spectrum_mac(et, gf[p0 + jl * nm + ml], ef[m0 + ml], True)
+                _filtered_error(etr, eti, gre, gim, p0 + jl * nm, ere, eim, m0, nm)
                 for k in range(kk):
-                    _mul_conj(sg, et, xg[k])
+                    _mul_conj(sg, etr, eti, xg[k])
                     irfft(sg, bg, wkg, rev_g, tw_g, split_g)
                     _update(w[j, k], bg, lam, mu, ll)
 

@@ -1,0 +1,217 @@
+#!/usr/bin/env python3
+"""Issue 14's JACK check: `bpc-rt control` on a real JACK dummy server at 48 kHz.
+
+    python tools/jack_48k.py [--seconds 60] [--fs 48000] [--block 256]
+        [--path-taps 256] [--filter-taps 256] [--variant fd-block]
+        [--signal tone|noise] [--no-normalized] [--out DIR] [--json FILE]
+
+What it does, all for real: starts ``jackd -d dummy`` (a unique server name,
+period = the block, 34 capture / 31 playback ports), starts
+``tools/jack_plant.py`` playing the config's simulated plant between the
+controller's ports, identifies the secondary paths through that stream
+(``bpc-rt identify``), then runs ``bpc-rt control`` for ``--seconds`` and
+prints, from the control report: the xruns the controller's stream saw, the
+callback's p50 / p99 / p99.9 / max against the block period, the outcome and
+the attenuation; and the plant client's own xruns.
+
+The set-up is ``configs/jack-loopback.yaml`` (30 x 30, the paper's two
+groups) with fs, block, I, L and the variant from the options; the plant's
+responses get ``acoustics.ir_taps`` for the flight plus the converters. The
+loop through PortAudio and JACK with an explicit block size is 2 blocks
+(tools/jack_plant.py), plus the converters and the flight: a model of ``I``
+taps shorter than that cannot hold the paths' main peaks. The tool says so,
+and then still runs (with ``--accept-weak-paths``): the controller's cost does
+not depend on what its model holds, but its attenuation then means nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bpc_rt.audio.jackd import JackServer, unique_server_name  # noqa: E402
+
+PLANT = ROOT / "tools" / "jack_plant.py"
+BASE = ROOT / "configs" / "jack-loopback.yaml"
+
+
+def _pow2(n):
+    return 1 << max(0, int(math.ceil(math.log2(max(1, n)))))
+
+
+def make_config(args) -> tuple[dict, int]:
+    """The run's config (as data) and the latest main-peak delay of its loop, samples."""
+    data = yaml.safe_load(BASE.read_text())
+    fs, B = args.fs, args.block
+    g = data["geometry"]
+    c = data["acoustics"]["speed_of_sound"]
+    flight = (g["sphere_radius"] + g["source_radius"]) / c * fs
+    conv = data["loopback"]["converter_delay"]
+    peak = math.ceil(2 * B + conv + flight)             # 2 blocks: PortAudio + JACK
+    ir = _pow2(conv + flight + 32)
+    data["fs"] = fs
+    data["audio"]["block"] = B
+    data["acoustics"]["ir_taps"] = max(ir, 64)
+    data["acoustics"]["ir_fft_size"] = max(_pow2(fs / 4), 8 * ir)     # 16384 at 48 kHz
+    data["loopback"]["latency_blocks"] = 2
+    if args.signal == "tone":
+        data["signal"] = {"kind": "tone", "frequency_hz": 300.0, "level": 0.5,
+                          "reference": "internal"}
+    else:
+        data["signal"] = {"kind": "noise", "band_hz": [50.0, 1000.0], "level": 0.3,
+                          "reference": "internal"}
+    ctl = data["control"]
+    ctl.update({"path_taps": args.path_taps, "filter_taps": args.filter_taps,
+                "variant": args.variant, "normalized": not args.no_normalized,
+                "duration_s": float(args.seconds), "off_s": 3.0, "measure_s": 10.0,
+                "parallel": False})
+    if args.step is not None:
+        ctl["step"] = args.step
+    data["identify"] = {"excitation": "noise", "duration_s": args.identify_s,
+                        "repetitions": 2, "silence_s": 1.0}
+    return data, peak
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="control run, s")
+    ap.add_argument("--fs", type=int, default=48000)
+    ap.add_argument("--block", type=int, default=256, help="frames per callback = JACK period")
+    ap.add_argument("--path-taps", type=int, default=256, help="I")
+    ap.add_argument("--filter-taps", type=int, default=256, help="L")
+    ap.add_argument("--variant", default="fd-block", choices=["sample", "block", "fd-block"])
+    ap.add_argument("--signal", default="tone", choices=["tone", "noise"])
+    ap.add_argument("--step", type=float, default=None, help="control.step (default: config)")
+    ap.add_argument("--no-normalized", action="store_true")
+    ap.add_argument("--identify-s", type=float, default=6.0, help="identification noise, s")
+    ap.add_argument("--out", default=None, help="keep the config, paths, reports and logs here")
+    ap.add_argument("--json", default=None, help="write the figures here")
+    args = ap.parse_args(argv)
+    if shutil.which("jackd") is None:
+        print("jackd is missing: run tools/install-system-deps.sh", file=sys.stderr)
+        return 1
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="jack48k-"))
+    out.mkdir(parents=True, exist_ok=True)
+    data, peak = make_config(args)
+    cfg = out / "jack-48k.yaml"
+    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+    weak = peak + 8 > args.path_taps
+    print(f"set-up: fs {args.fs} Hz, block {args.block} ({1e3 * args.block / args.fs:.3f} ms), "
+          f"30 x 30 in two groups, I = {args.path_taps}, L = {args.filter_taps}, "
+          f"{args.variant}, {args.signal}; files in {out}", flush=True)
+    if weak:
+        print(f"note: the loop's main peaks come up to {peak} samples late (2 blocks through "
+              f"PortAudio and JACK, converters, flight): I = {args.path_taps} cannot hold "
+              f"them; timing is measured as asked, the attenuation means nothing",
+              flush=True)
+    ready = out / "plant.ready"
+    ready.unlink(missing_ok=True)
+    report, ident_rep, paths = out / "control.json", out / "identify.json", out / "paths.npz"
+    env_extra = {"PYTHONUNBUFFERED": "1"}
+    t0 = time.monotonic()
+    with JackServer(unique_server_name("bpc48k"), fs=args.fs, period=args.block,
+                    n_capture=34, n_playback=31) as srv:
+        env = dict(srv.env(), **env_extra)
+        plant_log = open(out / "plant.log", "w")
+        plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name,
+                                  "--config", str(cfg), "--ready-file", str(ready)],
+                                 env=env, stdout=plant_log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 120
+            while not ready.exists():
+                if plant.poll() is not None or time.monotonic() > deadline:
+                    print((out / "plant.log").read_text()[-3000:], file=sys.stderr)
+                    print("the plant did not start", file=sys.stderr)
+                    return 1
+                time.sleep(0.1)
+            print(f"plant ready after {time.monotonic() - t0:.1f} s; identifying", flush=True)
+            ident = subprocess.run([sys.executable, "-m", "bpc_rt", "identify", "--config",
+                                    str(cfg), "--out", str(paths), "--report", str(ident_rep)],
+                                   env=env, capture_output=True, text=True, timeout=900)
+            (out / "identify.log").write_text(ident.stdout + ident.stderr)
+            if ident.returncode != 0:
+                print(ident.stdout[-2000:] + ident.stderr[-2000:], file=sys.stderr)
+                return 1
+            for line in ident.stdout.splitlines():
+                if line.startswith(("paths:", "WEAK:")):
+                    print(f"identify {line}", flush=True)
+            print(f"identified; control for {args.seconds:g} s", flush=True)
+            cmd = [sys.executable, "-m", "bpc_rt", "control", "--config", str(cfg), "--paths",
+                   str(paths), "--duration", str(args.seconds), "--report", str(report)]
+            if weak or "WEAK:" in ident.stdout:
+                cmd.append("--accept-weak-paths")     # said above; the timing is the point
+            run = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                                 timeout=args.seconds + 600)
+            (out / "control.log").write_text(run.stdout + run.stderr)
+        finally:
+            plant.terminate()
+            try:
+                plant.wait(15)
+            except subprocess.TimeoutExpired:
+                plant.kill()
+            plant_log.close()
+            (out / "jackd.log").write_text("\n".join(srv.log_tail(200)))
+    plant_stats = {}
+    for line in (out / "plant.log").read_text().splitlines()[::-1]:
+        if line.startswith("{"):
+            try:
+                plant_stats = json.loads(line)
+                break
+            except ValueError:
+                pass
+    if not report.exists():
+        print(run.stdout[-3000:] + run.stderr[-3000:], file=sys.stderr)
+        print(f"control wrote no report (exit {run.returncode})", file=sys.stderr)
+        return 1
+    rep = json.loads(report.read_text())
+    cb = rep["callback_ms"]
+    period = rep["block_period_ms"]
+    fig = {
+        "fs": args.fs, "block": args.block, "path_taps": args.path_taps,
+        "filter_taps": args.filter_taps, "variant": args.variant, "signal": args.signal,
+        "seconds": rep["duration_s"], "exit": run.returncode, "outcome": rep["outcome"],
+        "trips": rep["trip_count"], "xruns": rep["xruns"],
+        "first_xrun": rep.get("first_xrun"), "block_period_ms": period,
+        "callback_ms": {k: cb[k] for k in ("median", "p99", "p999", "max")},
+        "p999_over_half_period": cb["p999"] / (0.5 * period),
+        "attenuation_mics_db": rep["mean_attenuation_mics_db"],
+        "tone_attenuation_mics_db": (rep.get("tone") or {}).get("mean_attenuation_mics_db"),
+        "model_holds_the_loop": not weak, "loop_peak_samples": peak,
+        "plant": {k: plant_stats.get(k) for k in ("callbacks", "xruns", "xruns_since_wired")
+                  if k in plant_stats},
+        "wall_s": time.monotonic() - t0, "load_avg": os.getloadavg(),
+    }
+    print(f"controller: {fig['seconds']:.1f} s, outcome {fig['outcome']}, trips "
+          f"{fig['trips']}, xruns {fig['xruns']}")
+    print(f"callback: p50 {cb['median']:.3f} ms, p99 {cb['p99']:.3f}, p99.9 {cb['p999']:.3f}, "
+          f"max {cb['max']:.3f} ms; block period {period:.3f} ms (half: {period / 2:.3f}); "
+          f"p99.9 / half period = {fig['p999_over_half_period']:.2f}")
+    tone = fig["tone_attenuation_mics_db"]
+    print(f"attenuation at the error mics: {fig['attenuation_mics_db']:.1f} dB broadband"
+          + (f", {tone:.1f} dB at the tone" if tone is not None else "")
+          + ("" if not weak else " (the model cannot hold the loop: not a figure)"))
+    if fig["plant"]:
+        print(f"plant client: {fig['plant']}")
+    ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
+    print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(fig, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
