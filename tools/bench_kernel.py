@@ -66,6 +66,12 @@ SCENARIOS = [
          dtype="float32", variant="block", parallel=False),
     dict(name="48k-par", fs=48000, block=256, M=30, J=30, K=1, I=256, L=256, groups=TWO,
          dtype="float32", variant="block", parallel=True),
+    # the same update by FFTs (kernels/fdblock.py); its MAC/s are the block variant's
+    # multiply-adds over its time, an equivalent rate, not the machine's
+    dict(name="48k-fd", fs=48000, block=256, M=30, J=30, K=1, I=256, L=256, groups=TWO,
+         dtype="float32", variant="fd-block", parallel=False),
+    dict(name="48k-fd-nlms", fs=48000, block=256, M=30, J=30, K=1, I=256, L=256, groups=TWO,
+         dtype="float64", variant="fd-block", parallel=False, normalized=True),
 ]
 
 

@@ -3,7 +3,8 @@
 
     python tools/jack_48k.py [--seconds 60] [--fs 48000] [--block 256]
         [--path-taps 256] [--filter-taps 256] [--variant fd-block]
-        [--signal tone|noise] [--no-normalized] [--out DIR] [--json FILE]
+        [--signal tone|noise] [--no-normalized] [--controller-only]
+        [--out DIR] [--json FILE]
 
 What it does, all for real: starts ``jackd -d dummy`` (a unique server name,
 period = the block, 34 capture / 31 playback ports), starts
@@ -12,16 +13,25 @@ controller's ports, identifies the secondary paths through that stream
 (``bpc-rt identify``), then runs ``bpc-rt control`` for ``--seconds`` and
 prints, from the control report: the xruns the controller's stream saw, the
 callback's p50 / p99 / p99.9 / max against the block period, the outcome and
-the attenuation; and the plant client's own xruns.
+the attenuation; and the plant client's own xruns. The xruns of the
+identification (whose callback only plays and records) are printed too: the
+floor that the server, the plant and the machine's load set without any
+controller.
 
 The set-up is ``configs/jack-loopback.yaml`` (30 x 30, the paper's two
 groups) with fs, block, I, L and the variant from the options; the plant's
-responses get ``acoustics.ir_taps`` for the flight plus the converters. The
-loop through PortAudio and JACK with an explicit block size is 2 blocks
-(tools/jack_plant.py), plus the converters and the flight: a model of ``I``
-taps shorter than that cannot hold the paths' main peaks. The tool says so,
-and then still runs (with ``--accept-weak-paths``): the controller's cost does
-not depend on what its model holds, but its attenuation then means nothing.
+responses get ``acoustics.ir_taps`` for the flight plus the converters.
+
+The loop through PortAudio and JACK with an explicit block size is 2 blocks
+(tools/jack_plant.py), plus the converters and the flight: at 48 kHz and
+blocks of 256, 570-655 samples (measured). A model of ``I`` taps shorter than
+that cannot hold the paths (``bpc-rt control`` refuses it). For such an ``I``
+the tool identifies with the shortest power of two that holds the loop, cuts
+the 2 blocks of loop delay off the model to get ``I`` taps, and runs the
+controller alone in the graph (``--controller-only``: the plant is stopped,
+the error inputs are the server's silent capture ports). The controller's
+work per block does not depend on what its signals hold, so its xruns and
+callback times are the check's; there is no attenuation to report.
 """
 
 from __future__ import annotations
@@ -96,6 +106,8 @@ def main(argv=None) -> int:
     ap.add_argument("--signal", default="tone", choices=["tone", "noise"])
     ap.add_argument("--step", type=float, default=None, help="control.step (default: config)")
     ap.add_argument("--no-normalized", action="store_true")
+    ap.add_argument("--controller-only", action="store_true",
+                    help="stop the plant before control (forced when I cannot hold the loop)")
     ap.add_argument("--identify-s", type=float, default=6.0, help="identification noise, s")
     ap.add_argument("--out", default=None, help="keep the config, paths, reports and logs here")
     ap.add_argument("--json", default=None, help="write the figures here")
@@ -106,28 +118,35 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="jack48k-"))
     out.mkdir(parents=True, exist_ok=True)
     data, peak = make_config(args)
-    cfg = out / "jack-48k.yaml"
-    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
-    weak = peak + 8 > args.path_taps
+    cut = peak + 8 > args.path_taps
+    alone = args.controller_only or cut
+    i_id = _pow2(peak + 8) if cut else args.path_taps
+    ident_data = yaml.safe_load(yaml.safe_dump(data))
+    ident_data["control"]["path_taps"] = i_id
+    cfg_id, cfg = out / "identify.yaml", out / "control.yaml"
+    cfg_id.write_text(yaml.safe_dump(ident_data, sort_keys=False))
     print(f"set-up: fs {args.fs} Hz, block {args.block} ({1e3 * args.block / args.fs:.3f} ms), "
           f"30 x 30 in two groups, I = {args.path_taps}, L = {args.filter_taps}, "
-          f"{args.variant}, {args.signal}; files in {out}", flush=True)
-    if weak:
+          f"{args.variant}{'' if not args.no_normalized else ' (not normalised)'}, "
+          f"{args.signal}; files in {out}", flush=True)
+    if cut:
         print(f"note: the loop's main peaks come up to {peak} samples late (2 blocks through "
               f"PortAudio and JACK, converters, flight): I = {args.path_taps} cannot hold "
-              f"them; timing is measured as asked, the attenuation means nothing",
+              f"them. Identifying with I = {i_id}, cutting the {2 * args.block} samples of "
+              f"loop delay off, and timing the controller alone (no plant, no attenuation)",
               flush=True)
     ready = out / "plant.ready"
     ready.unlink(missing_ok=True)
-    report, ident_rep, paths = out / "control.json", out / "identify.json", out / "paths.npz"
-    env_extra = {"PYTHONUNBUFFERED": "1"}
+    report, ident_rep = out / "control.json", out / "identify.json"
+    paths_id, paths = out / "paths-identified.npz", out / "paths.npz"
     t0 = time.monotonic()
+    plant = None
     with JackServer(unique_server_name("bpc48k"), fs=args.fs, period=args.block,
                     n_capture=34, n_playback=31) as srv:
-        env = dict(srv.env(), **env_extra)
+        env = dict(srv.env(), PYTHONUNBUFFERED="1")
         plant_log = open(out / "plant.log", "w")
         plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name,
-                                  "--config", str(cfg), "--ready-file", str(ready)],
+                                  "--config", str(cfg_id), "--ready-file", str(ready)],
                                  env=env, stdout=plant_log, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL)
         try:
@@ -140,7 +159,8 @@ def main(argv=None) -> int:
                 time.sleep(0.1)
             print(f"plant ready after {time.monotonic() - t0:.1f} s; identifying", flush=True)
             ident = subprocess.run([sys.executable, "-m", "bpc_rt", "identify", "--config",
-                                    str(cfg), "--out", str(paths), "--report", str(ident_rep)],
+                                    str(cfg_id), "--out", str(paths_id), "--report",
+                                    str(ident_rep)],
                                    env=env, capture_output=True, text=True, timeout=900)
             (out / "identify.log").write_text(ident.stdout + ident.stderr)
             if ident.returncode != 0:
@@ -149,22 +169,62 @@ def main(argv=None) -> int:
             for line in ident.stdout.splitlines():
                 if line.startswith(("paths:", "WEAK:")):
                     print(f"identify {line}", flush=True)
-            print(f"identified; control for {args.seconds:g} s", flush=True)
+            extra = []
+            if cut:
+                import numpy as np
+                g = np.load(paths_id)["g_hat"][:, :, 2 * args.block:2 * args.block
+                                                + args.path_taps]
+                np.savez(paths, g_hat=g)
+                extra.append("--trust-paths")      # a model of our making, no metadata
+            else:
+                shutil.copyfile(paths_id, paths)
+            if "WEAK:" in ident.stdout:
+                extra.append("--accept-weak-paths")   # said above; the timing is the point
+            if args.no_normalized and args.step is None:
+                data["control"]["step"] = _unnormalised_step(data, paths, args.filter_taps)
+                print(f"not normalised: step {data['control']['step']:.3g} (the normalised "
+                      f"step's scale for this model)", flush=True)
+            cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+            if alone:
+                plant.terminate()
+                plant.wait(15)
+                print("plant stopped: the controller runs alone", flush=True)
+            print(f"control for {args.seconds:g} s", flush=True)
             cmd = [sys.executable, "-m", "bpc_rt", "control", "--config", str(cfg), "--paths",
                    str(paths), "--duration", str(args.seconds), "--report", str(report)]
-            if weak or "WEAK:" in ident.stdout:
-                cmd.append("--accept-weak-paths")     # said above; the timing is the point
-            run = subprocess.run(cmd, env=env, capture_output=True, text=True,
+            run = subprocess.run(cmd + extra, env=env, capture_output=True, text=True,
                                  timeout=args.seconds + 600)
             (out / "control.log").write_text(run.stdout + run.stderr)
         finally:
-            plant.terminate()
-            try:
-                plant.wait(15)
-            except subprocess.TimeoutExpired:
-                plant.kill()
+            if plant.poll() is None:
+                plant.terminate()
+                try:
+                    plant.wait(15)
+                except subprocess.TimeoutExpired:
+                    plant.kill()
             plant_log.close()
-            (out / "jackd.log").write_text("\n".join(srv.log_tail(200)))
+            tail = srv.log_tail(200)
+            (out / "jackd.log").write_text(tail if isinstance(tail, str) else "\n".join(tail))
+    return _summary(args, out, report, ident_rep, run, peak, cut, alone, t0)
+
+
+def _unnormalised_step(data, paths, n_taps):
+    """alpha over the normalised step's nominal divisor for the identified model."""
+    import numpy as np
+
+    from bpc_rt.config import validate_data
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.control import nominal_power
+    from bpc_rt.modes.plan import make_plan
+    c = validate_data(data)
+    plan = make_plan(c, build_geometry(c.geometry))
+    sig = data["signal"]
+    ref_power = sig["level"] ** 2 / 2 if sig["kind"] == "tone" else sig["level"] ** 2
+    return data["control"]["step"] / nominal_power(np.load(paths)["g_hat"], plan, ref_power,
+                                                   n_taps)
+
+
+def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
     plant_stats = {}
     for line in (out / "plant.log").read_text().splitlines()[::-1]:
         if line.startswith("{"):
@@ -178,36 +238,42 @@ def main(argv=None) -> int:
         print(f"control wrote no report (exit {run.returncode})", file=sys.stderr)
         return 1
     rep = json.loads(report.read_text())
+    idr = json.loads(ident_rep.read_text())
     cb = rep["callback_ms"]
     period = rep["block_period_ms"]
     fig = {
         "fs": args.fs, "block": args.block, "path_taps": args.path_taps,
         "filter_taps": args.filter_taps, "variant": args.variant, "signal": args.signal,
+        "normalized": not args.no_normalized, "controller_only": alone,
+        "model_cut_by_samples": 2 * args.block if cut else 0, "loop_peak_samples": peak,
         "seconds": rep["duration_s"], "exit": run.returncode, "outcome": rep["outcome"],
         "trips": rep["trip_count"], "xruns": rep["xruns"],
-        "first_xrun": rep.get("first_xrun"), "block_period_ms": period,
+        "identify_xruns": (idr.get("backend") or {}).get("xruns", idr.get("xruns")),
+        "block_period_ms": period,
         "callback_ms": {k: cb[k] for k in ("median", "p99", "p999", "max")},
         "p999_over_half_period": cb["p999"] / (0.5 * period),
-        "attenuation_mics_db": rep["mean_attenuation_mics_db"],
-        "tone_attenuation_mics_db": (rep.get("tone") or {}).get("mean_attenuation_mics_db"),
-        "model_holds_the_loop": not weak, "loop_peak_samples": peak,
+        "attenuation_mics_db": None if alone else rep["mean_attenuation_mics_db"],
+        "tone_attenuation_mics_db": None if alone else
+        (rep.get("tone") or {}).get("mean_attenuation_mics_db"),
         "plant": {k: plant_stats.get(k) for k in ("callbacks", "xruns", "xruns_since_wired")
                   if k in plant_stats},
         "wall_s": time.monotonic() - t0, "load_avg": os.getloadavg(),
     }
     print(f"controller: {fig['seconds']:.1f} s, outcome {fig['outcome']}, trips "
-          f"{fig['trips']}, xruns {fig['xruns']}")
+          f"{fig['trips']}, xruns {fig['xruns']} (identification, no controller: "
+          f"{fig['identify_xruns']})")
     print(f"callback: p50 {cb['median']:.3f} ms, p99 {cb['p99']:.3f}, p99.9 {cb['p999']:.3f}, "
           f"max {cb['max']:.3f} ms; block period {period:.3f} ms (half: {period / 2:.3f}); "
           f"p99.9 / half period = {fig['p999_over_half_period']:.2f}")
-    tone = fig["tone_attenuation_mics_db"]
-    print(f"attenuation at the error mics: {fig['attenuation_mics_db']:.1f} dB broadband"
-          + (f", {tone:.1f} dB at the tone" if tone is not None else "")
-          + ("" if not weak else " (the model cannot hold the loop: not a figure)"))
+    if not alone:
+        tone = fig["tone_attenuation_mics_db"]
+        print(f"attenuation at the error mics: {fig['attenuation_mics_db']:.1f} dB broadband"
+              + (f", {tone:.1f} dB at the tone" if tone is not None else ""))
     if fig["plant"]:
         print(f"plant client: {fig['plant']}")
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
-    print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}")
+    print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
+          f"load average {fig['load_avg'][0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(fig, indent=1))
     return 0

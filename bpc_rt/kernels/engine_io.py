@@ -456,12 +456,17 @@ def _make_control_block_fd():
     _fd_block = fd_block
     stamp = SOURCE_STAMP
 
-    @njit(cache=True, nogil=True)
+    @njit(cache=True, nogil=False)
     def control_block_fd(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
                          ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig,
                          freq_norm, level, limit, kargs, sargs, targs):
         """:func:`control_block` with the fd-block kernel (``kargs`` its state tuple,
-        weights ``kargs[1]``; see :mod:`bpc_rt.kernels.fdblock`)."""
+        weights ``kargs[1]``; see :mod:`bpc_rt.kernels.fdblock`).
+
+        Compiled to keep the GIL: its block takes a millisecond or more, and a
+        released GIL lets the main thread in, which the callback then waits for
+        on its way out (up to the switch interval, or a whole numpy call).
+        """
         bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
                                  kind, table, sig, freq_norm, level, sargs, targs, kargs[1])
         if stamp < 0:  # never: keeps the stamp in the cache key
