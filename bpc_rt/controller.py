@@ -738,7 +738,7 @@ def warm_up(dtypes=("float64", "float32"), variants=("sample", "block"),
     Parameters
     ----------
     dtypes : sequence of {"float64", "float32"}
-    variants : sequence of {"sample", "block"}
+    variants : sequence of {"sample", "block", "fd-block"}
     parallel : sequence of bool
     normalized : sequence of bool
 
@@ -752,6 +752,8 @@ def warm_up(dtypes=("float64", "float32"), variants=("sample", "block"),
     for dt in dtypes:
         for par in parallel:
             for var in variants:
+                if var == "fd-block" and par:
+                    continue                      # serial only
                 for norm in normalized:
                     ctl = FxlmsController(g, n_taps=3, step=1e-3, leakage=1e-3,
                                           groups=[([0], [0]), ([1], [1])], dtype=dt,

@@ -23,7 +23,7 @@ from .errors import ConfigError
 from .kernels.fdblock import fd_block
 from .kernels.fft import rfft_plan
 
-__all__ = ["FdBlockController", "fd_sizes"]
+__all__ = ["FdBlockController", "fd_macs_per_block", "fd_sizes"]
 
 
 def _pow2(n):
@@ -38,6 +38,32 @@ def fd_sizes(n_path, n_taps, max_block):
     correlation wraps, so that the update is the block variant's exactly.
     """
     return _pow2(max_block + n_taps - 1), _pow2(max_block + n_path + n_taps - 2)
+
+
+def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
+                      normalized=True):
+    """Rough multiply-adds of one fd-block block (for the pre-run real-time estimate).
+
+    A real transform of size N counted as ``1.25 N log2 N`` multiply-adds; the
+    filtered error ``2 P (N_g/2 + 1)`` (complex, as real pairs); the
+    normalisation ``G I (B + L + I)``.
+
+    Parameters
+    ----------
+    groups : list of (mics, sources)
+    n_sources, n_path, n_taps, max_block : int
+        J, I, L, Bmax.
+    """
+    no, ng = fd_sizes(n_path, n_taps, max_block)
+    K, J = n_refs, n_sources
+    n_mics = sum(len(m) for m, _ in groups)
+    pairs = sum(len(m) * len(s) for m, s in groups)
+    fft = lambda n: 1.25 * n * np.log2(n)       # noqa: E731
+    macs = (K + n_mics + J * K) * fft(ng) + (K + J * K + J) * fft(no)
+    macs += 2 * pairs * (ng // 2 + 1) + 2 * J * K * (ng // 2 + 1 + no // 2 + 1)
+    if normalized:
+        macs += len(groups) * n_path * (max_block + n_taps + n_path)
+    return float(macs)
 
 
 def power_weights(g_hat, groups, n_taps, max_block):

@@ -188,6 +188,10 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
                           * (c.off_s + c.measure_s + 1.0) + 8.0 * n_rec * B,
                           ("control.off_s", "control.measure_s", "geometry.n_mics")))
         per_sample = sum(len(m) * len(s) * (I + 2 * L) for m, s in _groups(cfg, M))
+        if c.variant == "fd-block":
+            from .fd_controller import fd_macs_per_block
+            per_sample = fd_macs_per_block(_groups(cfg, M), J, I, L, B,
+                                           normalized=c.normalized) / B
         realtime = fs * per_sample / OPTIMISTIC_MAC_RATE
         if realtime > 1.0:
             raise ResourceError(
