@@ -246,7 +246,8 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
         "filter_taps": args.filter_taps, "variant": args.variant, "signal": args.signal,
         "normalized": not args.no_normalized, "controller_only": alone,
         "model_cut_by_samples": 2 * args.block if cut else 0, "loop_peak_samples": peak,
-        "seconds": rep["duration_s"], "exit": run.returncode, "outcome": rep["outcome"],
+        "seconds": rep["duration_s"], "exit": run.returncode,
+        "outcome": None if alone else rep["outcome"],
         "trips": rep["trip_count"], "xruns": rep["xruns"],
         "identify_xruns": (idr.get("backend") or {}).get("xruns", idr.get("xruns")),
         "block_period_ms": period,
@@ -259,7 +260,8 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
                   if k in plant_stats},
         "wall_s": time.monotonic() - t0, "load_avg": os.getloadavg(),
     }
-    print(f"controller: {fig['seconds']:.1f} s, outcome {fig['outcome']}, trips "
+    outcome = "n/a (no plant: silent error inputs)" if alone else fig["outcome"]
+    print(f"controller: {fig['seconds']:.1f} s, outcome {outcome}, trips "
           f"{fig['trips']}, xruns {fig['xruns']} (identification, no controller: "
           f"{fig['identify_xruns']})")
     print(f"callback: p50 {cb['median']:.3f} ms, p99 {cb['p99']:.3f}, p99.9 {cb['p999']:.3f}, "
