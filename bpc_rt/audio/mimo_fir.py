@@ -1,130 +1,277 @@
-"""Streaming multi-input multi-output FIR filter for block processing.
+"""Streaming multi-input multi-output FIR filter, exact and independent of the block size.
 
 ``MimoFir(h, max_block)`` filters ``n_in`` input channels through the FIR
 matrix ``h`` of shape ``(n_out, n_in, N)`` (channels first, time last)::
 
     out[o, n] = sum_i sum_t h[o, i, t] * x_i(n - t)
 
-with the input history carried across calls, so that splitting a signal
-into blocks of any sizes (each ``<= max_block``) gives the same output as
-filtering it in one piece.  It is the acoustic plant of the in-process
-loopback simulation and of ``tools/jack_plant.py``.
+with the input history carried across calls. It is the acoustic plant of the
+in-process loopback simulation and of ``tools/jack_plant.py``.
 
-Method: overlap-save with one FFT partition.  Every block the last
-``nfft`` input samples of each channel (``nfft`` = the smallest fast FFT
-length ``>= N + max_block - 1``) are transformed, multiplied by the
-precomputed transfer matrix in the frequency domain, and transformed back;
-the last ``B`` samples of the inverse transform are the exact linear
-convolution output.  (o, i) pairs whose taps are all zero are skipped.
+Method: non-uniformly partitioned convolution scheduled by absolute sample
+index, so that the output is bit-for-bit the same for any split of the input
+into blocks (``np.array_equal``, not merely close):
 
-Measured on the development machine (2-core Xeon with AVX-512, numpy 2.4
-FFT, numba 0.68) at ``n_out=34, n_in=31, N=256, B=32``, float64, median time
-per block: this method 0.15-0.16 ms with all 1054 pairs active, 0.14-0.15 ms with
-the project's sparsity (992 pairs), about 1 % of the 15.6 ms block period at
-2048 Hz (``python -m bpc_rt.audio.mimo_fir`` repeats this measurement).  In
-prototypes at the same sizes, direct time-domain numba kernels took 3.9 to
-5.4 ms (25-34 % of the period), a numba Toeplitz fill plus one BLAS product
-0.45 ms, and this method with interleaved complex arithmetic and nfft=512
-0.36 ms.  The cost is dominated by streaming the frequency-domain transfer
-matrix (``n_pairs * (nfft // 2 + 1)`` complex values, 2.4 MB here) through
-the cache; float32 (``dtype=np.float32``) measured 0.10 ms.
+* the first ``P`` taps of every path (``P`` = ``partition``, a power of two
+  chosen from ``N`` alone, never from the card's block) are convolved
+  directly, sample by sample, in a fixed summation order;
+* the taps ``[b, 2b)`` for ``b = P, 2P, 4P, ...`` (the last level running to
+  ``N``) form one level each, done by overlap-save with block ``b`` and FFT
+  length ``2b`` (the last: the power of two ``>= N - 1``). When the input
+  count reaches a multiple of ``b``, the level's contribution to the next
+  ``b`` output samples is computed at once: it needs only inputs at least
+  ``b`` samples old, all of which have arrived, so there is no added latency.
 
-Allocation: the numba kernels (shift-in, complex multiply-accumulate,
-copy-out) write into arrays preallocated here and in the caller's ``out``;
-the FFTs are numpy's (``numpy.fft.rfft``/``irfft`` with ``out=``), which
-write into preallocated arrays too but allocate pocketfft's internal scratch
-memory on each call, and, as any Python code, create small Python objects.
-So ``process`` allocates no array data of its own per block, but it is not
-strictly allocation-free.  Accuracy: float64 results agree with direct
-convolution to about 1e-15 relative to the size of the signals in the
-current ``nfft``-sample window.
+Every output sample is the direct part plus each level's part, summed in a
+fixed order, and every level's FFT runs at a fixed absolute sample index on
+the same input window, so neither the block size nor its changes affect a
+bit. Per sample and per path the work is about ``P`` multiply-adds plus one
+complex multiply-add per level (``log2(N / P)`` levels), against ``N``
+multiply-adds for direct convolution. Paths (and levels of paths) whose taps
+are all zero are skipped.
+
+Allocation: everything runs in one jitted call (``_run``) on arrays
+allocated here, with the allocation-free FFT of :mod:`bpc_rt.kernels.fft`;
+nothing is allocated per block (``tests/test_mimo_fir.py`` holds this with
+numba's allocation counters). Accuracy: float64 results agree with direct
+convolution to about 1e-15 relative to the signals' size.
+``python -m bpc_rt.audio.mimo_fir`` measures the time per block against
+the previous single-partition method (numpy FFT, overlap-save over the card's
+block), whose output depended on the block size through its FFT length.
 """
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 from numba import njit
-from scipy.fft import next_fast_len
 
-__all__ = ["MimoFir"]
+from ..kernels.fft import irfft_planes, rfft_plan, rfft_planes
 
-
-@njit(cache=True, nogil=True)
-def _push(win, x, nb):
-    """Shift each row of ``win`` left by ``nb`` and append ``x[:, :nb]``."""
-    n_in, nfft = win.shape
-    keep = nfft - nb
-    for i in range(n_in):
-        for j in range(keep):
-            win[i, j] = win[i, j + nb]
-        for j in range(nb):
-            win[i, keep + j] = x[i, j]
+__all__ = ["MimoFir", "default_partition"]
 
 
-@njit(cache=True, nogil=True, fastmath=True)
-def _cmac(hr, hi, xf, xr, xi, yr, yi, yf, po, pi):
-    """yf[o] = sum over active pairs (o, i) of H[o, i] * xf[i], bin by bin.
+def default_partition(n_taps: int) -> int:
+    """The direct-convolution length ``P`` used for filters of ``n_taps`` taps.
 
-    ``hr``/``hi`` hold the transfer matrix split into real and imaginary
-    planes (n_pairs, K); ``xr``/``xi``/``yr``/``yi`` are scratch planes.
+    Measured (``python -m bpc_rt.audio.mimo_fir --sweep``): 8 for paths of
+    64 or more taps; a short filter is convolved directly as a whole.
     """
-    n_in, nbin = xf.shape
-    for i in range(n_in):
-        for k in range(nbin):
-            xr[i, k] = xf[i, k].real
-            xi[i, k] = xf[i, k].imag
-    yr[:, :] = 0.0
-    yi[:, :] = 0.0
-    for p in range(po.size):
-        o = po[p]
-        i = pi[p]
-        for k in range(nbin):
-            a = hr[p, k]
-            b = hi[p, k]
-            c = xr[i, k]
-            d = xi[i, k]
-            yr[o, k] += a * c - b * d
-            yi[o, k] += a * d + b * c
-    for o in range(yf.shape[0]):
-        for k in range(nbin):
-            yf[o, k] = yr[o, k] + 1j * yi[o, k]
+    n_taps = int(n_taps)
+    if n_taps <= 16:
+        return 16
+    return 8
 
 
-@njit(cache=True, nogil=True)
-def _tail(yb, out, nb):
-    """out[:, :nb] = the last ``nb`` samples of each row of ``yb``."""
-    n_out, nfft = yb.shape
-    off = nfft - nb
-    for o in range(n_out):
-        for j in range(nb):
-            out[o, j] = yb[o, off + j]
+def default_parts(n_taps: int) -> int:
+    """Partitions per FFT level (each level's block grows by ``parts + 1``)."""
+    return 3
+
+
+def _fft_stamp() -> int:
+    """A hash of ``kernels/fft.py``: recompiles ``_run`` when the FFT changes.
+
+    numba's disk cache keys a function on its own file only (see
+    ``SOURCE_STAMP`` in ``bpc_rt/kernels/fxlms.py``).
+    """
+    src = Path(__file__).resolve().parents[1] / "kernels" / "fft.py"
+    return int(hashlib.sha256(src.read_bytes()).hexdigest()[:15], 16)
+
+
+def _make_kernels():
+    global _level
+    # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
+    # key and a dispatcher pickles differently in every process; the int stamp is a
+    # cell in both functions, so both recompile when fft.py changes
+    stamp = _fft_stamp()
+
+    @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+    def level(lv, n, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr, hi,
+              xr, xi, rev, tw, split, lout, specr, speci, zin, zjn, zout, zjout, tmp):
+        """Level ``lv``'s contribution to the outputs ``[n, n + b)`` (``n = m b``).
+
+        Uniformly partitioned overlap-save with FFT length ``2b``: the spectra
+        of the input window ``[n - 2b, n)`` join the level's delay line; the
+        output block is the inverse transform of ``sum_j H_j X_{m - d - j}``
+        (``d = s / b >= 1``: only spectra already in the line). The products
+        skip the inputs whose paths are all zero in this level (``lact``); for
+        the others they run over all outputs, padded to the vector width.
+        """
+        n_in = buf.shape[1]
+        n_out = lout.shape[2]
+        cap = buf.shape[0] // 2
+        b = lb[lv]
+        nbin = b + 1
+        n_part = lk[lv]
+        ring = lr[lv]
+        m = n // b
+        if stamp < 0:  # never: keeps the FFT's stamp in the cache key
+            return
+        rv = rev[lrev[lv]:lrev[lv] + b]
+        tv = tw[ltw[lv]:ltw[lv] + max(b // 2, 1)]
+        sv = split[lsp[lv]:lsp[lv] + b + 1]
+        start = (n - 2 * b) & (cap - 1)
+        x0 = lx[lv] + ((m - 1) % ring) * nbin * n_in
+        rfft_planes(buf[start:start + 2 * b], specr[:nbin, :n_in], speci[:nbin, :n_in],
+                    zin[:b], zjn[:b], rv, tv, sv)
+        for k in range(nbin):
+            for i in range(n_in):
+                xr[x0 + k * n_in + i] = specr[k, i]
+                xi[x0 + k * n_in + i] = speci[k, i]
+        n_pad = specr.shape[1]
+        for k in range(nbin):
+            for o in range(n_pad):
+                specr[k, o] = 0.0
+                speci[k, o] = 0.0
+        r0 = lv * n_in
+        d = ld[lv]
+        for j in range(n_part):
+            xs = lx[lv] + ((m - d - j) % ring) * nbin * n_in
+            for k in range(nbin):
+                hrow = lh[lv] + (j * nbin + k) * n_in * n_pad
+                for i in range(n_in):
+                    if lact[r0 + i] == 0:
+                        continue
+                    c = xr[xs + k * n_in + i]
+                    e = xi[xs + k * n_in + i]
+                    h0 = hrow + i * n_pad
+                    for o in range(n_pad):
+                        a = hr[h0 + o]
+                        bb = hi[h0 + o]
+                        specr[k, o] += a * c - bb * e
+                        speci[k, o] += a * e + bb * c
+        irfft_planes(specr[:nbin, :n_out], speci[:nbin, :n_out], tmp[:2 * b], zout[:b],
+                     zjout[:b], rv, tv, sv)
+        for t in range(b):
+            for o in range(n_out):
+                lout[lv, t, o] = tmp[b + t, o]
+
+    _level = level
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def _run(x, out, state, buf, acc, z, w, hd, dact, lb, ld, lk, lr, lrev, ltw, lsp, lh,
+             lx, lact, hr, hi, xr, xi, rev, tw, split, lout, specr, speci, zin, zjn,
+             zout, zjout, tmp):
+        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
+
+        The direct part: for each input sample in time order, ``z = H_head x(m)``
+        (inputs in a fixed order), added into the next ``P`` outputs of ``acc``
+        (2P, n_out): every output gets its terms in the same order, whatever the
+        chunks. Not ``fastmath``: no fused multiply-adds that a loop of another
+        length would not also have.
+        """
+        n_in, nb = x.shape
+        n_out = out.shape[0]
+        cap = buf.shape[0] // 2
+        mask = cap - 1
+        p_len = acc.shape[0] // 2
+        n_lev = lb.shape[0] if stamp >= 0 else 0   # (always: the stamp's use)
+        n = state[0]
+        pos = 0
+        while pos < nb:
+            c = min(nb - pos, p_len - n % p_len)     # never crosses a multiple of P
+            r = n % p_len
+            for j in range(c):
+                q = (n + j) & mask
+                for i in range(n_in):
+                    v = x[i, pos + j]
+                    buf[q, i] = v
+                    buf[q + cap, i] = v
+            nz = z.shape[0]
+            for j in range(c):
+                for u in range(nz):
+                    z[u] = 0.0
+                for i in range(n_in):
+                    if dact[i] == 0:
+                        continue
+                    a = x[i, pos + j]
+                    for u in range(nz):
+                        z[u] += hd[i, u] * a
+                for o in range(n_out):
+                    for t in range(p_len):
+                        acc[r + j + t, o] += z[o * p_len + t]
+            for j in range(c):
+                t = r + j
+                for o in range(n_out):
+                    w[o] = acc[t, o]
+                for lv in range(n_lev):
+                    q = (n + j) % lb[lv]
+                    for o in range(n_out):
+                        w[o] += lout[lv, q, o]
+                for o in range(n_out):
+                    out[o, pos + j] = w[o]
+            n += c
+            pos += c
+            if r + c == p_len:
+                for t in range(p_len):
+                    for o in range(n_out):
+                        acc[t, o] = acc[p_len + t, o]
+                        acc[p_len + t, o] = 0.0
+                for lv in range(n_lev):
+                    if n % lb[lv] == 0:
+                        _level(lv, n, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact,
+                               hr, hi, xr, xi, rev, tw, split, lout, specr, speci, zin,
+                               zjn, zout, zjout, tmp)
+        state[0] = n
+
+    return _run
+
+
+_level = None
+_run = _make_kernels()
+
+
+def _levels(n_taps: int, p_len: int, n_part: int):
+    """[(block b, first tap s, partitions K)] covering taps ``[P, N)``.
+
+    Each level's block is the largest power of two (at most ``(K + 1)`` times
+    the previous one) dividing its first tap, so that it starts at a
+    multiple of its own block.
+    """
+    out = []
+    b, s = p_len, p_len
+    while s < n_taps:
+        k = min(n_part, -(-(n_taps - s) // b))
+        out.append((b, s, k))
+        s += k * b
+        while 2 * b <= s and s % (2 * b) == 0 and 2 * b <= (n_part + 1) * out[-1][0]:
+            b *= 2
+    return out
 
 
 class MimoFir:
-    """Streaming MIMO FIR filter (overlap-save FFT, zero pairs skipped).
+    """Streaming MIMO FIR filter (partitioned, block-size independent, zero pairs skipped).
 
     Parameters
     ----------
     h : array_like, shape (n_out, n_in, N)
-        Impulse responses, channels first, time last.  Copied.
+        Impulse responses, channels first, time last. Copied (as float64).
     max_block : int
-        Largest block length ``B`` that ``process`` will be given.
-    dtype : numpy float dtype
-        Precision of the computation: float64 (default) or float32.
+        Largest block length ``B`` that ``process`` will be given (checked;
+        it does not change the result).
+    partition : int, optional
+        The direct-convolution length ``P`` (a power of two >= 2); default
+        :func:`default_partition` of ``N``. Results are bit-for-bit
+        independent of the block split for any fixed ``P``; different ``P``
+        agree to rounding.
     skip_zero_pairs : bool
-        Skip the (o, i) pairs whose taps are all zero (default).  False
-        computes every pair; the result is the same (for tests).
+        Skip the (o, i) pairs whose taps are all zero, and in every
+        partition the pairs whose taps there are all zero (default). False
+        computes every pair everywhere (for tests).
 
     Attributes
     ----------
-    n_out, n_in, n_taps, max_block, dtype
-    nfft : int
-        FFT length used (>= n_taps + max_block - 1).
+    n_out, n_in, n_taps, max_block, partition
+    levels : list of (b, s, e, F)
+        The FFT levels: block ``b``, taps ``[s, e)``, FFT length ``F``.
     pairs : ndarray, shape (n_pairs, 2)
         The (o, i) pairs that are not all-zero, the only ones computed.
     """
 
-    def __init__(self, h, max_block: int, dtype=np.float64, skip_zero_pairs: bool = True):
+    def __init__(self, h, max_block: int, *, partition: int | None = None,
+                 parts: int | None = None, skip_zero_pairs: bool = True):
         h = np.asarray(h)
         if h.ndim != 3 or min(h.shape) < 1:
             raise ValueError(f"h must have shape (n_out, n_in, N) with all sizes >= 1, "
@@ -134,48 +281,127 @@ class MimoFir:
         max_block = int(max_block)
         if max_block < 1:
             raise ValueError(f"max_block must be >= 1, got {max_block}")
-        self.dtype = np.dtype(dtype)
-        if self.dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
-            raise ValueError(f"dtype must be float64 or float32, got {self.dtype}")
-        cdtype = np.complex128 if self.dtype == np.float64 else np.complex64
-
+        h = np.asarray(h, dtype=np.float64)
         self.n_out, self.n_in, self.n_taps = h.shape
         self.max_block = max_block
-        self.nfft = next_fast_len(self.n_taps + max_block - 1, real=True)
-        nbin = self.nfft // 2 + 1
+        p_len = default_partition(self.n_taps) if partition is None else int(partition)
+        if p_len < 2 or p_len & (p_len - 1):
+            raise ValueError(f"partition must be a power of two >= 2, got {p_len}")
+        self.partition = p_len
+        n_part = default_parts(self.n_taps) if parts is None else int(parts)
+        if n_part < 1 or (n_part + 1) & n_part:
+            raise ValueError(f"parts must be 2**k - 1 >= 1, got {n_part}")
+        self.parts = n_part
+        self.levels = _levels(self.n_taps, p_len, n_part)
 
-        active = np.any(h != 0, axis=2) if skip_zero_pairs else np.ones(h.shape[:2], bool)
-        po, pi = np.nonzero(active)
+        nz = h != 0 if skip_zero_pairs else np.ones(h.shape, bool)
+        po, pi = np.nonzero(nz.any(axis=2))
         self._po = po.astype(np.int64)
         self._pi = pi.astype(np.int64)
         self.pairs = np.stack([self._po, self._pi], axis=1)
-        hf = np.fft.rfft(np.asarray(h, dtype=np.float64)[po, pi], n=self.nfft, axis=-1)
-        self._hr = np.ascontiguousarray(hf.real, dtype=self.dtype)
-        self._hi = np.ascontiguousarray(hf.imag, dtype=self.dtype)
+        i64 = np.int64
 
-        self._win = np.zeros((self.n_in, self.nfft), self.dtype)
-        self._xf = np.zeros((self.n_in, nbin), cdtype)
-        self._xr = np.zeros((self.n_in, nbin), self.dtype)
-        self._xi = np.zeros((self.n_in, nbin), self.dtype)
-        self._yr = np.zeros((self.n_out, nbin), self.dtype)
-        self._yi = np.zeros((self.n_out, nbin), self.dtype)
-        self._yf = np.zeros((self.n_out, nbin), cdtype)
-        self._yb = np.zeros((self.n_out, self.nfft), self.dtype)
+        n_pad = -(-self.n_out // 8) * 8                     # outputs padded to 8 lanes
+        # direct part: taps [0, P) of the inputs with any there
+        w = min(p_len, self.n_taps)
+        self._dact = nz[:, :, :w].any(axis=(0, 2)).astype(i64)
+        hd = np.zeros((self.n_in, self.n_out, p_len))
+        hd[:, :, :w] = h[:, :, :w].transpose(1, 0, 2)
+        self._hd = hd.reshape(self.n_in, self.n_out * p_len)
+
+        # FFT levels: per partition and bin the (n_in, n_out) matrix of transfer functions
+        lh, lx, lact, hr, hi = [], [], [], [], []
+        rev, tw, split, lrev, ltw, lsp = [], [], [], [], [], []
+        hoff = xoff = roff = toff = soff = 0
+        for b, s0, k in self.levels:
+            e = min(s0 + k * b, self.n_taps)
+            lact.append(nz[:, :, s0:e].any(axis=(0, 2)).astype(i64))
+            seg = np.zeros((n_pad, self.n_in, k * b))
+            seg[:self.n_out, :, :e - s0] = h[:, :, s0:e]
+            spec = np.fft.rfft(seg.reshape(n_pad, self.n_in, k, b), n=2 * b, axis=3)
+            spec = spec.transpose(2, 3, 1, 0)               # (K, nbin, n_in, n_pad)
+            lh.append(hoff)
+            hoff += spec.size
+            hr.append(spec.real.ravel())
+            hi.append(spec.imag.ravel())
+            lx.append(xoff)
+            xoff += (s0 // b + k - 1) * self.n_in * (b + 1)
+            plan = rfft_plan(2 * b)
+            lrev.append(roff)
+            ltw.append(toff)
+            lsp.append(soff)
+            roff += plan.rev.size
+            toff += plan.tw.size
+            soff += plan.split.size
+            rev.append(plan.rev)
+            tw.append(plan.tw)
+            split.append(plan.split)
+        lev = np.array(self.levels, i64).reshape(-1, 3)
+        self._lb = np.ascontiguousarray(lev[:, 0])
+        self._ld = np.ascontiguousarray(lev[:, 1] // np.maximum(lev[:, 0], 1))
+        self._lk = np.ascontiguousarray(lev[:, 2])
+        self._lr = self._ld + self._lk - 1
+        self._lh, self._lx = np.array(lh, i64), np.array(lx, i64)
+        self._lrev, self._ltw, self._lsp = (np.array(a, i64) for a in (lrev, ltw, lsp))
+
+        def cat(parts, dt):
+            return np.concatenate(parts).astype(dt) if parts else np.zeros(1, dt)
+
+        self._lact = cat(lact, i64)
+        self._hr, self._hi = cat(hr, np.float64), cat(hi, np.float64)
+        self._rev = cat(rev, i64)
+        self._tw, self._split = cat(tw, np.complex128), cat(split, np.complex128)
+
+        bmax = max([lv[0] for lv in self.levels], default=2)
+        nch = max(self.n_in, n_pad)
+        cap = 1 << (2 * bmax - 1).bit_length()           # the ring holds 2 bmax samples
+        self._buf = np.zeros((2 * cap, self.n_in))        # mirrored: windows contiguous
+        self._acc = np.zeros((2 * p_len, self.n_out))
+        self._z = np.zeros(self.n_out * p_len)
+        self._w = np.zeros(self.n_out)
+        self._xr = np.zeros(max(xoff, 1))
+        self._xi = np.zeros(max(xoff, 1))
+        self._lout = np.zeros((max(len(self.levels), 1), bmax, self.n_out))
+        self._specr = np.zeros((bmax + 1, nch))
+        self._speci = np.zeros((bmax + 1, nch))
+        self._zin = np.zeros((bmax, self.n_in))
+        self._zjn = np.zeros((bmax, self.n_in))
+        self._zout = np.zeros((bmax, self.n_out))
+        self._zjout = np.zeros((bmax, self.n_out))
+        self._tmp = np.zeros((2 * bmax, self.n_out))
+        self._state = np.zeros(1, np.int64)
+        self._args = (self._state, self._buf, self._acc, self._z, self._w, self._hd,
+                      self._dact, self._lb, self._ld, self._lk, self._lr, self._lrev,
+                      self._ltw, self._lsp, self._lh, self._lx, self._lact, self._hr, self._hi, self._xr, self._xi, self._rev, self._tw,
+                      self._split, self._lout, self._specr, self._speci, self._zin,
+                      self._zjn, self._zout, self._zjout, self._tmp)
 
     @property
     def n_pairs(self) -> int:
         return int(self._po.size)
 
+    @property
+    def samples(self) -> int:
+        """Input samples filtered since construction or :meth:`reset`."""
+        return int(self._state[0])
+
+    @property
+    def args(self) -> tuple:
+        """The state arrays after ``(x, out)`` in ``_run``'s signature (for jitted callers)."""
+        return self._args
+
     def reset(self) -> None:
         """Forget the input history (as if all past input were zero)."""
-        self._win[:] = 0.0
+        for a in (self._buf, self._acc, self._xr, self._xi, self._lout):
+            a[:] = 0.0
+        self._state[0] = 0
 
     def process(self, x, out):
         """Filter one block: ``x`` (n_in, B) -> ``out`` (n_out, B), in place.
 
-        ``B`` may change between calls (1 <= B <= max_block).  ``x`` and
-        ``out`` may be any float dtype and any strides (e.g. the transpose of
-        a (B, channels) audio buffer).  Returns ``out``.
+        ``B`` may change between calls (0 <= B <= max_block). ``x`` and ``out``
+        may be any float dtype and any strides (e.g. the transpose of a
+        (B, channels) audio buffer). Returns ``out``.
         """
         if x.ndim != 2 or x.shape[0] != self.n_in:
             raise ValueError(f"x must have shape ({self.n_in}, B), got {x.shape}")
@@ -184,47 +410,5 @@ class MimoFir:
             raise ValueError(f"out must have shape ({self.n_out}, {nb}), got {out.shape}")
         if nb > self.max_block:
             raise ValueError(f"block of {nb} samples exceeds max_block={self.max_block}")
-        if nb == 0:
-            return out
-        _push(self._win, x, nb)
-        if self._po.size == 0:
-            out[...] = 0.0
-            return out
-        np.fft.rfft(self._win, axis=1, out=self._xf)
-        _cmac(self._hr, self._hi, self._xf, self._xr, self._xi, self._yr, self._yi,
-              self._yf, self._po, self._pi)
-        np.fft.irfft(self._yf, n=self.nfft, axis=1, out=self._yb)
-        _tail(self._yb, out, nb)
+        _run(x, out, *self._args)
         return out
-
-
-def _benchmark(n_blocks: int = 2000) -> None:
-    """Median time per block at the project's sizes (34 x 31 x 256, B = 32)."""
-    import time
-
-    n_out, n_in, n_taps, block, fs = 34, 31, 256, 32, 2048.0
-    rng = np.random.default_rng(1)
-    sparse = np.zeros((n_out, n_in, n_taps))
-    sparse[:32, :30] = rng.standard_normal((32, 30, n_taps))
-    sparse[:30, 30] = rng.standard_normal((30, n_taps))
-    sparse[32, 30, 3] = sparse[33, 30, 7] = 1.0
-    cases = [("dense", rng.standard_normal((n_out, n_in, n_taps))), ("sparse", sparse)]
-    x = rng.standard_normal((n_in, block))
-    out = np.zeros((n_out, block))
-    for name, h in cases:
-        for dtype in (np.float64, np.float32):
-            fir = MimoFir(h, block, dtype=dtype)
-            fir.process(x, out)
-            t = np.empty(n_blocks)
-            for k in range(n_blocks):
-                t0 = time.perf_counter()
-                fir.process(x, out)
-                t[k] = time.perf_counter() - t0
-            med = np.median(t) * 1e3
-            print(f"{name:6s} {np.dtype(dtype).name}: {fir.n_pairs} pairs, nfft {fir.nfft}: "
-                  f"median {med:.3f} ms, p99 {np.percentile(t, 99) * 1e3:.3f} ms per block "
-                  f"({100 * med / (1e3 * block / fs):.1f} % of the block period)")
-
-
-if __name__ == "__main__":
-    _benchmark()

@@ -1,0 +1,173 @@
+#!/usr/bin/env python
+"""Benchmark the loopback plant (``bpc_rt.audio.mimo_fir.MimoFir``) per card block.
+
+Usage: ``python tools/bench_plant.py [--blocks N] [--partitions 4,8,16] [--json FILE]``
+
+For each config (configs/loopback.yaml, loopback-broadband.yaml at 2048 Hz,
+loopback-48k.yaml at 48 kHz) the true plant of the loopback card is built and
+filtered block by block on random input, in one process, side by side:
+``new`` (the partitioned, block-size independent filter, at its default
+partition and at each of ``--partitions``) and ``old`` (the single-partition
+overlap-save over the card's block with numpy's FFT that it replaced, kept
+here for comparison only). Figures: median and p99 time per block, the
+ratio new/old, the share of the block period, and, with ``--control``, the
+ratio to the controller's median callback time on the same config (a short
+``run_control`` on the unpaced loopback card, full coupling as configured).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+CONFIGS = ("loopback.yaml", "loopback-broadband.yaml", "loopback-48k.yaml")
+
+
+class OldMimoFir:
+    """The replaced method: one overlap-save partition of ``next_fast_len(N + B - 1)``."""
+
+    def __init__(self, h, max_block):
+        from scipy.fft import next_fast_len
+        self.n_out, self.n_in, n = h.shape
+        self.nfft = next_fast_len(n + max_block - 1, real=True)
+        po, pi = np.nonzero(np.any(h != 0, axis=2))
+        self.po, self.pi = po, pi
+        hf = np.fft.rfft(h[po, pi], n=self.nfft, axis=-1)
+        self.hr, self.hi = np.ascontiguousarray(hf.real), np.ascontiguousarray(hf.imag)
+        nbin = self.nfft // 2 + 1
+        self.win = np.zeros((self.n_in, self.nfft))
+        self.xf = np.zeros((self.n_in, nbin), complex)
+        self.yf = np.zeros((self.n_out, nbin), complex)
+        self.yb = np.zeros((self.n_out, self.nfft))
+        self.yr = np.zeros((self.n_out, nbin))
+        self.yi = np.zeros((self.n_out, nbin))
+
+    def process(self, x, out):
+        nb = x.shape[1]
+        self.win[:, :-nb] = self.win[:, nb:]
+        self.win[:, -nb:] = x
+        np.fft.rfft(self.win, axis=1, out=self.xf)
+        _old_cmac(self.hr, self.hi, self.xf, self.yr, self.yi, self.yf, self.po, self.pi)
+        np.fft.irfft(self.yf, n=self.nfft, axis=1, out=self.yb)
+        out[...] = self.yb[:, -nb:]
+        return out
+
+
+def _old_cmac(hr, hi, xf, yr, yi, yf, po, pi):
+    from numba import njit
+    global _old_cmac
+
+    @njit(cache=True, nogil=True, fastmath=True)
+    def cmac(hr, hi, xf, yr, yi, yf, po, pi):
+        yr[:, :] = 0.0
+        yi[:, :] = 0.0
+        for p in range(po.size):
+            o, i = po[p], pi[p]
+            for k in range(xf.shape[1]):
+                c, d = xf[i, k].real, xf[i, k].imag
+                yr[o, k] += hr[p, k] * c - hi[p, k] * d
+                yi[o, k] += hr[p, k] * d + hi[p, k] * c
+        for o in range(yf.shape[0]):
+            for k in range(yf.shape[1]):
+                yf[o, k] = yr[o, k] + 1j * yi[o, k]
+
+    _old_cmac = cmac
+    return cmac(hr, hi, xf, yr, yi, yf, po, pi)
+
+
+def load_cfg(name: str, **control):
+    from bpc_rt.config import validate_data
+    data = yaml.safe_load((ROOT / "configs" / name).read_text())
+    data["control"].update(control)
+    return validate_data(data)
+
+
+def true_plant(cfg):
+    from bpc_rt.audio.plant import build_plant
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.plan import make_plan
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    return build_plant(cfg, geo, plan, None).h, plan
+
+
+def time_blocks(fir, n_in, n_out, block, n_blocks) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    xs = 0.1 * rng.standard_normal((16, n_in, block))
+    out = np.zeros((n_out, block))
+    for k in range(8):
+        fir.process(xs[k % 16], out)
+    t = np.empty(n_blocks)
+    clock = time.perf_counter
+    for k in range(n_blocks):
+        t0 = clock()
+        fir.process(xs[k % 16], out)
+        t[k] = clock() - t0
+    return t
+
+
+def callback_ms(name: str) -> float:
+    """The controller's median callback time per block on this config (short run)."""
+    from bpc_rt.modes.control import run_control
+    cfg = load_cfg(name, duration_s=6.0, off_s=1.0, fade_s=0.5, measure_s=1.0)
+    rep = run_control(cfg, out=lambda s: None).report
+    return float(rep["callback_ms"]["median"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--blocks", type=int, default=2000)
+    ap.add_argument("--partitions", default="", help="extra partitions to time, e.g. 4,8,16")
+    ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--control", action="store_true",
+                    help="also time the controller's callback on each config")
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    from bpc_rt.audio.mimo_fir import MimoFir
+    res = {}
+    for name in a.configs.split(","):
+        cfg = load_cfg(name)
+        h, plan = true_plant(cfg)
+        B, fs = plan.block, plan.fs
+        period_ms = 1e3 * B / fs
+        n_out, n_in = h.shape[:2]
+        row = {"shape": list(h.shape), "block": B, "fs": fs}
+        cands = [("new", MimoFir(h, B))]
+        for p in [int(s) for s in a.partitions.split(",") if s]:
+            cands.append((f"new P={p}", MimoFir(h, B, partition=p)))
+        cands.append(("old", OldMimoFir(h, B)))
+        print(f"{name}: plant {n_out} x {n_in} x {h.shape[2]}, block {B}, fs {fs:g} "
+              f"(period {period_ms:.3f} ms), {cands[0][1].n_pairs} non-zero paths, "
+              f"default partition {cands[0][1].partition}", flush=True)
+        for label, fir in cands:
+            t = time_blocks(fir, n_in, n_out, B, a.blocks) * 1e3
+            row[label] = {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
+        old = row["old"]["median_ms"]
+        if a.control:
+            row["callback_ms"] = callback_ms(name)
+        for label, _ in cands:
+            r = row[label]
+            extra = ""
+            if "callback_ms" in row:
+                extra = f", {r['median_ms'] / row['callback_ms']:.2f} of the callback"
+            print(f"  {label:10s} median {r['median_ms']:.4f} ms, p99 {r['p99_ms']:.4f} ms, "
+                  f"{100 * r['median_ms'] / period_ms:.2f} % of the period, "
+                  f"x{r['median_ms'] / old:.2f} of old{extra}", flush=True)
+        if "callback_ms" in row:
+            print(f"  controller callback median {row['callback_ms']:.4f} ms", flush=True)
+        res[name] = row
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
