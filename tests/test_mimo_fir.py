@@ -1,9 +1,16 @@
-"""MimoFir: exact streaming MIMO FIR, any block split, zero pairs skipped."""
+"""MimoFir: exact streaming MIMO FIR, bit-for-bit the same for any block split, zero
+pairs skipped, nothing allocated per block; BlockFir (the JACK plant's) exact too."""
+
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from bpc_rt.audio.block_fir import BlockFir
 from bpc_rt.audio.mimo_fir import MimoFir
 
 
@@ -17,10 +24,10 @@ def reference(h, x):
     return y
 
 
-def random_splits(rng, total, max_block):
+def random_splits(rng, total, max_block, low=1):
     sizes = []
     while sum(sizes) < total:
-        sizes.append(int(rng.integers(1, max_block + 1)))
+        sizes.append(int(rng.integers(low, max_block + 1)))
     sizes[-1] -= sum(sizes) - total
     return [s for s in sizes if s > 0]
 
@@ -48,9 +55,30 @@ def test_matches_lfilter_random_shapes_and_splits(seed):
     max_block = int(rng.integers(1, 40))
     h = rng.standard_normal((n_out, n_in, n_taps))
     x = rng.standard_normal((n_in, int(rng.integers(50, 400))))
-    fir = MimoFir(h, max_block)
+    partition = [None, 2, 4, 8][seed % 4]
+    fir = MimoFir(h, max_block, partition=partition, parts=[1, 3][seed % 2])
     y = run_blocks(fir, x, random_splits(rng, x.shape[1], max_block))
-    assert relerr(y, reference(h, x)) < 1e-10
+    assert relerr(y, reference(h, x)) < 1e-12
+    blk = BlockFir(h, max_block)
+    assert relerr(run_blocks(blk, x, random_splits(rng, x.shape[1], max_block)),
+                  reference(h, x)) < 1e-10
+
+
+@pytest.mark.parametrize("n_taps, partition, parts", [(300, None, 1), (1024, None, 1),
+                                                      (77, 4, 3), (16, None, 1), (5, 8, 1)])
+def test_bit_for_bit_for_any_block_sizes(n_taps, partition, parts):
+    """np.array_equal, not close: random sizes (0 and 1 included), other max_block."""
+    rng = np.random.default_rng(n_taps)
+    h = rng.standard_normal((4, 3, n_taps)) * np.exp(-np.arange(n_taps) / (n_taps / 4))
+    h[1, 2] = 0.0                                            # a zero path
+    x = rng.standard_normal((3, 3000))
+    kw = dict(partition=partition, parts=parts)
+    y_one = run_blocks(MimoFir(h, 3000, **kw), x, [3000])
+    for max_block, low in ((1, 1), (7, 0), (64, 1), (256, 0), (1000, 1)):
+        sizes = random_splits(rng, 3000, max_block, low)
+        y = run_blocks(MimoFir(h, max_block, **kw), x, sizes)
+        assert np.array_equal(y, y_one), (max_block, np.abs(y - y_one).max())
+    assert relerr(y_one, reference(h, x)) < 1e-12
 
 
 def test_block_split_changes_nothing():
@@ -62,7 +90,7 @@ def test_block_split_changes_nothing():
     y_rand = run_blocks(MimoFir(h, 32), x, random_splits(rng, 640, 32))
     y_ones = run_blocks(MimoFir(h, 1), x, [1] * 640)
     for y in (y_32, y_rand, y_ones):
-        assert relerr(y, y_one) < 1e-12
+        assert np.array_equal(y, y_one)
 
 
 def test_project_sizes_sparse_plant():
@@ -78,7 +106,7 @@ def test_project_sizes_sparse_plant():
     assert fir.n_pairs == 32 * 30 + 30 + 2
     x = rng.standard_normal((n_in, 32 * 24))
     y = run_blocks(fir, x, [32] * 24)
-    assert relerr(y, reference(h, x)) < 1e-10
+    assert relerr(y, reference(h, x)) < 1e-12
     np.testing.assert_allclose(y[32, 5:], x[30, :-5], rtol=0, atol=1e-12)
     np.testing.assert_allclose(y[33, 9:], -0.5 * x[30, :-9], rtol=0, atol=1e-12)
 
@@ -99,7 +127,7 @@ def test_zero_pair_skipping_is_identical():
     y_full = run_blocks(full, x, sizes)
     assert np.array_equal(y_skip[2], np.zeros(300))
     assert relerr(y_skip, y_full) < 1e-13
-    assert relerr(y_skip, reference(h, x)) < 1e-10
+    assert relerr(y_skip, reference(h, x)) < 1e-12
 
 
 def test_all_zero_h_gives_zero():
@@ -121,21 +149,56 @@ def test_reset_forgets_history():
     assert relerr(y, reference(h, x)) < 1e-10
 
 
-def test_strided_float32_io_and_float32_mode():
+def test_strided_float32_io():
     """Audio buffers are (B, channels) float32; their transposes are accepted."""
     rng = np.random.default_rng(6)
     h = rng.standard_normal((4, 3, 30))
-    x = rng.standard_normal((3, 32 * 8))
-    yref = reference(h, x)
-    for dtype, tol in ((np.float64, 1e-6), (np.float32, 1e-5)):
-        fir = MimoFir(h, 32, dtype=dtype)
+    x = rng.standard_normal((3, 32 * 8)).astype(np.float32)
+    yref = reference(h, x.astype(np.float64))
+    for fir in (MimoFir(h, 32), BlockFir(h, 32)):
         y = np.zeros((4, x.shape[1]))
         for b in range(8):
-            indata = np.ascontiguousarray(x[:, 32 * b:32 * (b + 1)].T, np.float32)  # (B, n_in)
+            indata = np.ascontiguousarray(x[:, 32 * b:32 * (b + 1)].T)   # (B, n_in)
             outdata = np.zeros((32, 4), np.float32)
             fir.process(indata.T, outdata.T)
             y[:, 32 * b:32 * (b + 1)] = outdata.T
-        assert relerr(y, yref) < tol
+        assert relerr(y, yref) < 1e-6
+
+
+_ALLOC_SCRIPT = """
+import json, os
+assert os.environ["NUMBA_NRT_STATS"] == "1"
+import numpy as np
+from numba.core.runtime import rtsys
+from bpc_rt.audio.mimo_fir import MimoFir
+rng = np.random.default_rng(0)
+rows = []
+for n_taps, sizes in ((200, [32, 1, 17, 0, 64]), (40, [5, 64, 3])):
+    fir = MimoFir(rng.standard_normal((5, 4, n_taps)), 64)
+    x = rng.standard_normal((4, 64)).T.copy().T           # strided, as the card's
+    out = np.zeros((5, 64))
+    for nb in sizes:                                     # compile / load every layout
+        fir.process(x[:, :nb], out[:, :nb])
+    s0 = rtsys.get_allocation_stats()
+    for k in range(300):
+        nb = sizes[k % len(sizes)]
+        fir.process(x[:, :nb], out[:, :nb])
+    s1 = rtsys.get_allocation_stats()
+    rows.append(dict(alloc=s1.alloc - s0.alloc, free=s1.free - s0.free,
+                     mi_alloc=s1.mi_alloc - s0.mi_alloc))
+print(json.dumps(rows))
+"""
+
+
+def test_process_allocates_nothing():
+    env = dict(os.environ, NUMBA_NRT_STATS="1")
+    res = subprocess.run([sys.executable, "-c", _ALLOC_SCRIPT], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    rows = json.loads(res.stdout.strip().splitlines()[-1])
+    assert len(rows) == 2
+    for r in rows:
+        assert r == {"alloc": 0, "free": 0, "mi_alloc": 0}, r
 
 
 def test_bad_shapes_raise():
@@ -152,3 +215,7 @@ def test_bad_shapes_raise():
         MimoFir(np.ones((2, 3, 4)), 0)
     with pytest.raises(ValueError):
         MimoFir(np.full((1, 1, 2), np.nan), 4)
+    with pytest.raises(ValueError, match="power of two"):
+        MimoFir(np.ones((2, 3, 4)), 8, partition=6)
+    with pytest.raises(ValueError, match="parts"):
+        MimoFir(np.ones((2, 3, 4)), 8, parts=2)

@@ -7,9 +7,10 @@ For each config (configs/loopback.yaml, loopback-broadband.yaml at 2048 Hz,
 loopback-48k.yaml at 48 kHz) the true plant of the loopback card is built and
 filtered block by block on random input, in one process, side by side:
 ``new`` (the partitioned, block-size independent filter, at its default
-partition and at each of ``--partitions``) and ``old`` (the single-partition
-overlap-save over the card's block with numpy's FFT that it replaced, kept
-here for comparison only). Figures: median and p99 time per block, the
+partition and at each of ``--partitions``) and ``old``
+(``bpc_rt.audio.block_fir.BlockFir``, the single-partition overlap-save over
+the card's block with numpy's FFT that it replaced in the loopback card;
+still the JACK plant's). Figures: median and p99 time per block, the
 ratio new/old, the share of the block period, and, with ``--control``, the
 ratio to the controller's median callback time on the same config (a short
 ``run_control`` on the unpaced loopback card, full coupling as configured).
@@ -29,58 +30,6 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 CONFIGS = ("loopback.yaml", "loopback-broadband.yaml", "loopback-48k.yaml")
-
-
-class OldMimoFir:
-    """The replaced method: one overlap-save partition of ``next_fast_len(N + B - 1)``."""
-
-    def __init__(self, h, max_block):
-        from scipy.fft import next_fast_len
-        self.n_out, self.n_in, n = h.shape
-        self.nfft = next_fast_len(n + max_block - 1, real=True)
-        po, pi = np.nonzero(np.any(h != 0, axis=2))
-        self.po, self.pi = po, pi
-        hf = np.fft.rfft(h[po, pi], n=self.nfft, axis=-1)
-        self.hr, self.hi = np.ascontiguousarray(hf.real), np.ascontiguousarray(hf.imag)
-        nbin = self.nfft // 2 + 1
-        self.win = np.zeros((self.n_in, self.nfft))
-        self.xf = np.zeros((self.n_in, nbin), complex)
-        self.yf = np.zeros((self.n_out, nbin), complex)
-        self.yb = np.zeros((self.n_out, self.nfft))
-        self.yr = np.zeros((self.n_out, nbin))
-        self.yi = np.zeros((self.n_out, nbin))
-
-    def process(self, x, out):
-        nb = x.shape[1]
-        self.win[:, :-nb] = self.win[:, nb:]
-        self.win[:, -nb:] = x
-        np.fft.rfft(self.win, axis=1, out=self.xf)
-        _old_cmac(self.hr, self.hi, self.xf, self.yr, self.yi, self.yf, self.po, self.pi)
-        np.fft.irfft(self.yf, n=self.nfft, axis=1, out=self.yb)
-        out[...] = self.yb[:, -nb:]
-        return out
-
-
-def _old_cmac(hr, hi, xf, yr, yi, yf, po, pi):
-    from numba import njit
-    global _old_cmac
-
-    @njit(cache=True, nogil=True, fastmath=True)
-    def cmac(hr, hi, xf, yr, yi, yf, po, pi):
-        yr[:, :] = 0.0
-        yi[:, :] = 0.0
-        for p in range(po.size):
-            o, i = po[p], pi[p]
-            for k in range(xf.shape[1]):
-                c, d = xf[i, k].real, xf[i, k].imag
-                yr[o, k] += hr[p, k] * c - hi[p, k] * d
-                yi[o, k] += hr[p, k] * d + hi[p, k] * c
-        for o in range(yf.shape[0]):
-            for k in range(yf.shape[1]):
-                yf[o, k] = yr[o, k] + 1j * yi[o, k]
-
-    _old_cmac = cmac
-    return cmac(hr, hi, xf, yr, yi, yf, po, pi)
 
 
 def load_cfg(name: str, **control):
@@ -131,6 +80,7 @@ def main(argv=None) -> int:
                     help="also time the controller's callback on each config")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
+    from bpc_rt.audio.block_fir import BlockFir
     from bpc_rt.audio.mimo_fir import MimoFir
     res = {}
     for name in a.configs.split(","):
@@ -143,7 +93,7 @@ def main(argv=None) -> int:
         cands = [("new", MimoFir(h, B))]
         for p in [int(s) for s in a.partitions.split(",") if s]:
             cands.append((f"new P={p}", MimoFir(h, B, partition=p)))
-        cands.append(("old", OldMimoFir(h, B)))
+        cands.append(("old", BlockFir(h, B)))
         print(f"{name}: plant {n_out} x {n_in} x {h.shape[2]}, block {B}, fs {fs:g} "
               f"(period {period_ms:.3f} ms), {cands[0][1].n_pairs} non-zero paths, "
               f"default partition {cands[0][1].partition}", flush=True)

@@ -10,7 +10,7 @@
 server's rate), optionally ``noise_rms`` (scalar or (n_out,), used unless
 ``--noise-rms`` is given).  The client registers ``in_1..in_{n_in}``
 (loudspeaker signals) and ``out_1..out_{n_out}`` (microphone signals) and, each
-JACK period, computes ``out = MimoFir(h) * in + noise``, delayed by
+JACK period, computes ``out = BlockFir(h) * in + noise``, delayed by
 ``--latency-blocks`` more periods, with preallocated arrays (sensor noise: a
 precomputed white table of ``2**15`` samples per channel, played in a loop).
 
@@ -76,7 +76,7 @@ from numba import njit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bpc_rt.audio.mimo_fir import MimoFir
+from bpc_rt.audio.block_fir import BlockFir
 
 NOISE_TABLE_LEN = 1 << 15
 _NUM_RE = re.compile(r"(\d+)$")
@@ -166,7 +166,7 @@ class Plant:
         self.block = self.client.blocksize
         self.n_out, self.n_in, _ = h.shape
         self.connect_to = re.compile(connect_to)
-        self.fir = MimoFir(h, max_block=self.block)
+        self.fir = BlockFir(h, max_block=self.block)
         self.xin = np.zeros((self.n_in, self.block))
         self.y = np.zeros((self.n_out, self.block))
         rng = np.random.default_rng(seed)

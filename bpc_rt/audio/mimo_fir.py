@@ -56,18 +56,21 @@ __all__ = ["MimoFir", "default_partition"]
 def default_partition(n_taps: int) -> int:
     """The direct-convolution length ``P`` used for filters of ``n_taps`` taps.
 
-    Measured (``python -m bpc_rt.audio.mimo_fir --sweep``): 8 for paths of
-    64 or more taps; a short filter is convolved directly as a whole.
+    16, or a filter of at most 16 taps convolved directly as a whole (the
+    power of two >= ``n_taps``). Chosen from ``tools/bench_plant.py
+    --partitions 4,8,16``: at 256 taps 8 and 16 tie, at 1024 taps 16 is best.
     """
     n_taps = int(n_taps)
-    if n_taps <= 16:
-        return 16
-    return 8
+    return max(2, 1 << (n_taps - 1).bit_length()) if n_taps <= 16 else 16
 
 
 def default_parts(n_taps: int) -> int:
-    """Partitions per FFT level (each level's block grows by ``parts + 1``)."""
-    return 3
+    """Partitions per FFT level (each level's block grows ``parts + 1`` times): 1.
+
+    One partition per level (blocks doubling) measured best or tied against
+    3 at 256 and 1024 taps (``tools/bench_plant.py``).
+    """
+    return 1
 
 
 def _fft_stamp() -> int:
@@ -88,98 +91,122 @@ def _make_kernels():
     stamp = _fft_stamp()
 
     @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-    def level(lv, n, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr, hi,
-              xr, xi, rev, tw, split, lout, specr, speci, zin, zjn, zout, zjout, tmp):
-        """Level ``lv``'s contribution to the outputs ``[n, n + b)`` (``n = m b``).
+    def level(lv, m1, n_b, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr, hi,
+              xr, xi, rev, tw, split, lout, yr, yi, zin, zjn, zout, zjout, tmp):
+        """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + n_b - 1``.
 
         Uniformly partitioned overlap-save with FFT length ``2b``: the spectra
-        of the input window ``[n - 2b, n)`` join the level's delay line; the
-        output block is the inverse transform of ``sum_j H_j X_{m - d - j}``
-        (``d = s / b >= 1``: only spectra already in the line). The products
-        skip the inputs whose paths are all zero in this level (``lact``); for
-        the others they run over all outputs, padded to the vector width.
+        of the input windows ``[n - 2b, n)`` join the level's delay line; the
+        output block ``[n, n + b)`` is the inverse transform of
+        ``sum_j H_j X_{m - d - j}`` (``d = s / b >= 1``: spectra already in the
+        line). All the boundaries of one card block are done together, each
+        transfer function read once for all of them; each boundary's sums run
+        in the same order whatever their number. The products skip the inputs
+        whose paths are all zero in this level (``lact``); for the others they
+        run over all outputs, padded to the vector width.
         """
         n_in = buf.shape[1]
         n_out = lout.shape[2]
         cap = buf.shape[0] // 2
+        lmask = lout.shape[1] - 1
+        n_pad = yr.shape[2]
         b = lb[lv]
         nbin = b + 1
         n_part = lk[lv]
         ring = lr[lv]
-        m = n // b
         if stamp < 0:  # never: keeps the FFT's stamp in the cache key
             return
         rv = rev[lrev[lv]:lrev[lv] + b]
         tv = tw[ltw[lv]:ltw[lv] + max(b // 2, 1)]
         sv = split[lsp[lv]:lsp[lv] + b + 1]
-        start = (n - 2 * b) & (cap - 1)
-        x0 = lx[lv] + ((m - 1) % ring) * nbin * n_in
-        rfft_planes(buf[start:start + 2 * b], specr[:nbin, :n_in], speci[:nbin, :n_in],
-                    zin[:b], zjn[:b], rv, tv, sv)
-        for k in range(nbin):
-            for i in range(n_in):
-                xr[x0 + k * n_in + i] = specr[k, i]
-                xi[x0 + k * n_in + i] = speci[k, i]
-        n_pad = specr.shape[1]
-        for k in range(nbin):
-            for o in range(n_pad):
-                specr[k, o] = 0.0
-                speci[k, o] = 0.0
+        for g in range(n_b):
+            m = m1 + g
+            start = (m * b - 2 * b) & (cap - 1)
+            x0 = lx[lv] + ((m - 1) % ring) * nbin * n_in
+            rfft_planes(buf[start:start + 2 * b], yr[g, :nbin, :n_in], yi[g, :nbin, :n_in],
+                        zin[:b], zjn[:b], rv, tv, sv)
+            for k in range(nbin):
+                for i in range(n_in):
+                    xr[x0 + k * n_in + i] = yr[g, k, i]
+                    xi[x0 + k * n_in + i] = yi[g, k, i]
+            for k in range(nbin):
+                for o in range(n_pad):
+                    yr[g, k, o] = 0.0
+                    yi[g, k, o] = 0.0
         r0 = lv * n_in
         d = ld[lv]
         for j in range(n_part):
-            xs = lx[lv] + ((m - d - j) % ring) * nbin * n_in
             for k in range(nbin):
                 hrow = lh[lv] + (j * nbin + k) * n_in * n_pad
                 for i in range(n_in):
                     if lact[r0 + i] == 0:
                         continue
-                    c = xr[xs + k * n_in + i]
-                    e = xi[xs + k * n_in + i]
                     h0 = hrow + i * n_pad
-                    for o in range(n_pad):
-                        a = hr[h0 + o]
-                        bb = hi[h0 + o]
-                        specr[k, o] += a * c - bb * e
-                        speci[k, o] += a * e + bb * c
-        irfft_planes(specr[:nbin, :n_out], speci[:nbin, :n_out], tmp[:2 * b], zout[:b],
-                     zjout[:b], rv, tv, sv)
-        for t in range(b):
-            for o in range(n_out):
-                lout[lv, t, o] = tmp[b + t, o]
+                    for g in range(n_b):
+                        xs = lx[lv] + (((m1 + g - d - j) % ring) * nbin + k) * n_in + i
+                        c = xr[xs]
+                        e = xi[xs]
+                        for o in range(n_pad):
+                            a = hr[h0 + o]
+                            bb = hi[h0 + o]
+                            yr[g, k, o] += a * c - bb * e
+                            yi[g, k, o] += a * e + bb * c
+        for g in range(n_b):
+            n = (m1 + g) * b
+            irfft_planes(yr[g, :nbin, :n_out], yi[g, :nbin, :n_out], tmp[:2 * b], zout[:b],
+                         zjout[:b], rv, tv, sv)
+            for t in range(b):
+                q = (n + t) & lmask
+                for o in range(n_out):
+                    lout[lv, q, o] = tmp[b + t, o]
 
     _level = level
 
     @njit(cache=True, nogil=True, _nrt=False)
     def _run(x, out, state, buf, acc, z, w, hd, dact, lb, ld, lk, lr, lrev, ltw, lsp, lh,
-             lx, lact, hr, hi, xr, xi, rev, tw, split, lout, specr, speci, zin, zjn,
+             lx, lact, hr, hi, xr, xi, rev, tw, split, lout, yr, yi, zin, zjn,
              zout, zjout, tmp):
         """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
 
-        The direct part: for each input sample in time order, ``z = H_head x(m)``
-        (inputs in a fixed order), added into the next ``P`` outputs of ``acc``
-        (2P, n_out): every output gets its terms in the same order, whatever the
-        chunks. Not ``fastmath``: no fused multiply-adds that a loop of another
-        length would not also have.
+        First the block enters the input ring and every level computes its
+        outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all
+        in). Then the direct part: for each input sample in time order,
+        ``z = H_head x(m)`` (inputs in a fixed order), added into the next
+        ``P`` outputs of ``acc`` (2P, n_out), so that every output gets its
+        terms in the same order whatever the blocks; each output sample is
+        that plus each level's, in level order. Not ``fastmath``: no fused
+        multiply-adds that a loop of another length would not also have.
         """
         n_in, nb = x.shape
         n_out = out.shape[0]
         cap = buf.shape[0] // 2
         mask = cap - 1
+        lmask = lout.shape[1] - 1
         p_len = acc.shape[0] // 2
         n_lev = lb.shape[0] if stamp >= 0 else 0   # (always: the stamp's use)
-        n = state[0]
+        n0 = state[0]
+        for j in range(nb):
+            q = (n0 + j) & mask
+            for i in range(n_in):
+                v = x[i, j]
+                buf[q, i] = v
+                buf[q + cap, i] = v
+        for lv in range(n_lev):
+            b = lb[lv]
+            m1 = n0 // b + 1
+            n_b = (n0 + nb) // b - m1 + 1
+            while n_b > 0:
+                g = min(n_b, yr.shape[0])
+                _level(lv, m1, g, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr,
+                       hi, xr, xi, rev, tw, split, lout, yr, yi, zin, zjn, zout, zjout, tmp)
+                m1 += g
+                n_b -= g
+        n = n0
         pos = 0
+        nz = z.shape[0]
         while pos < nb:
             c = min(nb - pos, p_len - n % p_len)     # never crosses a multiple of P
             r = n % p_len
-            for j in range(c):
-                q = (n + j) & mask
-                for i in range(n_in):
-                    v = x[i, pos + j]
-                    buf[q, i] = v
-                    buf[q + cap, i] = v
-            nz = z.shape[0]
             for j in range(c):
                 for u in range(nz):
                     z[u] = 0.0
@@ -196,8 +223,8 @@ def _make_kernels():
                 t = r + j
                 for o in range(n_out):
                     w[o] = acc[t, o]
+                q = (n + j) & lmask
                 for lv in range(n_lev):
-                    q = (n + j) % lb[lv]
                     for o in range(n_out):
                         w[o] += lout[lv, q, o]
                 for o in range(n_out):
@@ -209,17 +236,13 @@ def _make_kernels():
                     for o in range(n_out):
                         acc[t, o] = acc[p_len + t, o]
                         acc[p_len + t, o] = 0.0
-                for lv in range(n_lev):
-                    if n % lb[lv] == 0:
-                        _level(lv, n, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact,
-                               hr, hi, xr, xi, rev, tw, split, lout, specr, speci, zin,
-                               zjn, zout, zjout, tmp)
         state[0] = n
 
     return _run
 
 
 _level = None
+_BATCH = 16          # boundaries of one level done together (bounds the scratch)
 _run = _make_kernels()
 
 
@@ -310,6 +333,9 @@ class MimoFir:
         self._hd = hd.reshape(self.n_in, self.n_out * p_len)
 
         # FFT levels: per partition and bin the (n_in, n_out) matrix of transfer functions
+        # a level's delay line: d + K - 1 spectra, plus one batch of boundaries (at
+        # most _BATCH: they share each read of the transfer functions)
+        gmax = min(_BATCH, max([max_block // lv[0] + 1 for lv in self.levels], default=1))
         lh, lx, lact, hr, hi = [], [], [], [], []
         rev, tw, split, lrev, ltw, lsp = [], [], [], [], [], []
         hoff = xoff = roff = toff = soff = 0
@@ -325,7 +351,7 @@ class MimoFir:
             hr.append(spec.real.ravel())
             hi.append(spec.imag.ravel())
             lx.append(xoff)
-            xoff += (s0 // b + k - 1) * self.n_in * (b + 1)
+            xoff += (s0 // b + k - 1 + gmax) * self.n_in * (b + 1)
             plan = rfft_plan(2 * b)
             lrev.append(roff)
             ltw.append(toff)
@@ -340,7 +366,7 @@ class MimoFir:
         self._lb = np.ascontiguousarray(lev[:, 0])
         self._ld = np.ascontiguousarray(lev[:, 1] // np.maximum(lev[:, 0], 1))
         self._lk = np.ascontiguousarray(lev[:, 2])
-        self._lr = self._ld + self._lk - 1
+        self._lr = self._ld + self._lk - 1 + gmax
         self._lh, self._lx = np.array(lh, i64), np.array(lx, i64)
         self._lrev, self._ltw, self._lsp = (np.array(a, i64) for a in (lrev, ltw, lsp))
 
@@ -354,16 +380,17 @@ class MimoFir:
 
         bmax = max([lv[0] for lv in self.levels], default=2)
         nch = max(self.n_in, n_pad)
-        cap = 1 << (2 * bmax - 1).bit_length()           # the ring holds 2 bmax samples
+        cap = 1 << (2 * bmax + max_block - 1).bit_length()  # ring: a block + 2 bmax before
         self._buf = np.zeros((2 * cap, self.n_in))        # mirrored: windows contiguous
         self._acc = np.zeros((2 * p_len, self.n_out))
         self._z = np.zeros(self.n_out * p_len)
         self._w = np.zeros(self.n_out)
         self._xr = np.zeros(max(xoff, 1))
         self._xi = np.zeros(max(xoff, 1))
-        self._lout = np.zeros((max(len(self.levels), 1), bmax, self.n_out))
-        self._specr = np.zeros((bmax + 1, nch))
-        self._speci = np.zeros((bmax + 1, nch))
+        lring = 1 << (bmax + max_block - 1).bit_length()   # levels' outputs, by sample
+        self._lout = np.zeros((max(len(self.levels), 1), lring, self.n_out))
+        self._yr = np.zeros((gmax, bmax + 1, nch))
+        self._yi = np.zeros((gmax, bmax + 1, nch))
         self._zin = np.zeros((bmax, self.n_in))
         self._zjn = np.zeros((bmax, self.n_in))
         self._zout = np.zeros((bmax, self.n_out))
@@ -372,9 +399,10 @@ class MimoFir:
         self._state = np.zeros(1, np.int64)
         self._args = (self._state, self._buf, self._acc, self._z, self._w, self._hd,
                       self._dact, self._lb, self._ld, self._lk, self._lr, self._lrev,
-                      self._ltw, self._lsp, self._lh, self._lx, self._lact, self._hr, self._hi, self._xr, self._xi, self._rev, self._tw,
-                      self._split, self._lout, self._specr, self._speci, self._zin,
-                      self._zjn, self._zout, self._zjout, self._tmp)
+                      self._ltw, self._lsp, self._lh, self._lx, self._lact, self._hr,
+                      self._hi, self._xr, self._xi, self._rev, self._tw, self._split,
+                      self._lout, self._yr, self._yi, self._zin, self._zjn, self._zout,
+                      self._zjout, self._tmp)
 
     @property
     def n_pairs(self) -> int:
