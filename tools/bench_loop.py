@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Benchmark the closed loop on the loopback card: controller + plant + bookkeeping.
 
-Usage: ``python tools/bench_loop.py [--runs N] [--seconds S] [--json FILE]``
+Usage: ``python tools/bench_loop.py [--runs N] [--seconds S] [--json FILE]
+[--aspsim-examples DIR [--aspsim-seconds S]]``
 
 Scenarios from configs/loopback-broadband.yaml (30 x 30, I = L = 90, fs 2048,
 block 32, broadband primary): ``full`` (one group, full coupling) and
@@ -13,8 +14,23 @@ from the report's ``wall_s``), ``kernel_s_per_s`` the same controller's
 floor; ``(median)`` from its median block, less sensitive to a loaded
 machine), ``callback_s_per_s`` the engine callback's own time (the report's
 median callback time per block period), and ``loop/kernel`` the ratio: the
-rest (plant, Python per block) is ``loop/kernel - 1`` of the kernel.
-Medians over the runs; the machine is shared, so compare ratios of the same run.
+rest (plant, Python per block) is ``loop/kernel - 1`` of the kernel;
+``card_s_per_s`` the loopback card's own share (loop minus the callback's total
+time: the plant and the per-block Python around the callback).
+
+The peer: aspsim's FxLMS. No installable aspsim (0.0.1, 0.0.2) or aspcore
+(0.0.1-0.0.5) contains an FxLMS processor: it is ``examples/anc_processors.py``
+of aspsim's source repository, which the wheels do not ship. With
+``--aspsim-examples DIR`` (that folder of a clone; aspsim installed, e.g.
+``pip install aspsim``) the same ``full`` set-up runs there, in the same
+process after ours: the true plant of the loopback card (paths of 256 taps,
+set with ``set_path``), its modelled paths (I = 90) as FxLMS's secondary path,
+L = 90, one reference (the primary command, electrically), per-sample output
+and update (block_size = update_block_size = 1, normalization "sample"); the
+figure is the wall time of ``run_simulation`` per simulated second (set-up
+and path generation excluded), and ``aspsim/loop`` the speed ratio. Without
+it, the ratio printed is to the issue 14 text's quoted 2.07 s/s for aspsim's
+FxLMS on this set-up (a figure of an earlier session, labelled as such).
 """
 
 from __future__ import annotations
@@ -29,6 +45,7 @@ import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
+QUOTED_ASPSIM_S_PER_S = 2.07     # issue 14's text, an earlier session's figure
 SCENARIOS = {
     "full": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]}},
     "grouped": {},
@@ -81,11 +98,69 @@ def run_one(name: str, seconds: float) -> dict:
     rep = run_control(cfg, out=lambda s: None).report
     n_blocks = int(round(rep["duration_s"] * cfg.fs / cfg.audio.block))
     k, k_med = kernel_only(cfg, n_blocks)
+    cb_total = rep["callback_ms"]["median"] * 1e-3 * n_blocks
     return {"loop_s_per_s": rep["wall_s"] / rep["duration_s"],
+            "card_s_per_s": max(rep["wall_s"] - cb_total, 0.0) / rep["duration_s"],
             "kernel_s_per_s": k / rep["duration_s"],
             "kernel_median_s_per_s": k_med / (rep["block_period_ms"] * 1e-3),
             "callback_s_per_s": rep["callback_ms"]["median"] / rep["block_period_ms"],
             "loop/kernel": rep["wall_s"] / k}
+
+
+def run_aspsim(examples: Path, seconds: float) -> float:
+    """Wall seconds per simulated second of aspsim's FxLMS on the ``full`` set-up."""
+    import contextlib
+    import io
+    import tempfile
+
+    sys.path.insert(0, str(examples))
+    import anc_processors  # aspsim's examples/anc_processors.py (not in its wheel)
+    import aspsim.signal.sources as src
+    from aspsim.simulator import SimulatorSetup
+
+    from bpc_rt.audio.plant import build_plant, model_paths
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.plan import make_plan
+    cfg = make_cfg("full", 8.0)                  # the set-up (its duration unused here)
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    h = build_plant(cfg, geo, plan, None).h                 # [card in, card out, t]
+    g = model_paths(cfg, geo, plan)                         # (M, J, I)
+    fs = int(plan.fs)
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
+        setup = SimulatorSetup(Path(tmp))
+        si = setup.sim_info
+        si.tot_samples = int(seconds * fs)
+        si.samplerate = fs
+        si.sim_buffer = fs
+        si.sim_chunk_size = 10 * fs
+        si.reverb = "none"
+        si.max_room_ir_length = h.shape[2]
+        si.export_frequency = si.tot_samples
+        si.plot_output = "none"
+        si.output_smoothing = 512
+        rng = np.random.default_rng(1)
+        setup.add_mics("error", geo.mics)
+        setup.add_mics("ref", geo.primary[:1])
+        setup.add_controllable_source("loudspeaker", geo.sources)
+        setup.add_free_source("noise", geo.primary[:1], src.WhiteNoiseSource(1, 0.3, rng=rng))
+        mic, out = plan.mic_in, plan.src_out
+        setup.set_path("loudspeaker", "error", np.ascontiguousarray(
+            h[np.ix_(mic, out)].transpose(1, 0, 2)))
+        setup.set_path("noise", "error", np.ascontiguousarray(
+            h[mic, plan.pri_out][None]))
+        ref = h[plan.ref_in, plan.pri_out]
+        setup.set_path("noise", "ref", np.ascontiguousarray(ref[None, None]))
+        setup.set_path("loudspeaker", "ref", np.zeros((len(out), 1, 1)))
+        sim = setup.create_simulator()
+        proc = anc_processors.FxLMS(sim.sim_info, sim.arrays, 1, 1, cfg.control.filter_taps,
+                                    cfg.control.step, 1e-6, np.ascontiguousarray(
+                                        g.transpose(1, 0, 2)), normalization="sample")
+        sim.add_processor(proc)
+        t0 = time.perf_counter()
+        sim.run_simulation()
+        wall = time.perf_counter() - t0
+    return wall / seconds
 
 
 def main(argv=None) -> int:
@@ -93,17 +168,34 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--json")
+    ap.add_argument("--aspsim-examples", type=Path,
+                    help="aspsim's examples/ folder (anc_processors.py), to run its FxLMS")
+    ap.add_argument("--aspsim-seconds", type=float, default=2.0)
     a = ap.parse_args(argv)
     res = {}
-    print(f"{'scenario':9s} {'loop s/s':>9s} {'kernel s/s':>10s} {'(median)':>9s} "
-          f"{'callback s/s':>12s} {'loop/kernel':>11s}")
+    print(f"{'scenario':9s} {'loop s/s':>9s} {'card s/s':>9s} {'kernel s/s':>10s} "
+          f"{'(median)':>9s} {'callback s/s':>12s} {'loop/kernel':>11s}")
     for name in SCENARIOS:
         runs = [run_one(name, a.seconds) for _ in range(a.runs)]
         med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
         res[name] = {"runs": runs, "median": med}
-        print(f"{name:9s} {med['loop_s_per_s']:9.4f} {med['kernel_s_per_s']:10.4f} "
+        print(f"{name:9s} {med['loop_s_per_s']:9.4f} {med['card_s_per_s']:9.4f} "
+              f"{med['kernel_s_per_s']:10.4f} "
               f"{med['kernel_median_s_per_s']:9.4f} "
               f"{med['callback_s_per_s']:12.4f} {med['loop/kernel']:11.2f}", flush=True)
+    loop = res["full"]["median"]["loop_s_per_s"]
+    if a.aspsim_examples is not None:
+        asp = run_aspsim(a.aspsim_examples, a.aspsim_seconds)
+        res["aspsim"] = {"s_per_s": asp, "aspsim/loop": asp / loop}
+        print(f"aspsim FxLMS (full, same run): {asp:.3f} s/s; loop is {asp / loop:.1f}x "
+              f"faster (criterion: >= 80x)")
+    else:
+        res["quoted_aspsim"] = {"s_per_s": QUOTED_ASPSIM_S_PER_S,
+                                "quoted/loop": QUOTED_ASPSIM_S_PER_S / loop}
+        print(f"aspsim FxLMS not run (no installable version ships it; see --aspsim-examples):"
+              f" against the issue's QUOTED {QUOTED_ASPSIM_S_PER_S} s/s (an earlier session's"
+              f" figure, not measured here) the full loop is "
+              f"{QUOTED_ASPSIM_S_PER_S / loop:.1f}x faster (criterion: >= 80x)")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
     return 0

@@ -13,17 +13,63 @@ at the block rate in real time, as PortAudio's audio thread would, and
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
+from numba import njit
 
+from . import mimo_fir
 from .mimo_fir import MimoFir
 from .plant import PlantModel
 
 __all__ = ["LoopbackBackend"]
 
 _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
+
+
+def _make_card_block():
+    global _fir_run
+    # the plant's kernel a global (a dispatcher in a closure cell misses numba's cache);
+    # the stamp of the files it is compiled from, a cell: recompiles when they change
+    _fir_run = mimo_fir._run
+    h = hashlib.sha256()
+    for f in (Path(mimo_fir.__file__), Path(mimo_fir.__file__).parents[1] / "kernels" / "fft.py"):
+        h.update(f.read_bytes())
+    stamp = int(h.hexdigest()[:15], 16)
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def card_block(fifo, slot_out, outdata, slot_in, field, indata, noise, k_noise, fir_args):
+        """The card's block around the engine's callback, in one call.
+
+        Stores the engine's last output block (``outdata``, (B, n_out) float32)
+        in the latency FIFO at ``slot_out`` (if >= 0), runs the plant on the
+        FIFO's ``slot_in`` into ``field`` (n_in, B), and writes ``indata`` (B,
+        n_in) float32 = the field plus the sensor noise block ``k_noise`` (if
+        ``noise`` has blocks), rounded as numpy's ``copyto`` and ``+=`` would.
+        """
+        n_blk, n_o = outdata.shape
+        if slot_out >= 0 and stamp >= 0:
+            for j in range(n_blk):
+                for o in range(n_o):
+                    fifo[slot_out, o, j] = outdata[j, o]
+        _fir_run(fifo[slot_in], field, *fir_args)
+        n_i = field.shape[0]
+        for j in range(n_blk):
+            for i in range(n_i):
+                indata[j, i] = np.float32(field[i, j])
+        if noise.shape[0] > 0:
+            for j in range(n_blk):
+                for i in range(n_i):
+                    indata[j, i] += noise[k_noise, j, i]
+
+    return card_block
+
+
+_fir_run = None
+card_block = _make_card_block()
 
 
 class LoopbackBackend:
@@ -54,6 +100,8 @@ class LoopbackBackend:
         if noisy.any():
             self._noise = (rng.standard_normal((_NOISE_BLOCKS, self.block, self.n_in))
                            * np.asarray(plant.noise_rms)[None, None, :]).astype(np.float32)
+        self._no_noise = np.zeros((0, self.block, self.n_in), np.float32)
+        self._pending = -1          # the FIFO slot the last callback's output goes to
         self._k = 0
         self._callback = None
         self._t0 = None
@@ -91,6 +139,15 @@ class LoopbackBackend:
     def _one_block(self) -> None:
         slot = self._k % self.latency_blocks
         fl = self.faults
+        if fl is None:          # one jitted call around the callback (issue 14)
+            noise = self._noise if self._noise is not None else self._no_noise
+            card_block(self._fifo, self._pending, self._outdata, slot, self._field,
+                       self._indata, noise, self._k % _NOISE_BLOCKS, self._fir.args)
+            self._callback(self._indata, self._outdata, self.block, None, 0)
+            self._pending = slot
+            self._k += 1
+            return
+        self._flush()
         if fl is not None:
             stall = fl.stall_s(self._k)
             if stall > 0:
@@ -109,6 +166,12 @@ class LoopbackBackend:
         self._callback(self._indata, self._outdata, self.block, None, status)
         self._fifo[slot] = self._outdata.T
         self._k += 1
+
+    def _flush(self) -> None:
+        """Store the last callback's output if the jitted path left it pending."""
+        if self._pending >= 0:
+            self._fifo[self._pending] = self._outdata.T
+            self._pending = -1
 
     def advance(self, n_blocks: int, blocks_done=None, timeout_s: float | None = None) -> None:
         """Run ``n_blocks`` blocks (unpaced), or wait for them (paced; at most ``timeout_s``)."""

@@ -6,38 +6,44 @@ matrix ``h`` of shape ``(n_out, n_in, N)`` (channels first, time last)::
     out[o, n] = sum_i sum_t h[o, i, t] * x_i(n - t)
 
 with the input history carried across calls. It is the acoustic plant of the
-in-process loopback simulation and of ``tools/jack_plant.py``.
+in-process loopback card (``tools/jack_plant.py``, whose block is the JACK
+period, uses the block method :class:`bpc_rt.audio.block_fir.BlockFir`).
 
 Method: non-uniformly partitioned convolution scheduled by absolute sample
 index, so that the output is bit-for-bit the same for any split of the input
-into blocks (``np.array_equal``, not merely close):
+into blocks (``np.array_equal``, not merely close; ``max_block`` only sizes
+buffers):
 
 * the first ``P`` taps of every path (``P`` = ``partition``, a power of two
-  chosen from ``N`` alone, never from the card's block) are convolved
-  directly, sample by sample, in a fixed summation order;
-* the taps ``[b, 2b)`` for ``b = P, 2P, 4P, ...`` (the last level running to
-  ``N``) form one level each, done by overlap-save with block ``b`` and FFT
-  length ``2b`` (the last: the power of two ``>= N - 1``). When the input
-  count reaches a multiple of ``b``, the level's contribution to the next
-  ``b`` output samples is computed at once: it needs only inputs at least
-  ``b`` samples old, all of which have arrived, so there is no added latency.
+  chosen from ``N`` alone, never from the card's block) are applied directly:
+  each input sample, in time order, is multiplied by the ``(n_out, P)`` head
+  matrix (inputs in a fixed order) and added into the next ``P`` outputs;
+* the taps from ``P`` on form levels of block ``b = P, 2P, 4P, ...`` (taps
+  ``[b, 2b)``, the last level running to ``N``; ``parts = K`` partitions per
+  level make the blocks grow ``K + 1`` times), each a uniformly partitioned
+  overlap-save of FFT length ``2b``. At every multiple ``n`` of ``b`` the
+  level's contribution to the outputs ``[n, n + b)`` is computed from the
+  spectra of input windows ending at ``n``: taps ``>= b`` need only inputs
+  that have arrived, so there is no added latency. The boundaries that fall
+  in one card block are computed together at its start (its inputs are all
+  in), reading each transfer function once for all of them.
 
-Every output sample is the direct part plus each level's part, summed in a
-fixed order, and every level's FFT runs at a fixed absolute sample index on
-the same input window, so neither the block size nor its changes affect a
-bit. Per sample and per path the work is about ``P`` multiply-adds plus one
-complex multiply-add per level (``log2(N / P)`` levels), against ``N``
-multiply-adds for direct convolution. Paths (and levels of paths) whose taps
-are all zero are skipped.
+Each output sample is the direct part plus each level's part, in level
+order, and every level's FFT runs at a fixed absolute sample index on the
+same window with the same code, so neither the block size nor its changes
+affect a bit. Per sample and per path the work is ``P`` multiply-adds plus
+about one complex multiply-add per level (``log2(N / P)`` levels), and the
+FFTs: more than the block method's ``(N + B) / 2B`` complex multiply-adds
+when the card's block ``B`` is large, the price of exactness with zero
+latency (measured by ``tools/bench_plant.py``; figures in its docstring).
+Inputs whose paths are all zero, in the head or in a level, are skipped; for
+the others the products run over all outputs, padded to 8 vector lanes.
 
-Allocation: everything runs in one jitted call (``_run``) on arrays
-allocated here, with the allocation-free FFT of :mod:`bpc_rt.kernels.fft`;
-nothing is allocated per block (``tests/test_mimo_fir.py`` holds this with
-numba's allocation counters). Accuracy: float64 results agree with direct
-convolution to about 1e-15 relative to the signals' size.
-``python -m bpc_rt.audio.mimo_fir`` measures the time per block against
-the previous single-partition method (numpy FFT, overlap-save over the card's
-block), whose output depended on the block size through its FFT length.
+Allocation: ``process`` is one jitted call (``_run``, ``_nrt=False``: numba
+refuses to compile anything that would allocate) on arrays allocated here,
+with the batched allocation-free FFTs of :mod:`bpc_rt.kernels.fft`.
+Accuracy: float64 results agree with direct convolution to about 1e-15
+relative to the signals' size (``tests/test_mimo_fir.py`` holds 1e-12).
 """
 
 from __future__ import annotations
