@@ -108,3 +108,65 @@ def test_tone_render_phase():
     p = make_primary(cfg.signal, 2048.0)
     x = render(p, 16)
     np.testing.assert_allclose(x, 0.3 * np.sin(2 * np.pi * 256 / 2048 * np.arange(16)))
+
+
+def _record(card, n_in, n_out, n_samples, drive):
+    """Run ``card`` for ``n_samples`` with outputs ``drive`` (n_samples, n_out); its inputs."""
+    B = card.block
+    rec = np.zeros((n_samples, n_in), np.float32)
+    k = [0]
+
+    def cb(indata, outdata, frames, time_info, status):
+        rec[k[0] * B:(k[0] + 1) * B] = indata
+        outdata[:] = drive[k[0] * B:(k[0] + 1) * B]
+        k[0] += 1
+
+    card.start(cb)
+    card.advance(n_samples // B)
+    card.stop()
+    return rec
+
+
+def test_card_inputs_bit_for_bit_the_same_for_any_block_size():
+    """Same output samples, same latency in samples: the same input bits, block 16 or 64."""
+    cfg, geo, plan = _setup(4)
+    plant = build_plant(cfg, geo, plan)
+    rng = np.random.default_rng(3)
+    n = 64 * 24
+    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
+    a = _record(LoopbackBackend(plant, fs=plan.fs, block=16, latency_blocks=4),
+                plan.n_in, plan.n_out, n, drive)
+    b = _record(LoopbackBackend(plant, fs=plan.fs, block=64, latency_blocks=1),
+                plan.n_in, plan.n_out, n, drive)
+    assert np.abs(a).max() > 0.01
+    assert np.array_equal(a, b)
+
+
+def test_jitted_card_block_equals_the_python_path():
+    """The one-call card block (no faults) against the Python path (used with faults)."""
+    cfg, geo, plan = _setup(2, "loopback: {latency_blocks: 2, snr_db: 30}")
+    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    assert np.max(plant.noise_rms) > 0
+
+    class NoFaults:                       # the hooks of a fault plan that does nothing
+        any = True
+
+        def stall_s(self, k):
+            return 0.0
+
+        def before_plant(self, k, x):
+            pass
+
+        def after_plant(self, k, indata):
+            pass
+
+    rng = np.random.default_rng(4)
+    n = plan.block * 40
+    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
+    fast = LoopbackBackend(plant, fs=plan.fs, block=plan.block, latency_blocks=2)
+    slow = LoopbackBackend(plant, fs=plan.fs, block=plan.block, latency_blocks=2,
+                           faults=NoFaults())
+    assert fast.faults is None and slow.faults is not None
+    a = _record(fast, plan.n_in, plan.n_out, n, drive)
+    b = _record(slow, plan.n_in, plan.n_out, n, drive)
+    assert np.array_equal(a, b)

@@ -27,8 +27,9 @@ process after ours: the true plant of the loopback card (paths of 256 taps,
 set with ``set_path``), its modelled paths (I = 90) as FxLMS's secondary path,
 L = 90, one reference (the primary command, electrically), per-sample output
 and update (block_size = update_block_size = 1, normalization "sample"); the
-figure is the wall time of ``run_simulation`` per simulated second (set-up
-and path generation excluded), and ``aspsim/loop`` the speed ratio. Without
+figure is the wall time of ``run_simulation``'s loop per simulated second
+(its ``_prepare_simulation``, with aspcore's numba compiles, run and timed
+apart, as our warm-up is), and ``aspsim/loop`` the speed ratio. Without
 it, the ratio printed is to the issue 14 text's quoted 2.07 s/s for aspsim's
 FxLMS on this set-up (a figure of an earlier session, labelled as such).
 """
@@ -157,8 +158,10 @@ def run_aspsim(examples: Path, seconds: float) -> float:
                                     cfg.control.step, 1e-6, np.ascontiguousarray(
                                         g.transpose(1, 0, 2)), normalization="sample")
         sim.add_processor(proc)
+        sim._prepare_simulation()        # its set-up and numba compiles (about 50 s here)
+        sim._prepare_simulation = lambda: None
         t0 = time.perf_counter()
-        sim.run_simulation()
+        sim.run_simulation()             # now the loop only
         wall = time.perf_counter() - t0
     return wall / seconds
 
