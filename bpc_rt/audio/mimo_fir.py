@@ -142,21 +142,29 @@ def _make_kernels():
         r0 = lv * n_in
         d = ld[lv]
         for j in range(n_part):
+            s0 = (m1 - d - j) % ring          # the slot of X_{m - d - j} for the first m
             for k in range(nbin):
                 hrow = lh[lv] + (j * nbin + k) * n_in * n_pad
                 for i in range(n_in):
                     if lact[r0 + i] == 0:
                         continue
                     h0 = hrow + i * n_pad
+                    hrv = hr[h0:h0 + n_pad]
+                    hiv = hi[h0:h0 + n_pad]
                     for g in range(n_b):
-                        xs = lx[lv] + (((m1 + g - d - j) % ring) * nbin + k) * n_in + i
+                        sl = s0 + g
+                        if sl >= ring:
+                            sl -= ring
+                        xs = lx[lv] + (sl * nbin + k) * n_in + i
                         c = xr[xs]
                         e = xi[xs]
+                        ry = yr[g, k]
+                        iy = yi[g, k]
                         for o in range(n_pad):
-                            a = hr[h0 + o]
-                            bb = hi[h0 + o]
-                            yr[g, k, o] += a * c - bb * e
-                            yi[g, k, o] += a * e + bb * c
+                            a = hrv[o]
+                            bb = hiv[o]
+                            ry[o] += a * c - bb * e
+                            iy[o] += a * e + bb * c
         for g in range(n_b):
             n = (m1 + g) * b
             irfft_planes(yr[g, :nbin, :n_out], yi[g, :nbin, :n_out], tmp[:2 * b], zout[:b],
@@ -209,22 +217,39 @@ def _make_kernels():
                 n_b -= g
         n = n0
         pos = 0
-        nz = z.shape[0]
+        nz = z.shape[1]
         while pos < nb:
             c = min(nb - pos, p_len - n % p_len)     # never crosses a multiple of P
             r = n % p_len
-            for j in range(c):
-                for u in range(nz):
-                    z[u] = 0.0
+            for j0 in range(0, c, 4):           # four samples share each head row read
+                g = min(4, c - j0)
+                for jj in range(4):
+                    for u in range(nz):
+                        z[jj, u] = 0.0
                 for i in range(n_in):
                     if dact[i] == 0:
                         continue
-                    a = x[i, pos + j]
-                    for u in range(nz):
-                        z[u] += hd[i, u] * a
-                for o in range(n_out):
-                    for t in range(p_len):
-                        acc[r + j + t, o] += z[o * p_len + t]
+                    if g == 4:
+                        a0 = x[i, pos + j0]
+                        a1 = x[i, pos + j0 + 1]
+                        a2 = x[i, pos + j0 + 2]
+                        a3 = x[i, pos + j0 + 3]
+                        for u in range(nz):
+                            hv = hd[i, u]
+                            z[0, u] += hv * a0
+                            z[1, u] += hv * a1
+                            z[2, u] += hv * a2
+                            z[3, u] += hv * a3
+                    else:                         # the same sums, one sample at a time
+                        for jj in range(g):
+                            a = x[i, pos + j0 + jj]
+                            for u in range(nz):
+                                z[jj, u] += hd[i, u] * a
+                for jj in range(g):
+                    j = j0 + jj
+                    for o in range(n_out):
+                        for t in range(p_len):
+                            acc[r + j + t, o] += z[jj, o * p_len + t]
             for j in range(c):
                 t = r + j
                 for o in range(n_out):
@@ -389,7 +414,7 @@ class MimoFir:
         cap = 1 << (2 * bmax + max_block - 1).bit_length()  # ring: a block + 2 bmax before
         self._buf = np.zeros((2 * cap, self.n_in))        # mirrored: windows contiguous
         self._acc = np.zeros((2 * p_len, self.n_out))
-        self._z = np.zeros(self.n_out * p_len)
+        self._z = np.zeros((4, self.n_out * p_len))
         self._w = np.zeros(self.n_out)
         self._xr = np.zeros(max(xoff, 1))
         self._xi = np.zeros(max(xoff, 1))
