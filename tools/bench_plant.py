@@ -13,7 +13,9 @@ the card's block with numpy's FFT that it replaced in the loopback card;
 still the JACK plant's). Figures: median and p99 time per block, the
 ratio new/old, the share of the block period, and, with ``--control``, the
 ratio to the controller's median callback time on the same config (a short
-``run_control`` on the unpaced loopback card, full coupling as configured).
+``run_control`` on the unpaced loopback card, full coupling as configured);
+last, the loopback card's own per-block cost beyond its plant (CPU time of
+the card with a trivial callback minus its plant's ``process`` alone).
 """
 
 from __future__ import annotations
@@ -61,6 +63,39 @@ def time_blocks(fir, n_in, n_out, block, n_blocks) -> np.ndarray:
         fir.process(xs[k % 16], out)
         t[k] = clock() - t0
     return t
+
+
+def card_overhead_ms(cfg, n_blocks: int) -> tuple:
+    """(card, plant alone) CPU ms per block: the loopback card with a callback that
+    only writes its outputs, against its plant's ``process`` on the same blocks."""
+    from bpc_rt.audio.loopback import LoopbackBackend
+    from bpc_rt.audio.plant import build_plant
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.signals import make_primary
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    card = LoopbackBackend(plant, fs=plan.fs, block=plan.block)
+
+    def cb(indata, outdata, frames, time_info, status):
+        outdata[:] = 0.01
+
+    card.start(cb)
+    card.advance(20)
+    fir = card._fir
+    x, y = np.zeros((fir.n_in, plan.block)), np.zeros((fir.n_out, plan.block))
+    tc, tp = [], []
+    for _ in range(7):                  # interleaved rounds; thread CPU time
+        t0 = time.thread_time()
+        card.advance(n_blocks // 7)
+        tc.append((time.thread_time() - t0) / (n_blocks // 7))
+        t0 = time.thread_time()
+        for _ in range(n_blocks // 7):
+            fir.process(x, y)
+        tp.append((time.thread_time() - t0) / (n_blocks // 7))
+    card.stop()
+    return 1e3 * float(np.median(tc)), 1e3 * float(np.median(tp))
 
 
 def callback_ms(name: str) -> float:
@@ -113,6 +148,11 @@ def main(argv=None) -> int:
                   f"x{r['median_ms'] / old:.2f} of old{extra}", flush=True)
         if "callback_ms" in row:
             print(f"  controller callback median {row['callback_ms']:.4f} ms", flush=True)
+        card, alone = card_overhead_ms(cfg, min(a.blocks, 700))
+        row["card_ms"], row["card_plant_ms"] = card, alone
+        print(f"  loopback card with a trivial callback {card:.4f} ms/block (CPU), its plant "
+              f"alone {alone:.4f}: per-block Python and copies {card - alone:+.4f} ms",
+              flush=True)
         res[name] = row
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
