@@ -16,6 +16,19 @@ ratio to the controller's median callback time on the same config (a short
 ``run_control`` on the unpaced loopback card, full coupling as configured);
 last, the loopback card's own per-block cost beyond its plant (CPU time of
 the card with a trivial callback minus its plant's ``process`` alone).
+
+Measured on the development machine (2 cores shared with other jobs, load
+2-4; one run, medians per block; ``--control``): loopback.yaml and
+loopback-broadband.yaml (33 x 31 x 256, B = 32, 2048 Hz): new 0.26 and
+0.23 ms, old 0.27 and 0.29 ms (0.95x and 0.80x), against the controller's
+callback 0.41 and 0.24 ms (0.63 and 0.94 of it); the card beyond its plant
++0.04 and -0.02 ms (zero within the noise). loopback-48k.yaml (33 x 31 x
+1024, B = 256, 48 kHz): new 3.2 ms, old 1.06 ms (3.1x), 61 % of the block
+period. Under heavier load the same comparison gave 1.3-1.6x at 2048 Hz.
+Why 48 kHz costs more: with zero latency and a partition independent of
+the block, every level (six from 16 to 1024 taps) costs about one complex
+multiply-add per sample and path, against ``(N + B) / 2B`` = 2.5 for one
+overlap-save partition over a block of 256.
 """
 
 from __future__ import annotations

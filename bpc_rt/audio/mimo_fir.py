@@ -35,7 +35,9 @@ affect a bit. Per sample and per path the work is ``P`` multiply-adds plus
 about one complex multiply-add per level (``log2(N / P)`` levels), and the
 FFTs: more than the block method's ``(N + B) / 2B`` complex multiply-adds
 when the card's block ``B`` is large, the price of exactness with zero
-latency (measured by ``tools/bench_plant.py``; figures in its docstring).
+latency (``tools/bench_plant.py``, figures in its docstring: at 256 taps
+and blocks of 32 about the block method's cost, 0.8-1.6x; at 1024 taps and
+blocks of 256, 3x).
 Inputs whose paths are all zero, in the head or in a level, are skipped; for
 the others the products run over all outputs, padded to 8 vector lanes.
 
