@@ -1,0 +1,176 @@
+#!/usr/bin/env python
+"""Benchmark the loopback plant (``bpc_rt.audio.mimo_fir.MimoFir``) per card block.
+
+Usage: ``python tools/bench_plant.py [--blocks N] [--partitions 4,8,16] [--json FILE]``
+
+For each config (configs/loopback.yaml, loopback-broadband.yaml at 2048 Hz,
+loopback-48k.yaml at 48 kHz) the true plant of the loopback card is built and
+filtered block by block on random input, in one process, side by side:
+``new`` (the partitioned, block-size independent filter, at its default
+partition and at each of ``--partitions``) and ``old``
+(``bpc_rt.audio.block_fir.BlockFir``, the single-partition overlap-save over
+the card's block with numpy's FFT that it replaced in the loopback card;
+still the JACK plant's). Figures: median and p99 time per block, the
+ratio new/old, the share of the block period, and, with ``--control``, the
+ratio to the controller's median callback time on the same config (a short
+``run_control`` on the unpaced loopback card, full coupling as configured);
+last, the loopback card's own per-block cost beyond its plant (CPU time of
+the card with a trivial callback minus its plant's ``process`` alone).
+
+Measured on the development machine (2 cores shared with other jobs, load
+2-4; one run, medians per block; ``--control``): loopback.yaml and
+loopback-broadband.yaml (33 x 31 x 256, B = 32, 2048 Hz): new 0.26 and
+0.23 ms, old 0.27 and 0.29 ms (0.95x and 0.80x), against the controller's
+callback 0.41 and 0.24 ms (0.63 and 0.94 of it); the card beyond its plant
++0.04 and -0.02 ms (zero within the noise). loopback-48k.yaml (33 x 31 x
+1024, B = 256, 48 kHz): new 3.2 ms, old 1.06 ms (3.1x), 61 % of the block
+period. Under heavier load the same comparison gave 1.3-1.6x at 2048 Hz.
+Why 48 kHz costs more: with zero latency and a partition independent of
+the block, every level (six from 16 to 1024 taps) costs about one complex
+multiply-add per sample and path, against ``(N + B) / 2B`` = 2.5 for one
+overlap-save partition over a block of 256.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+CONFIGS = ("loopback.yaml", "loopback-broadband.yaml", "loopback-48k.yaml")
+
+
+def load_cfg(name: str, **control):
+    from bpc_rt.config import validate_data
+    data = yaml.safe_load((ROOT / "configs" / name).read_text())
+    data["control"].update(control)
+    return validate_data(data)
+
+
+def true_plant(cfg):
+    from bpc_rt.audio.plant import build_plant
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.plan import make_plan
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    return build_plant(cfg, geo, plan, None).h, plan
+
+
+def time_blocks(fir, n_in, n_out, block, n_blocks) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    xs = 0.1 * rng.standard_normal((16, n_in, block))
+    out = np.zeros((n_out, block))
+    for k in range(8):
+        fir.process(xs[k % 16], out)
+    t = np.empty(n_blocks)
+    clock = time.perf_counter
+    for k in range(n_blocks):
+        t0 = clock()
+        fir.process(xs[k % 16], out)
+        t[k] = clock() - t0
+    return t
+
+
+def card_overhead_ms(cfg, n_blocks: int) -> tuple:
+    """(card, plant alone) CPU ms per block: the loopback card with a callback that
+    only writes its outputs, against its plant's ``process`` on the same blocks."""
+    from bpc_rt.audio.loopback import LoopbackBackend
+    from bpc_rt.audio.plant import build_plant
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.signals import make_primary
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    card = LoopbackBackend(plant, fs=plan.fs, block=plan.block)
+
+    def cb(indata, outdata, frames, time_info, status):
+        outdata[:] = 0.01
+
+    card.start(cb)
+    card.advance(20)
+    fir = card._fir
+    x, y = np.zeros((fir.n_in, plan.block)), np.zeros((fir.n_out, plan.block))
+    tc, tp = [], []
+    for _ in range(7):                  # interleaved rounds; thread CPU time
+        t0 = time.thread_time()
+        card.advance(n_blocks // 7)
+        tc.append((time.thread_time() - t0) / (n_blocks // 7))
+        t0 = time.thread_time()
+        for _ in range(n_blocks // 7):
+            fir.process(x, y)
+        tp.append((time.thread_time() - t0) / (n_blocks // 7))
+    card.stop()
+    return 1e3 * float(np.median(tc)), 1e3 * float(np.median(tp))
+
+
+def callback_ms(name: str) -> float:
+    """The controller's median callback time per block on this config (short run)."""
+    from bpc_rt.modes.control import run_control
+    cfg = load_cfg(name, duration_s=6.0, off_s=1.0, fade_s=0.5, measure_s=1.0)
+    rep = run_control(cfg, out=lambda s: None).report
+    return float(rep["callback_ms"]["median"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--blocks", type=int, default=2000)
+    ap.add_argument("--partitions", default="", help="extra partitions to time, e.g. 4,8,16")
+    ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--control", action="store_true",
+                    help="also time the controller's callback on each config")
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    from bpc_rt.audio.block_fir import BlockFir
+    from bpc_rt.audio.mimo_fir import MimoFir
+    res = {}
+    for name in a.configs.split(","):
+        cfg = load_cfg(name)
+        h, plan = true_plant(cfg)
+        B, fs = plan.block, plan.fs
+        period_ms = 1e3 * B / fs
+        n_out, n_in = h.shape[:2]
+        row = {"shape": list(h.shape), "block": B, "fs": fs}
+        cands = [("new", MimoFir(h, B))]
+        for p in [int(s) for s in a.partitions.split(",") if s]:
+            cands.append((f"new P={p}", MimoFir(h, B, partition=p)))
+        cands.append(("old", BlockFir(h, B)))
+        print(f"{name}: plant {n_out} x {n_in} x {h.shape[2]}, block {B}, fs {fs:g} "
+              f"(period {period_ms:.3f} ms), {cands[0][1].n_pairs} non-zero paths, "
+              f"default partition {cands[0][1].partition}", flush=True)
+        for label, fir in cands:
+            t = time_blocks(fir, n_in, n_out, B, a.blocks) * 1e3
+            row[label] = {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
+        old = row["old"]["median_ms"]
+        if a.control:
+            row["callback_ms"] = callback_ms(name)
+        for label, _ in cands:
+            r = row[label]
+            extra = ""
+            if "callback_ms" in row:
+                extra = f", {r['median_ms'] / row['callback_ms']:.2f} of the callback"
+            print(f"  {label:10s} median {r['median_ms']:.4f} ms, p99 {r['p99_ms']:.4f} ms, "
+                  f"{100 * r['median_ms'] / period_ms:.2f} % of the period, "
+                  f"x{r['median_ms'] / old:.2f} of old{extra}", flush=True)
+        if "callback_ms" in row:
+            print(f"  controller callback median {row['callback_ms']:.4f} ms", flush=True)
+        card, alone = card_overhead_ms(cfg, min(a.blocks, 700))
+        row["card_ms"], row["card_plant_ms"] = card, alone
+        print(f"  loopback card with a trivial callback {card:.4f} ms/block (CPU), its plant "
+              f"alone {alone:.4f}: per-block Python and copies {card - alone:+.4f} ms",
+              flush=True)
+        res[name] = row
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
