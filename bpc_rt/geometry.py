@@ -18,7 +18,9 @@ coordinates, so bpc-rt builds it this way (``rings`` layout, 8 rings):
 2. Place each ring's microphones evenly in azimuth, and then choose the ring
    latitudes and the azimuth offset of every ring to maximise the smallest
    distance between any two microphones (scipy's SLSQP on the max-min
-   problem, from equally spaced rings; deterministic).
+   problem, from equally spaced rings; deterministic). The answer takes
+   seconds and is kept on disk (:func:`cache_dir`, keyed by the ring counts,
+   this module's source and the numpy/scipy versions), so later starts read it.
 
 For any other count, ``fibonacci`` spreads the points on a Fibonacci lattice.
 Sources sit at the homothetic images of the mics on the source sphere, so
@@ -28,13 +30,15 @@ source j is nearest mic j, as in the paper.
 from __future__ import annotations
 
 import functools
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 __all__ = ["Geometry", "fibonacci_sphere", "ring_sphere", "ring_counts", "paper_mic_layout",
-           "homothetic", "observation_mesh", "spherical_to_cartesian", "build_geometry",
-           "groups_from_config"]
+           "cache_dir", "homothetic", "observation_mesh", "spherical_to_cartesian",
+           "build_geometry", "groups_from_config"]
 
 
 def spherical_to_cartesian(r, azimuth_deg, elevation_deg) -> np.ndarray:
@@ -126,30 +130,101 @@ def ring_sphere(n: int, radius: float, n_rings: int = 8, *, counts=None,
 
     x = np.concatenate([theta0, off0])
     if optimise and n <= 600:
-        from scipy.optimize import minimize
-
-        iu = np.triu_indices(n, 1)
-
-        def dist(v):
-            p = _ring_points(counts, *unpack(v), 1.0)
-            return np.linalg.norm(p[iu[0]] - p[iu[1]], axis=1)
-
-        grad = np.zeros(2 * inner + 1)
-        grad[-1] = -1.0
-        bounds = [(1e-3, np.pi - 1e-3)] * inner + [(-np.pi, np.pi)] * inner + [(0.0, 2.0)]
-        best = x
-        for stagger in (0.5, 0.25):  # two starts: half- and quarter-spacing offsets
-            off = np.where(np.arange(inner) % 2 == 0, 0.0, stagger) * 2.0 * np.pi / counts[1:-1]
-            start = np.concatenate([theta0, off])
-            x0 = np.concatenate([start, [dist(start).min()]])
-            res = minimize(lambda v: -v[-1], x0, jac=lambda v: grad, method="SLSQP",
-                           constraints=[{"type": "ineq",
-                                         "fun": lambda v: dist(v[:-1]) - v[-1]}],
-                           bounds=bounds, options={"maxiter": 500, "ftol": 1e-12})
-            if dist(res.x[:-1]).min() > dist(best).min():
-                best = res.x[:-1]
-        x = best
+        x = _optimised_rings(counts)
     return _ring_points(counts, *unpack(x), radius)
+
+
+def _optimise_rings(counts: np.ndarray) -> np.ndarray:
+    """SLSQP on the max-min distance: ring latitudes, then azimuth offsets, (2 inner,)."""
+    from scipy.optimize import minimize
+
+    n = int(counts.sum())
+    inner = len(counts) - 2
+    theta0 = np.pi * np.arange(1, inner + 1) / (inner + 1)
+    off0 = np.where(np.arange(inner) % 2 == 0, 0.0, 0.5) * 2.0 * np.pi / counts[1:-1]
+
+    def unpack(v):
+        theta = np.concatenate([[0.0], v[:inner], [np.pi]])
+        offs = np.concatenate([[0.0], v[inner:2 * inner], [0.0]])
+        return theta, offs
+
+    iu = np.triu_indices(n, 1)
+
+    def dist(v):
+        p = _ring_points(counts, *unpack(v), 1.0)
+        return np.linalg.norm(p[iu[0]] - p[iu[1]], axis=1)
+
+    grad = np.zeros(2 * inner + 1)
+    grad[-1] = -1.0
+    bounds = [(1e-3, np.pi - 1e-3)] * inner + [(-np.pi, np.pi)] * inner + [(0.0, 2.0)]
+    best = np.concatenate([theta0, off0])
+    for stagger in (0.5, 0.25):  # two starts: half- and quarter-spacing offsets
+        off = np.where(np.arange(inner) % 2 == 0, 0.0, stagger) * 2.0 * np.pi / counts[1:-1]
+        start = np.concatenate([theta0, off])
+        x0 = np.concatenate([start, [dist(start).min()]])
+        res = minimize(lambda v: -v[-1], x0, jac=lambda v: grad, method="SLSQP",
+                       constraints=[{"type": "ineq",
+                                     "fun": lambda v: dist(v[:-1]) - v[-1]}],
+                       bounds=bounds, options={"maxiter": 500, "ftol": 1e-12})
+        if dist(res.x[:-1]).min() > dist(best).min():
+            best = res.x[:-1]
+    return best
+
+
+def cache_dir() -> Path | None:
+    """bpc-rt's per-user cache folder: ``$BPC_RT_CACHE_DIR``, systemd's
+    ``$CACHE_DIRECTORY``, ``$XDG_CACHE_HOME/bpc-rt`` or ``~/.cache/bpc-rt``
+    (None when there is no home to put it in)."""
+    for var, sub in (("BPC_RT_CACHE_DIR", ""), ("CACHE_DIRECTORY", ""),
+                     ("XDG_CACHE_HOME", "bpc-rt")):
+        v = os.environ.get(var)
+        if v:
+            return Path(v.split(":")[0]) / sub
+    home = Path.home() if "HOME" in os.environ else None
+    return None if home is None else home / ".cache" / "bpc-rt"
+
+
+def _optimised_rings(counts: np.ndarray) -> np.ndarray:
+    """:func:`_optimise_rings`, kept on disk between runs (it takes seconds).
+
+    The file is keyed by everything the answer depends on: the ring counts,
+    this module's source and the numpy and scipy versions; it is written
+    atomically and a file that does not hold a finite vector of the right
+    length is recomputed. Any failure to read or write the cache only costs
+    the optimisation.
+    """
+    import hashlib
+
+    import scipy
+
+    key = hashlib.sha256(repr((tuple(int(c) for c in counts), np.__version__,
+                               scipy.__version__)).encode() + _SOURCE).hexdigest()[:24]
+    folder = cache_dir()
+    path = None if folder is None else folder / f"rings-{key}.npy"
+    if path is not None:
+        try:
+            x = np.load(path, allow_pickle=False)
+            if x.shape == (2 * (len(counts) - 2),) and x.dtype == np.float64 \
+                    and np.all(np.isfinite(x)):
+                return x
+        except (OSError, ValueError):
+            pass
+    x = _optimise_rings(counts)
+    if path is not None:
+        try:
+            import io
+
+            from .store import atomic_write_bytes
+            folder.mkdir(parents=True, exist_ok=True)
+            buf = io.BytesIO()
+            np.save(buf, x, allow_pickle=False)
+            atomic_write_bytes(path, buf.getvalue())
+        except OSError:
+            pass
+    return x
+
+
+_SOURCE = Path(__file__).read_bytes()
 
 
 # Ring counts of the paper layout: the best of every symmetric split of 30 points

@@ -30,3 +30,14 @@ def attenuation_from_positions(freqs, mics, sources, primary, points, beta, c):
         with np.errstate(divide="ignore"):  # exact inversion: p_tot = 0 at the mics
             a_mic.append(np.mean(20 * np.log10(np.abs(p0) / np.abs(p0 + G @ u))))
     return np.array(a_pts), np.array(a_mic)
+
+
+def impulse_responses_fft(points, sources, fs, c, n_taps, fft_size, delay_samples=0.0):
+    """The paper's method literally: exp(-j k r) / r on the DFT bins, inverse FFT, truncate."""
+    points, sources = np.asarray(points, float), np.asarray(sources, float)
+    r = np.sqrt(((points[:, None, :] - sources[None, :, :]) ** 2).sum(-1))
+    f = np.fft.rfftfreq(fft_size, d=1.0 / fs)
+    H = np.exp(-2j * np.pi * f[:, None, None] * (r[None] / c + delay_samples / fs)) / r[None]
+    if fft_size % 2 == 0:
+        H[-1] = H[-1].real
+    return np.moveaxis(np.fft.irfft(H, n=fft_size, axis=0)[:n_taps], 0, -1)

@@ -78,3 +78,26 @@ def test_optimal_command_exact_and_regularised():
 def test_mean_attenuation_db():
     a = mean_attenuation_db(np.array([[1.0, 1.0]]), np.array([[0.1, 0.01]]))
     assert a[0] == pytest.approx(30.0)
+
+
+@pytest.mark.parametrize("fft_size,fs,n_taps,delay", [
+    (8192, 2048.0, 256, 16), (1023, 8000.0, 300, 0),
+    (64, 48000.0, 64, 3.5), (4096, 44100.0, 1024, 0)])
+def test_impulse_responses_closed_form_equals_the_fft(fft_size, fs, n_taps, delay):
+    from reference_acoustics import impulse_responses_fft
+    rng = np.random.default_rng(fft_size)
+    pts = rng.normal(size=(5, 3))
+    src = rng.normal(size=(4, 3)) * 3.0
+    src[0] = pts[0] + [340.0 / fs * 7, 0, 0]           # an exact integer delay: u = 0 at a tap
+    h = impulse_responses(pts, src, fs=fs, c=340.0, n_taps=n_taps, fft_size=fft_size,
+                          delay_samples=delay)
+    ref = impulse_responses_fft(pts, src, fs, 340.0, n_taps, fft_size, delay)
+    assert h.shape == (5, 4, n_taps) and h.flags.c_contiguous
+    np.testing.assert_allclose(h, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_bessel_zeros_none_below_the_order():
+    # j_n has no zero below n; near x = 0 a high order underflows to 0, which is no zero
+    z = spherical_bessel_zeros(100, 128.0)
+    assert len(z) == 4 and (z > 100).all()
+    assert z[0] == pytest.approx(109.35013, abs=1e-4)

@@ -62,3 +62,23 @@ geometry: {n_mics: 17, mic_layout: fibonacci, sphere_radius: 0.25, source_radius
     np.testing.assert_allclose(np.linalg.norm(g.mics, axis=1), 0.25)
     np.testing.assert_allclose(g.primary, [[0, 3, 1]])
     assert g.groups == ((tuple(range(17)), tuple(range(17))),)
+
+
+def test_ring_layout_is_kept_in_the_user_cache(tmp_path, monkeypatch):
+    from bpc_rt import geometry
+    monkeypatch.setenv("BPC_RT_CACHE_DIR", str(tmp_path))
+    fresh = ring_sphere(13, 0.5, 5)
+    files = list(tmp_path.glob("rings-*.npy"))
+    assert len(files) == 1
+    calls = []
+    real = geometry._optimise_rings
+    monkeypatch.setattr(geometry, "_optimise_rings", lambda c: calls.append(c) or real(c))
+    np.testing.assert_array_equal(ring_sphere(13, 0.5, 5), fresh)       # from the file
+    np.testing.assert_array_equal(ring_sphere(13, 0.25, 5), fresh / 2)  # any radius
+    assert calls == []
+    files[0].write_bytes(b"not an array")                              # a damaged file
+    np.testing.assert_array_equal(ring_sphere(13, 0.5, 5), fresh)
+    assert len(calls) == 1
+    np.load(files[0])                                                   # rewritten whole
+    ring_sphere(14, 0.5, 5)                                             # another count
+    assert len(calls) == 2 and len(list(tmp_path.glob("rings-*.npy"))) == 2

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import brentq
-from scipy.special import spherical_jn
 
 __all__ = ["spherical_bessel_zeros", "sphere_eigenfrequencies", "box_eigenfrequencies"]
 
@@ -13,15 +11,26 @@ def spherical_bessel_zeros(order: int, x_max: float) -> np.ndarray:
     """The positive zeros of j_order(x) below ``x_max``, ascending."""
     if x_max <= 0:
         return np.zeros(0)
+    from scipy.special import spherical_jn
+
     x = np.linspace(1e-6, x_max, max(2000, int(x_max * 40)))
+    # j_n has no zero below n (the first zero of a Bessel function exceeds its order)
+    x = x[max(0, int(np.searchsorted(x, order)) - 1):]
     v = spherical_jn(order, x)
-    roots = []
-    for a, b, va, vb in zip(x[:-1], x[1:], v[:-1], v[1:], strict=True):
-        if va == 0.0:
-            roots.append(a)
-        elif va * vb < 0.0:
-            roots.append(brentq(lambda t: spherical_jn(order, t), a, b, xtol=1e-13))
-    return np.array([r for r in roots if r > 1e-3])
+    exact = x[:-1][v[:-1] == 0.0]
+    i = np.flatnonzero(v[:-1] * v[1:] < 0.0)
+    # every sign change at once, by bisection to 1e-13 (vectorised: scipy.optimize,
+    # for its brentq, would cost half a second to import at every start)
+    lo, hi, flo = x[i], x[i + 1], v[i]
+    while lo.size and np.max(hi - lo) > 1e-13:
+        mid = 0.5 * (lo + hi)
+        fm = spherical_jn(order, mid)
+        left = np.sign(fm) == np.sign(flo)
+        lo = np.where(left, mid, lo)
+        flo = np.where(left, fm, flo)
+        hi = np.where(left, hi, mid)
+    roots = np.sort(np.concatenate([exact, 0.5 * (lo + hi)]))
+    return roots[roots > 1e-3]
 
 
 def sphere_eigenfrequencies(radius: float, c: float, f_max: float,

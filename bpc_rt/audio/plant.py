@@ -46,13 +46,31 @@ class PlantModel:
 
 
 def _responses(points, sources, room, *, fs, c, n_taps, fft_size, delay_samples):
-    """Free field, or the room's image sources when ``loopback.room`` is set."""
+    """Free field, or the room's image sources when ``loopback.room`` is set.
+
+    The free-field responses of the last few calls are kept (read-only): the
+    model (``model_paths``) and the plant (``build_plant``) of one run ask for
+    the same paths, the model for its first ``path_taps`` taps.
+    """
     if room is None:
-        return impulse_responses(points, sources, fs=fs, c=c, n_taps=n_taps,
-                                 fft_size=fft_size, delay_samples=delay_samples)
+        key = (np.asarray(points, np.float64).tobytes(), np.asarray(sources, np.float64).tobytes(),
+               float(fs), float(c), int(fft_size), float(delay_samples))
+        hit = _FREE_FIELD.get(key)
+        if hit is None or hit.shape[-1] < n_taps:
+            hit = impulse_responses(points, sources, fs=fs, c=c, n_taps=n_taps,
+                                    fft_size=fft_size, delay_samples=delay_samples)
+            hit.flags.writeable = False
+            _FREE_FIELD[key] = hit
+            while len(_FREE_FIELD) > 8:
+                _FREE_FIELD.pop(next(iter(_FREE_FIELD)))
+        return hit[..., :n_taps]
     from ..acoustics.room import room_impulse_responses
     return room_impulse_responses(points, sources, room, fs=fs, c=c, n_taps=n_taps,
                                   delay_samples=delay_samples)
+
+
+#: The last free-field responses :func:`_responses` computed, by their inputs.
+_FREE_FIELD: dict = {}
 
 
 def _paths(geo: Geometry, fs, c, taps, fft_size, pre, room=None):
@@ -131,9 +149,13 @@ def model_paths(cfg, geo: Geometry, plan: Plan) -> np.ndarray:
     ac = cfg.acoustics
     delay = cfg.loopback.latency_blocks * plan.block
     taps = plan.path_taps
+    fft = max(ac.ir_fft_size, taps)
+    n = max(taps, 1)
+    if cfg.loopback.room is None and fft == ac.ir_fft_size:
+        n = max(n, ac.ir_taps)      # the plant's own length: build_plant then finds them
     sec = _responses(geo.mics, geo.sources, cfg.loopback.room, fs=plan.fs,
-                     c=ac.speed_of_sound, n_taps=max(taps, 1),
-                     fft_size=max(ac.ir_fft_size, taps),
+                     c=ac.speed_of_sound, n_taps=n,
+                     fft_size=fft,
                      delay_samples=cfg.loopback.converter_delay)
     g = np.zeros((geo.n_mics, geo.n_sources, taps))
     if delay < taps:
