@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["tone_amplitude", "rms", "db_ratio", "welch_attenuation"]
+__all__ = ["tone_amplitude", "rms", "db_ratio", "welch_attenuation", "welch_psd"]
 
 _TINY = 1e-30
 
@@ -45,3 +45,34 @@ def welch_attenuation(off: np.ndarray, on: np.ndarray, fs: float, nperseg: int =
     f, p_off = welch(off, fs=fs, nperseg=nper, axis=-1)
     _, p_on = welch(on, fs=fs, nperseg=nper, axis=-1)
     return f, 10.0 * np.log10(np.maximum(p_off, _TINY) / np.maximum(p_on, _TINY))
+
+
+def welch_psd(x: np.ndarray, fs: float, nperseg: int):
+    """One-sided Welch power spectral density along the last axis (numpy only).
+
+    scipy.signal.welch's defaults: a periodic Hann window, half-overlapping
+    segments, each segment's mean removed, density scaling, the mean over
+    segments. For the paths of the start-up, where importing scipy.signal
+    would cost about a second.
+
+    Parameters
+    ----------
+    x : (..., N) ndarray
+    fs : float
+    nperseg : int, at most N
+
+    Returns
+    -------
+    f : (nperseg // 2 + 1,) ndarray, Hz
+    p : (..., nperseg // 2 + 1) ndarray
+    """
+    x = np.asarray(x, dtype=np.float64)
+    n = int(nperseg)
+    step = n - n // 2
+    w = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(n) / n)
+    starts = np.arange(0, x.shape[-1] - n + 1, step)
+    seg = np.stack([x[..., s:s + n] for s in starts], axis=-2)    # (..., S, n)
+    seg = seg - seg.mean(axis=-1, keepdims=True)
+    p = np.abs(np.fft.rfft(seg * w, axis=-1)) ** 2 / (fs * np.sum(w * w))
+    p[..., 1:(n + 1) // 2] *= 2.0          # one-sided: every bin but DC and Nyquist
+    return np.fft.rfftfreq(n, 1.0 / fs), p.mean(axis=-2)

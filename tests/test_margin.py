@@ -214,3 +214,16 @@ def test_identify_reports_the_negative_margin(tmp_path):
     assert any(s.startswith("grouping: 3 group(s)") and "control will refuse" in s
                for s in lines)
     assert (tmp_path / "p.png").stat().st_size > 10000 and rep["grouping_margin"]
+
+
+def test_welch_psd_is_scipys_welch():
+    from scipy.signal import welch
+
+    from bpc_rt.metrics import welch_psd
+    rng = np.random.default_rng(3)
+    for n_samples, nper in ((10000, 1024), (1000, 1000), (777, 255), (5000, 64)):
+        x = rng.normal(size=(3, n_samples)) + 1.5
+        f, p = welch(x, fs=2048.0, nperseg=nper)
+        f2, p2 = welch_psd(x, 2048.0, nper)
+        np.testing.assert_array_equal(f, f2)
+        np.testing.assert_allclose(p2, p, rtol=1e-12, atol=1e-14 * p.max())

@@ -1,26 +1,37 @@
 #!/usr/bin/env python
-"""Where the start of ``bpc-rt control`` goes, phase by phase, up to the stream opening.
+"""How long ``bpc-rt control`` takes from launch to a running stream, and where it goes.
 
-Usage: ``python tools/bench_startup.py [--runs N] [--config FILE] [--json FILE]``
+Usage: ``python tools/bench_startup.py [--runs N] [--config FILE ...] [--json FILE] [--phases]``
 
-Each run is a fresh process that repeats ``run_control``'s steps up to
-``backend.start`` with a clock at each: ``import`` (python start to
-``bpc_rt.cli`` imported, interpreter start-up included), ``config``,
-``plan`` (geometry and channel plan), ``model`` (the from-plant paths),
-``controller`` (build), ``ctl_warm`` (the FXLMS kernels from numba's cache,
-or compiled), ``engine_warm`` (the callback's kernels), ``backend`` (the
-loopback plant: impulse responses, sensor noise level, its FIR engine),
-``first_block`` (the first call into the plant and the callback), and
-``open`` the sum, against the 2 s limit.  Medians over the runs.  Run it twice
-after an edit: the first compiles (cold), the next ones load the cache (warm).
+``launch_to_stream``: the real command (``bpc-rt control --config FILE``) is
+launched as a fresh process, told to report to a notify socket of our own
+(``NOTIFY_SOCKET``, as systemd's ``Type=notify`` does), and timed from just
+before ``exec`` to its ``READY=1``, which the supervisor sends once the
+stream runs and the callback has processed a block; then it is stopped
+(SIGTERM). Interpreter start-up, imports, the geometry, the paths, the
+kernels' cache loads, the plant and the first block are all in it. Medians
+over ``--runs``, against the 2 s limit; the first run after an edit or an
+install compiles (cold), so run it twice.
+
+``--phases`` also repeats ``run_control``'s steps in a child process with a
+clock at each: ``import``, ``config``, ``plan`` (geometry and channel
+plan), ``model`` (the from-plant paths), ``controller`` (build),
+``ctl_warm`` (the FXLMS kernels from numba's cache, or compiled),
+``engine_warm`` (the callback's kernels), ``backend`` (the loopback plant),
+``first_block``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
+import socket
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -67,26 +78,67 @@ print(json.dumps(out))
 """
 
 
+def launch_to_stream(config: str, timeout_s: float = 120.0) -> dict:
+    """One launch of ``bpc-rt control``: seconds to READY=1 (stream running)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        addr = os.path.join(tmp, "notify")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        sock.bind(addr)
+        sock.settimeout(timeout_s)
+        env = dict(os.environ, NOTIFY_SOCKET=addr)
+        cmd = [sys.executable, "-m", "bpc_rt", "control", "--config", config,
+               "--duration", "0", "--force"]
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+        try:
+            while True:
+                msg = sock.recv(4096).decode()
+                if "READY=1" in msg.split("\n"):
+                    t = time.perf_counter() - t0
+                    break
+        except TimeoutError:
+            p.kill()
+            out, err = p.communicate()
+            raise SystemExit(f"no READY=1 within {timeout_s:g} s:\n{err[-2000:]}") from None
+        finally:
+            sock.close()
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=30)
+        notes = [ln for ln in err.splitlines() if "compiling" in ln]
+        return {"launch_to_stream": t, "compile_notices": notes}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
-    ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--config", default=str(ROOT / "configs" / "loopback.yaml"))
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--config", nargs="*", default=[str(ROOT / "configs" / "loopback.yaml")])
+    ap.add_argument("--phases", action="store_true", help="also time run_control's steps")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
-    runs = []
-    for _ in range(a.runs):
-        t0 = __import__("time").perf_counter()
-        p = subprocess.run([sys.executable, "-c", CHILD, a.config], capture_output=True,
-                           text=True, check=True)
-        r = json.loads(p.stdout.strip().splitlines()[-1])
-        r["launch_to_open"] = __import__("time").perf_counter() - t0
-        runs.append(r)
-    med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
-    for k, v in med.items():
-        extra = f"  ({v / 2.0:.2f} of the 2 s limit)" if k in ("open", "launch_to_open") else ""
-        print(f"{k:15s} {v:7.3f} s{extra}")
+    result = {}
+    for config in a.config:
+        runs = [launch_to_stream(config) for _ in range(a.runs)]
+        ts = [r["launch_to_stream"] for r in runs]
+        med = float(np.median(ts))
+        print(f"{Path(config).name}: launch to stream {med:.3f} s median of {len(ts)} "
+              f"(min {min(ts):.3f}, max {max(ts):.3f}; {med / 2.0:.2f} of the 2 s limit)"
+              + ("; compiled: " + "; ".join(runs[0]["compile_notices"])
+                 if runs[0]["compile_notices"] else ""), flush=True)
+        entry = {"runs": ts, "median": med, "compile_notices": runs[0]["compile_notices"]}
+        if a.phases:
+            phases = []
+            for _ in range(a.runs):
+                p = subprocess.run([sys.executable, "-c", CHILD, config], capture_output=True,
+                                   text=True, check=True)
+                phases.append(json.loads(p.stdout.strip().splitlines()[-1]))
+            pm = {k: float(np.median([r[k] for r in phases])) for k in phases[0]}
+            for k, v in pm.items():
+                print(f"  {k:15s} {v:7.3f} s")
+            entry["phases"] = pm
+        result[config] = entry
     if a.json:
-        Path(a.json).write_text(json.dumps({"runs": runs, "median": med}, indent=1))
+        Path(a.json).write_text(json.dumps(result, indent=1))
     return 0
 
 

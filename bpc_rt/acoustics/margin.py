@@ -135,10 +135,10 @@ def band_of_signal(primary, fs: float, *, n_freqs: int = 256, floor_db: float = 
     """
     if primary.is_tone:
         return np.array([primary.frequency_hz]), f"{primary.frequency_hz:g} Hz"
-    from scipy.signal import welch
+    from ..metrics import welch_psd     # numpy only: scipy.signal takes ~1 s to import
     x = primary.table
     nper = int(min(len(x), 1024))
-    f, p = welch(x, fs=fs, nperseg=nper)
+    f, p = welch_psd(x, fs, nper)
     keep = (p >= p.max() * 10.0 ** (-floor_db / 10.0)) & (f > 0)
     f = f[keep]
     if len(f) == 0:

@@ -111,8 +111,11 @@ def build_plant(cfg, geo: Geometry, plan: Plan, primary: PrimarySignal | None = 
     if lb.snr_db is not None and primary is not None and plan.pri_out >= 0:
         n = int(min(8.0 * plan.fs, 1 << 16))
         cmd = render(primary, n + ac.ir_taps)
-        field = np.array([np.convolve(cmd, pri[m].sum(axis=0))[ac.ir_taps:n]
-                          for m in range(geo.n_mics)])
+        # np.convolve(cmd, pri[m].sum(axis=0))[ir_taps:n] for every mic, by one FFT each
+        # (direct convolution took a second at 48 kHz with 1024 taps)
+        size = 1 << int(np.ceil(np.log2(len(cmd) + ac.ir_taps - 1)))
+        spec = np.fft.rfft(cmd, size) * np.fft.rfft(pri[:geo.n_mics].sum(axis=1), size)
+        field = np.fft.irfft(spec, size)[:, ac.ir_taps:n]
         rms = float(np.mean(np.sqrt(np.mean(field ** 2, axis=1))))
         level = rms * 10.0 ** (-lb.snr_db / 20.0)
         noise[plan.mic_in] = level
