@@ -11,11 +11,14 @@ All checks happen here; the kernels trust what they are given.
 
 ``parallel=True`` splits the work into one share per thread (whole groups, or
 ranges of a group's sources, balanced by cost). The calling thread runs the
-first share; each other share has a worker thread that spins, GIL released,
-on the block sequence number and so starts within a microsecond. A worker
-that has seen no block for ``spin_s`` sleeps, and the next block wakes it
-(slow; milliseconds in a VM). numba's own thread pool is not used: its
-threads sleep between blocks and took milliseconds to wake here.
+first share; each other share has a worker thread that waits, GIL released,
+on the block sequence number: it naps between blocks and spins (at most
+``spin_s``, 2 ms) from shortly before the next block is due, so it starts
+within a microsecond yet leaves its core to the audio server most of the
+period (``_Pool``). A block whose work is below ``min_parallel_macs`` runs on
+the calling thread alone. numba's own thread pool is not used: its threads
+sleep between blocks and took milliseconds to wake here. See
+``docs/threads.md`` for the thread count on a lab PC running JACK.
 """
 
 from __future__ import annotations
@@ -30,7 +33,8 @@ import numpy as np
 from .errors import BpcError, ConfigError, PathModelError
 from .kernels import fxlms_block, par_block, par_end, par_wait, pause_loop, worker_loop
 
-__all__ = ["FxlmsController", "BlockError", "warm_up", "working_set_bytes"]
+__all__ = ["FxlmsController", "BlockError", "PARALLEL_MIN_MACS", "warm_up", "work_per_block",
+           "working_set_bytes"]
 
 _DTYPES = {"float64": np.float64, "float32": np.float32}
 
@@ -259,6 +263,22 @@ def working_set_bytes(n_mics, n_sources, n_path, n_taps, *, groups=None, n_refs=
     return sum(lay["nbytes"].values())
 
 
+def work_per_block(groups, n_path, n_taps, *, n_refs=1, n_sources=None, block=1):
+    """Multiply-adds of one block: filtered reference, output and update.
+
+    ``block * K * (sum_g Mg Jg (I + L) + J L)`` (the algorithm's count, as
+    ``tools/bench_kernel.py`` reports it).
+    """
+    pairs = sum(len(m) * len(s) for m, s in groups)
+    if n_sources is None:
+        n_sources = sum(len(s) for _, s in groups)
+    return float(block * n_refs * (pairs * (n_path + n_taps) + n_sources * n_taps))
+
+
+#: Below this many multiply-adds per block a parallel controller runs on one thread:
+#: measured with ``tools/bench_kernel.py --parallel-sweep`` (paced blocks, 2 cores).
+PARALLEL_MIN_MACS = 1.0e6
+
 _PAUSE_NS = []
 
 
@@ -276,17 +296,24 @@ def _pause_ns():
 class _Pool:
     """Worker threads of a parallel controller (no reference to the controller).
 
-    Each worker runs :func:`bpc_rt.kernels.worker_loop` (nogil): it spins on the
-    block sequence number for ``spin_s`` after its last block, then sleeps on
-    a condition until the caller wakes it (the slow path, taken only after an
-    idle spell). The caller's own wait is bounded too, so a sleeping worker is
-    always woken.
+    Each worker waits for a block in :func:`bpc_rt.kernels.worker_loop` (nogil),
+    spinning at most ``spin_s`` each time, and runs its share. Between blocks
+    it yields the CPU: it learns the interval between blocks (the median of the
+    last eight) and naps (``time.sleep``) until a quarter interval, or
+    ``spin_s / 2``, before the next one is due, then spins for it; blocks that
+    come back to back (a simulation) leave no time to nap and are caught
+    spinning. A worker that spun ``spin_s`` and saw no block sleeps on a
+    condition (flag ``sleeping[w]``) until the caller wakes it: the
+    caller wakes sleeping workers as it publishes a block, and its own wait
+    is bounded (2 ms, then it wakes them again), so a block never waits on a
+    sleeping worker for long. So a worker spins at most ``spin_s`` per block.
     """
 
     def __init__(self, n_workers, args, spin_s):
         self.ctrl = np.zeros(8 * (n_workers + 1), np.int64)
         self.args = args
         self.n_workers = n_workers
+        self.spin_s = spin_s
         per = _pause_ns()
         self.spins = max(1000, int(spin_s * 1e9 / per))
         self.wait_spins = max(1000, int(2e-3 * 1e9 / per))     # caller: 2 ms, then wake
@@ -294,6 +321,10 @@ class _Pool:
         self.closing = False
         self.ready = threading.Event()
         self.n_ready = 0
+        self.spun_s = np.zeros(n_workers)       # time spent in worker_loop without a block
+        self.naps = np.zeros(n_workers, np.int64)
+        self.sleeps = np.zeros(n_workers, np.int64)
+        self.sleeping = [False] * n_workers
         self.threads = [threading.Thread(target=self._run, args=(w,), daemon=True,
                                          name=f"bpc-fxlms-{w + 1}") for w in range(n_workers)]
         for t in self.threads:
@@ -309,12 +340,44 @@ class _Pool:
                 self.ready.set()
         ctrl = self.ctrl
         done = 8 * (w + 1)
+        clock = time.perf_counter       # the caller stamps ctrl[2] with perf_counter_ns
+        gaps = np.full(8, np.inf)
+        n_gaps = 0
+        last = None
         while not self.closing:
-            if worker_loop(w, ctrl, self.spins, *self.args) == 0:
+            t0 = clock()
+            r = worker_loop(w, ctrl, self.spins, *self.args)
+            if r == 0:
                 return
-            with self.cond:
-                while ctrl[0] == ctrl[done] and not self.closing:
-                    self.cond.wait(0.5)
+            now = clock()
+            if r == 2:
+                t_pub = ctrl[2] * 1e-9           # when the caller published this block
+                if last is not None and t_pub > last:
+                    gaps[n_gaps % 8] = t_pub - last
+                    n_gaps += 1
+                last = t_pub
+                if n_gaps >= 3:
+                    period = float(np.median(gaps[:min(n_gaps, 8)]))
+                    nap = last + period - min(period / 4, self.spin_s / 2) - clock()
+                    if nap > 2e-4:
+                        self.naps[w] += 1
+                        time.sleep(nap)
+                continue
+            self.spun_s[w] += now - t0
+            woken = True
+            with self.cond:       # then spin again: a wake-up may come just before a block
+                self.sleeping[w] = True
+                if ctrl[0] == ctrl[done] and not self.closing:
+                    self.sleeps[w] += 1
+                    woken = self.cond.wait(0.5)
+                self.sleeping[w] = False
+            if not woken:         # idle for half a second: the rhythm is forgotten
+                last = None
+                n_gaps = 0
+
+    def asleep(self):
+        """True if a worker sleeps on the condition (it needs waking); allocates nothing."""
+        return True in self.sleeping
 
     def wake(self):
         with self.cond:
@@ -377,11 +440,19 @@ class FxlmsController:
     eps : float, keyword-only
         Regulariser of the normalised step (``> 0``).
     n_threads : int, optional, keyword-only
-        Threads for ``parallel`` (default: the CPUs this process may use).
+        Threads for ``parallel`` (default: the CPUs this process may use, or
+        one when the work per block is below ``min_parallel_macs``).
     spin_s : float, keyword-only
-        With ``parallel``: how long a worker thread keeps spinning for the next
-        block before it sleeps (a sleeping worker costs a wake-up, which can
-        take milliseconds in a VM). Keep it above the block period.
+        With ``parallel``: the most a worker thread spins for one block. It
+        naps between blocks and spins from about ``min(period / 4, spin_s /
+        2)`` before the next is due; one that spun ``spin_s`` in vain sleeps
+        until the next block wakes it (a wake-up can take a millisecond or
+        more in a VM, see ``docs/threads.md``).
+    min_parallel_macs : float, keyword-only
+        With ``parallel`` and no ``n_threads``: the work per block
+        (multiply-adds of a ``max_block`` block, see :func:`work_per_block`)
+        below which the controller runs on one thread: there the hand-off
+        costs more than it saves (``tools/bench_kernel.py --parallel-sweep``).
 
     Attributes
     ----------
@@ -399,7 +470,8 @@ class FxlmsController:
 
     def __init__(self, g_hat, n_taps, step, leakage, groups=None, n_refs=1, normalized=False,
                  dtype="float64", *, variant="sample", parallel=False, max_block=256,
-                 eps=1e-6, n_threads=None, spin_s=0.25):
+                 eps=1e-6, n_threads=None, spin_s=2e-3,
+                 min_parallel_macs=PARALLEL_MIN_MACS):
         g = self._check_model(g_hat)
         self.n_mics, self.n_sources, self.n_path = (int(s) for s in g.shape)
         self.n_taps = self._check_int(n_taps, "n_taps", 1)
@@ -427,9 +499,16 @@ class FxlmsController:
             raise ConfigError(f"dtype: expected 'float64', 'float32' or 'auto', got {dtype!r}")
         self.dtype = np.dtype(_DTYPES[name])
         self.spin_s = self._check_float(spin_s, "spin_s", 0.0, False)
+        self.min_parallel_macs = self._check_float(min_parallel_macs, "min_parallel_macs", 0.0,
+                                                   False)
+        self.work_per_block = work_per_block(self.groups, self.n_path, self.n_taps,
+                                             n_refs=self.n_refs, n_sources=self.n_sources,
+                                             block=self.max_block)
         if n_threads is None:
             n_threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
                 else (os.cpu_count() or 1)
+            if self.work_per_block < self.min_parallel_macs:
+                n_threads = 1            # not worth a hand-off: the caller does it all
         self.n_threads = self._check_int(n_threads, "n_threads", 1) if self.parallel else 1
         tasks, order = _partition(self.groups, self.n_threads, not self.normalized,
                                   self.n_path, self.n_taps)
@@ -696,6 +775,9 @@ class FxlmsController:
         else:
             if not pool.ready.is_set():
                 pool.ready.wait()
+            if pool.asleep():          # after an idle spell: wake them now, not after 2 ms
+                pool.wake()
+            pool.ctrl[2] = time.perf_counter_ns()    # the workers learn the block rhythm
             if not par_block(x, e, target, *self._pargs, pool.ctrl, pool.wait_spins):
                 pool.finish()
                 par_end(nb, target, self._sy, self._a["xh"], self._ipar)
@@ -746,7 +828,8 @@ def warm_up(dtypes=("float64", "float32"), variants=("sample", "block"),
                     ctl = FxlmsController(g, n_taps=3, step=1e-3, leakage=1e-3,
                                           groups=[([0], [0]), ([1], [1])], dtype=dt,
                                           normalized=norm, variant=var, parallel=bool(par),
-                                          max_block=4, n_threads=2 if par else None)
+                                          max_block=4, n_threads=2 if par else None,
+                                          min_parallel_macs=0.0)
                     x = np.ones((1, 4), ctl.dtype)
                     e = np.ones((2, 4), ctl.dtype)
                     ctl.process(x, e, out=np.empty((2, 4), ctl.dtype))

@@ -1,5 +1,8 @@
 """FxlmsController's public face: checks and their messages, state handling, warm-up."""
 
+import os
+import time
+
 import numpy as np
 import pytest
 
@@ -271,3 +274,57 @@ def test_nothing_compiles_after_warm_up():
                               rng.standard_normal((5, 16)).astype(dtype),
                               out=np.empty((4, 16), dtype))
     assert {n: len(getattr(kf, n).signatures) for n in names} == before
+
+
+def _thread_cpu_s(th):
+    with open(f"/proc/self/task/{th.native_id}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs Linux /proc")
+def test_parallel_workers_nap_between_paced_blocks_and_sleep_when_idle():
+    rng = np.random.default_rng(5)
+    g = rng.normal(size=(4, 4, 8)) * 0.1
+    two = [([0, 1], [0, 1]), ([2, 3], [2, 3])]
+    kw = dict(n_taps=8, step=1e-2, leakage=0.0, groups=two, max_block=16)
+    ser = FxlmsController(g, **kw)
+    par = FxlmsController(g, parallel=True, n_threads=2, **kw)
+    assert par.n_threads == 2
+    x = rng.normal(size=(60, 1, 16))
+    e = rng.normal(size=(60, 4, 16))
+    ys, yp = np.empty((4, 16)), np.empty((4, 16))
+    worker = par._pool.threads[0]
+    period = 0.01
+    t_next = time.perf_counter()
+    for i in range(60):
+        if i == 10:
+            c0, w0 = _thread_cpu_s(worker), time.perf_counter()
+        t_next += period
+        time.sleep(max(0.0, t_next - time.perf_counter()))
+        par.process(x[i], e[i], out=yp)
+        ser.process(x[i], e[i], out=ys)
+        np.testing.assert_allclose(yp, ys, rtol=1e-12, atol=1e-14)
+    share = (_thread_cpu_s(worker) - c0) / (time.perf_counter() - w0)
+    assert par._pool.naps[0] > 30             # it napped between blocks ...
+    assert share < 0.6                        # ... instead of spinning the whole period
+    c0 = _thread_cpu_s(worker)
+    time.sleep(0.4)                           # no blocks: it spins at most spin_s, then sleeps
+    assert _thread_cpu_s(worker) - c0 <= 0.05
+    assert par._pool.sleeps[0] >= 1
+    par.process(x[0], e[0], out=yp)           # and wakes for the next block
+    ser.process(x[0], e[0], out=ys)
+    np.testing.assert_allclose(yp, ys, rtol=1e-12, atol=1e-14)
+    par.close()
+
+
+def test_parallel_runs_on_one_thread_when_a_block_is_not_worth_it():
+    g = np.full((4, 4, 8), 0.1)
+    small = FxlmsController(g, n_taps=8, step=1e-3, leakage=0.0, parallel=True, max_block=16)
+    assert small.work_per_block < small.min_parallel_macs and small.n_threads == 1
+    assert small.serial_kernel_args is not None
+    big = FxlmsController(g, n_taps=8, step=1e-3, leakage=0.0, parallel=True, max_block=16,
+                          min_parallel_macs=0.0)
+    assert big.n_threads == 1 or len(os.sched_getaffinity(0)) > 1
+    assert big.n_threads > 1 or len(os.sched_getaffinity(0)) == 1
+    big.close()

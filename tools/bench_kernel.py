@@ -2,6 +2,7 @@
 """Benchmark the FXLMS kernel on the paper's scenarios.
 
 Usage: ``python tools/bench_kernel.py [--json FILE] [--quick] [--only NAME ...]``
+``python tools/bench_kernel.py --parallel-sweep`` (serial against parallel, paced, by size)
 
 One row per scenario: ``macs_per_sample`` counts the algorithm's work
 (filtered reference ``sum_g Mg Jg K I``, output ``J K L``, update
@@ -215,12 +216,91 @@ def bench(sc, n_blocks, n_paced, serial_median=None):
     return row, med
 
 
+def parallel_sweep(seconds=1.0, fs=2048, block=32):
+    """Serial against parallel, paced at the block period, over sizes: where is it worth it?
+
+    Rows: M = J, one group or two, I = L; the work per block (multiply-adds),
+    the paced median block time on one thread and on all, their ratio, and
+    the worker's CPU share of the wall time (the cost of its spinning).
+    """
+    from bpc_rt.controller import work_per_block
+    period = block / fs
+    n = max(20, int(seconds / period))
+    print(f"parallel sweep: paced at {period * 1e3:.2f} ms, {n} blocks per row")
+    print(f"{'M=J':>4} {'groups':>6} {'I=L':>4} {'MAC/block':>10} {'serial_us':>9} "
+          f"{'par_us':>7} {'x_ser':>5} {'worker_cpu':>10}")
+    rows = []
+    for mj in (4, 8, 16, 30):
+        for n_groups in (1, 2):
+            for taps in (16, 64, 128):
+                half = mj // 2
+                groups = None if n_groups == 1 else [
+                    (list(range(half)), list(range(half))),
+                    (list(range(half, mj)), list(range(half, mj)))]
+                sc = dict(M=mj, J=mj, I=taps, K=1, block=block)
+                g, x, e = _data(sc, 8)
+                t = {}
+                cpu = None
+                for par in (False, True):
+                    ctl = FxlmsController(g, n_taps=taps, step=1e-4, leakage=1e-3,
+                                          groups=groups, parallel=par, max_block=block,
+                                          n_threads=None if not par else os.cpu_count(),
+                                          min_parallel_macs=0.0)
+                    ctl.warm_up()
+                    y = np.empty((mj, block))
+                    times = np.empty(n)
+                    th = ctl._pool.threads[0] if ctl._pool is not None else None
+                    c0 = _thread_cpu(th)
+                    t_next = time.perf_counter()
+                    w0 = t_next
+                    for i in range(n):
+                        t_next += period
+                        time.sleep(max(0.0, t_next - time.perf_counter()))
+                        a = time.perf_counter()
+                        ctl.process(x[i % 8], e[i % 8], out=y)
+                        times[i] = time.perf_counter() - a
+                    if th is not None:
+                        cpu = (_thread_cpu(th) - c0) / (time.perf_counter() - w0)
+                    ctl.close()
+                    t[par] = float(np.median(times))
+                macs = work_per_block(groups or [(range(mj), range(mj))], taps, taps,
+                                      n_sources=mj, block=block)
+                r = dict(mj=mj, groups=n_groups, taps=taps, macs_per_block=macs,
+                         serial_us=t[False] * 1e6, parallel_us=t[True] * 1e6,
+                         speedup=t[False] / t[True], worker_cpu=cpu)
+                rows.append(r)
+                print(f"{mj:>4} {n_groups:>6} {taps:>4} {macs:>10.3g} {r['serial_us']:>9.1f} "
+                      f"{r['parallel_us']:>7.1f} {r['speedup']:>5.2f} "
+                      f"{'-' if cpu is None else f'{cpu:.2f}':>10}", flush=True)
+    return rows
+
+
+def _thread_cpu(th):
+    """CPU seconds a thread has used (Linux /proc), or 0."""
+    if th is None or th.native_id is None:
+        return 0.0
+    try:
+        with open(f"/proc/self/task/{th.native_id}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", metavar="FILE", help="write the rows as JSON to FILE")
     ap.add_argument("--quick", action="store_true", help="fewer blocks (a rough look)")
     ap.add_argument("--only", nargs="*", help="scenario names to run")
+    ap.add_argument("--parallel-sweep", action="store_true",
+                    help="only the serial/parallel sweep (where threads are worth it)")
     args = ap.parse_args(argv)
+    if args.parallel_sweep:
+        rows = parallel_sweep()
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump({"parallel_sweep": rows}, f, indent=1)
+        return 0
     peaks = {d: peak_gflops(np.dtype(d)) for d in ("float64", "float32")}
     rows, serial = [], {}
     for sc in SCENARIOS:

@@ -37,8 +37,9 @@ on-disk cache is invalidated per source file, so a helper kept in another
 file could leave its callers' cached machine code stale after an edit.
 
 Parallel path: :func:`par_block` runs the caller's share of the tasks and
-:func:`worker_loop` the others on worker threads, synchronised by spinning on
-a sequence number (release/acquire atomics); see :mod:`bpc_rt.controller`.
+:func:`worker_loop` the others on worker threads, synchronised by a bounded
+spin on a sequence number (release/acquire atomics); between blocks the
+workers nap or sleep in Python (see :class:`bpc_rt.controller._Pool`).
 
 Internal layouts (set up by :class:`bpc_rt.controller.FxlmsController`)
 -----------------------------------------------------------------------
@@ -691,28 +692,29 @@ def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, s
 @njit(**JIT)
 def worker_loop(wk, ctrl, spins, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs,
                 mics, order, par, ipar):
-    """Worker ``wk``: run row ``wk + 1`` of ``order`` for each published block.
+    """Worker ``wk``: wait for the next published block and run row ``wk + 1`` of ``order``.
 
-    Returns 0 when told to stop (sequence number -1), 1 after ``spins``
-    pauses without a new block (the caller then sleeps until woken).
+    Spins at most ``spins`` pauses for it. Returns 0 when told to stop
+    (sequence number -1), 1 when no block came within the spins (the caller
+    then naps or sleeps until woken), 2 after a block (the caller decides how
+    to wait for the next one: see ``controller._Pool``).
     """
     done = C_DONE * (wk + 1)
     last = ctrl[done]
-    while True:
-        n = 0
+    n = 0
+    seq = _load_acquire(ctrl, C_SEQ)
+    while seq == last:
+        _pause()
+        n += 1
+        if n > spins:
+            return 1
         seq = _load_acquire(ctrl, C_SEQ)
-        while seq == last:
-            _pause()
-            n += 1
-            if n > spins:
-                return 1
-            seq = _load_acquire(ctrl, C_SEQ)
-        if seq < 0:
-            return 0
-        _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks,
-                 srcs, mics, order, par, ipar)
-        _store_release(ctrl, done, seq)
-        last = seq
+    if seq < 0:
+        return 0
+    _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs,
+             mics, order, par, ipar)
+    _store_release(ctrl, done, seq)
+    return 2
 
 
 def _source_stamp() -> int:
