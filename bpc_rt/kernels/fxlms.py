@@ -417,12 +417,12 @@ def _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar):
 def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     """Sample-exact output and update for the task's sources.
 
-    At sample ``b`` the loop runs over the ``Lp + U`` history entries starting
-    at the 64-byte boundary at or before ``b``, so that the many history loads
-    are aligned and only the weight row is accessed unaligned; the ``U``
-    guard taps on each side of the weight row absorb the overhang and are
-    zeroed again after each sample (they are zero whenever an output is
-    computed).
+    At sample ``b`` weight tap ``i`` (reversed, ``i < Lp``) meets history
+    entry ``b + i``: the weight row is read and written aligned, the history
+    rows are read unaligned. (Aligning the history instead, with the weight
+    row shifted by ``b mod U``, made every weight store straddle two cache
+    lines and the next pass's loads of it wait on them: 10-25 % slower.) The
+    ``Lp - L`` padding taps are zeroed again after each sample.
     """
     zero = par[P_ZERO]
     ll = ipar[I_L]
@@ -445,7 +445,6 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     cf = cbuf[t]
     lam = lamb[t]
     rs = kk * tr
-    n = lp + lanes
     for jl in range(nj):
         j = srcs[so + jl]
         yj = y[j]
@@ -453,20 +452,16 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
             yj[b] = zero
         pb = c0 + jl * nm
         for k in range(kk):
-            base = (j * kk + k) * wl
+            wo = (j * kk + k) * wl + lanes
             xo = k * hx + h0 - (lp - 1)
             ro = (pb * kk + k) * tr
             for b in range(nb):
-                s = b % lanes
-                ba = b - s
-                wo = base + lanes - s
                 co = b * mmax
-                acc, done = out_leak_axpy(wf, wo, n, xf, xo + ba, lam[b], rf, ro + ba, rs,
+                acc, done = out_leak_axpy(wf, wo, lp, xf, xo + b, lam[b], rf, ro + b, rs,
                                           cf, co, nm, zero)
-                axpy_rows(wf, wo, n, rf, ro + ba + done * rs, rs, cf, co + done, nm - done,
+                axpy_rows(wf, wo, lp, rf, ro + b + done * rs, rs, cf, co + done, nm - done,
                           zero)
-                fill(wf, base, lanes + lp - ll, zero)
-                fill(wf, base + lanes + lp, lanes, zero)
+                fill(wf, wo, lp - ll, zero)
                 yj[b] += acc
 
 
