@@ -297,10 +297,12 @@ class _Pool:
     """Worker threads of a parallel controller (no reference to the controller).
 
     Each worker waits for a block in :func:`bpc_rt.kernels.worker_loop` (nogil),
-    spinning at most ``spin_s`` each time, and runs its share. Between blocks
+    spinning at most ``spin_s`` each time, and runs its share; it stays there
+    while the next block comes within 0.5 ms (back to back). Between blocks
     it yields the CPU: it learns the interval between blocks (the median of the
     last eight) and naps (``time.sleep``) until a quarter interval, or
-    ``spin_s / 2``, before the next one is due, then spins for it; blocks that
+    ``spin_s / 2``, before the next one is due (if that leaves a millisecond
+    or more: a shorter nap may wake late), then spins for it; blocks that
     come back to back (a simulation) leave no time to nap and are caught
     spinning. A worker that spun ``spin_s`` and saw no block sleeps on a
     condition (flag ``sleeping[w]``) until the caller wakes it: the
@@ -316,6 +318,8 @@ class _Pool:
         self.spin_s = spin_s
         per = _pause_ns()
         self.spins = max(1000, int(spin_s * 1e9 / per))
+        # after a block, how long to stay in the kernel for the next (back-to-back) one
+        self.follow_spins = max(100, int(min(spin_s, 5e-4) * 1e9 / per))
         self.wait_spins = max(1000, int(2e-3 * 1e9 / per))     # caller: 2 ms, then wake
         self.cond = threading.Condition()
         self.closing = False
@@ -333,7 +337,7 @@ class _Pool:
     def _run(self, w):
         stop = self.ctrl.copy()
         stop[0] = -1
-        worker_loop(w, stop, 1, *self.args)          # compile or load before the first block
+        worker_loop(w, stop, 1, 1, *self.args)       # compile or load before the first block
         with self.cond:
             self.n_ready += 1
             if self.n_ready == self.n_workers:
@@ -346,20 +350,22 @@ class _Pool:
         last = None
         while not self.closing:
             t0 = clock()
-            r = worker_loop(w, ctrl, self.spins, *self.args)
-            if r == 0:
+            r = worker_loop(w, ctrl, self.spins, self.follow_spins, *self.args)
+            if r < 0:
                 return
             now = clock()
-            if r == 2:
-                t_pub = ctrl[2] * 1e-9           # when the caller published this block
-                if last is not None and t_pub > last:
+            if r > 0:
+                t_pub = ctrl[2] * 1e-9           # when the caller published the last block
+                if r == 1 and last is not None and t_pub > last:
                     gaps[n_gaps % 8] = t_pub - last
                     n_gaps += 1
+                elif r > 1:                      # back to back: nothing to learn or nap
+                    n_gaps = 0
                 last = t_pub
                 if n_gaps >= 3:
                     period = float(np.median(gaps[:min(n_gaps, 8)]))
                     nap = last + period - min(period / 4, self.spin_s / 2) - clock()
-                    if nap > 2e-4:
+                    if nap > 1e-3:           # shorter naps: the wake-up may take longer
                         self.naps[w] += 1
                         time.sleep(nap)
                 continue

@@ -685,31 +685,37 @@ def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, s
 
 
 @njit(**JIT)
-def worker_loop(wk, ctrl, spins, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs,
-                mics, order, par, ipar):
-    """Worker ``wk``: wait for the next published block and run row ``wk + 1`` of ``order``.
+def worker_loop(wk, ctrl, spins, spins_next, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb,
+                tasks, srcs, mics, order, par, ipar):
+    """Worker ``wk``: run row ``wk + 1`` of ``order`` for each published block.
 
-    Spins at most ``spins`` pauses for it. Returns 0 when told to stop
-    (sequence number -1), 1 when no block came within the spins (the caller
-    then naps or sleeps until woken), 2 after a block (the caller decides how
-    to wait for the next one: see ``controller._Pool``).
+    Spins at most ``spins`` pauses for the first block, then at most
+    ``spins_next`` for each next one, so that blocks that come back to back
+    never leave this loop (nor need the GIL). Returns -1 when told to stop
+    (sequence number -1), else the number of blocks run before a wait ran
+    out (0: none came); the caller then naps or sleeps (``controller._Pool``).
     """
     done = C_DONE * (wk + 1)
     last = ctrl[done]
-    n = 0
-    seq = _load_acquire(ctrl, C_SEQ)
-    while seq == last:
-        _pause()
-        n += 1
-        if n > spins:
-            return 1
+    lim = spins
+    count = 0
+    while True:
+        n = 0
         seq = _load_acquire(ctrl, C_SEQ)
-    if seq < 0:
-        return 0
-    _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs,
-             mics, order, par, ipar)
-    _store_release(ctrl, done, seq)
-    return 2
+        while seq == last:
+            _pause()
+            n += 1
+            if n > lim:
+                return count
+            seq = _load_acquire(ctrl, C_SEQ)
+        if seq < 0:
+            return -1
+        _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks,
+                 srcs, mics, order, par, ipar)
+        _store_release(ctrl, done, seq)
+        last = seq
+        count += 1
+        lim = spins_next
 
 
 def _source_stamp() -> int:
