@@ -82,3 +82,21 @@ def test_ring_layout_is_kept_in_the_user_cache(tmp_path, monkeypatch):
     np.load(files[0])                                                   # rewritten whole
     ring_sphere(14, 0.5, 5)                                             # another count
     assert len(calls) == 2 and len(list(tmp_path.glob("rings-*.npy"))) == 2
+
+
+def test_dirichlet_warning_frequencies_kept_in_the_user_cache(tmp_path, monkeypatch):
+    from bpc_rt.acoustics import sphere_eigenfrequencies
+    from bpc_rt.modes.control import _eigenfrequencies
+    monkeypatch.setenv("BPC_RT_CACHE_DIR", str(tmp_path))
+    calls = []
+
+    def compute(*a):
+        calls.append(a)
+        return sphere_eigenfrequencies(*a)
+
+    f = _eigenfrequencies(0.3, 340.0, 1100.0, compute)
+    np.testing.assert_array_equal(f, sphere_eigenfrequencies(0.3, 340.0, 1100.0))
+    np.testing.assert_array_equal(_eigenfrequencies(0.3, 340.0, 1100.0, compute), f)
+    assert len(calls) == 1                                  # the second came from the file
+    _eigenfrequencies(0.3, 343.0, 1100.0, compute)         # other inputs: computed
+    assert len(calls) == 2

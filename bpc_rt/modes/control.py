@@ -428,7 +428,8 @@ def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:
         return                       # the second layer makes the interior problem unique
     freqs, label = band_of_signal(primary, fs)
     c = cfg.acoustics.speed_of_sound
-    eig = sphere_eigenfrequencies(geo.sphere_radius, c, float(np.max(freqs)) * 1.05)
+    eig = _eigenfrequencies(geo.sphere_radius, c, float(np.max(freqs)) * 1.05,
+                            sphere_eigenfrequencies)
     lo, hi = float(np.min(freqs)), float(np.max(freqs))
     tol = 0.03 if primary.is_tone else 0.0
     hit = [f for f in eig if lo * (1 - tol) <= f <= hi * (1 + tol)]
@@ -444,6 +445,38 @@ def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:
         f"sphere is not controlled by the boundary and can grow. Remedies: "
         + "; ".join(remedies) + (f" (weighted interior mics here: {', '.join(have)})"
                                  if have else ""))
+
+
+def _eigenfrequencies(radius: float, c: float, f_max: float, compute) -> np.ndarray:
+    """``compute(radius, c, f_max)``, kept in the user cache (scipy.special and the
+    Bessel zeros cost 0.3-0.8 s at every start); keyed by the inputs and the source."""
+    import hashlib
+
+    from ..acoustics import dirichlet
+    from ..geometry import cache_dir
+    from ..store import atomic_write_bytes
+    key = hashlib.sha256(repr((float(radius), float(c), float(f_max))).encode()
+                         + Path(dirichlet.__file__).read_bytes()).hexdigest()[:24]
+    folder = cache_dir()
+    path = None if folder is None else folder / f"dirichlet-{key}.npy"
+    if path is not None:
+        try:
+            f = np.load(path, allow_pickle=False)
+            if f.ndim == 1 and f.dtype == np.float64 and np.all(np.isfinite(f)):
+                return f
+        except (OSError, ValueError):
+            pass
+    f = np.asarray(compute(radius, c, f_max), dtype=np.float64)
+    if path is not None:
+        try:
+            import io
+            folder.mkdir(parents=True, exist_ok=True)
+            buf = io.BytesIO()
+            np.save(buf, f, allow_pickle=False)
+            atomic_write_bytes(path, buf.getvalue())
+        except OSError:
+            pass
+    return f
 
 
 def _model_checksum(cfg, paths_arg, g_hat) -> str:
