@@ -47,7 +47,10 @@ def frequency_response(g_hat: np.ndarray, freqs, fs: float) -> np.ndarray:
     freqs = np.atleast_1d(np.asarray(freqs, dtype=np.float64))
     n = np.arange(g_hat.shape[-1])
     e = np.exp(-2j * np.pi * np.outer(n, freqs) / fs)            # (I, F)
-    return np.moveaxis(np.asarray(g_hat, dtype=np.float64) @ e, -1, 0)
+    # one (M J, I) x (I, F) product: the broadcast matmul's first call took 0.2-0.5 s
+    # starting BLAS threads at every start of `control`; the same numbers
+    g = np.asarray(g_hat, dtype=np.float64)
+    return np.moveaxis(np.tensordot(g, e, axes=(2, 0)), -1, 0)
 
 
 def _mask(groups, M: int, J: int) -> np.ndarray:
