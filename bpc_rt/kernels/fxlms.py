@@ -37,8 +37,9 @@ on-disk cache is invalidated per source file, so a helper kept in another
 file could leave its callers' cached machine code stale after an edit.
 
 Parallel path: :func:`par_block` runs the caller's share of the tasks and
-:func:`worker_loop` the others on worker threads, synchronised by spinning on
-a sequence number (release/acquire atomics); see :mod:`bpc_rt.controller`.
+:func:`worker_loop` the others on worker threads, synchronised by a bounded
+spin on a sequence number (release/acquire atomics); between blocks the
+workers nap or sleep in Python (see :class:`bpc_rt.controller._Pool`).
 
 Internal layouts (set up by :class:`bpc_rt.controller.FxlmsController`)
 -----------------------------------------------------------------------
@@ -416,12 +417,12 @@ def _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar):
 def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     """Sample-exact output and update for the task's sources.
 
-    At sample ``b`` the loop runs over the ``Lp + U`` history entries starting
-    at the 64-byte boundary at or before ``b``, so that the many history loads
-    are aligned and only the weight row is accessed unaligned; the ``U``
-    guard taps on each side of the weight row absorb the overhang and are
-    zeroed again after each sample (they are zero whenever an output is
-    computed).
+    At sample ``b`` weight tap ``i`` (reversed, ``i < Lp``) meets history
+    entry ``b + i``: the weight row is read and written aligned, the history
+    rows are read unaligned. (Aligning the history instead, with the weight
+    row shifted by ``b mod U``, made every weight store straddle two cache
+    lines and the next pass's loads of it wait on them: 10-25 % slower.) The
+    ``Lp - L`` padding taps are zeroed again after each sample.
     """
     zero = par[P_ZERO]
     ll = ipar[I_L]
@@ -444,7 +445,6 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     cf = cbuf[t]
     lam = lamb[t]
     rs = kk * tr
-    n = lp + lanes
     for jl in range(nj):
         j = srcs[so + jl]
         yj = y[j]
@@ -452,20 +452,16 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
             yj[b] = zero
         pb = c0 + jl * nm
         for k in range(kk):
-            base = (j * kk + k) * wl
+            wo = (j * kk + k) * wl + lanes
             xo = k * hx + h0 - (lp - 1)
             ro = (pb * kk + k) * tr
             for b in range(nb):
-                s = b % lanes
-                ba = b - s
-                wo = base + lanes - s
                 co = b * mmax
-                acc, done = out_leak_axpy(wf, wo, n, xf, xo + ba, lam[b], rf, ro + ba, rs,
+                acc, done = out_leak_axpy(wf, wo, lp, xf, xo + b, lam[b], rf, ro + b, rs,
                                           cf, co, nm, zero)
-                axpy_rows(wf, wo, n, rf, ro + ba + done * rs, rs, cf, co + done, nm - done,
+                axpy_rows(wf, wo, lp, rf, ro + b + done * rs, rs, cf, co + done, nm - done,
                           zero)
-                fill(wf, base, lanes + lp - ll, zero)
-                fill(wf, base + lanes + lp, lanes, zero)
+                fill(wf, wo, lp - ll, zero)
                 yj[b] += acc
 
 
@@ -689,30 +685,37 @@ def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, s
 
 
 @njit(**JIT)
-def worker_loop(wk, ctrl, spins, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs,
-                mics, order, par, ipar):
+def worker_loop(wk, ctrl, spins, spins_next, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb,
+                tasks, srcs, mics, order, par, ipar):
     """Worker ``wk``: run row ``wk + 1`` of ``order`` for each published block.
 
-    Returns 0 when told to stop (sequence number -1), 1 after ``spins``
-    pauses without a new block (the caller then sleeps until woken).
+    Spins at most ``spins`` pauses for the first block, then at most
+    ``spins_next`` for each next one, so that blocks that come back to back
+    never leave this loop (nor need the GIL). Returns -1 when told to stop
+    (sequence number -1), else the number of blocks run before a wait ran
+    out (0: none came); the caller then naps or sleeps (``controller._Pool``).
     """
     done = C_DONE * (wk + 1)
     last = ctrl[done]
+    lim = spins
+    count = 0
     while True:
         n = 0
         seq = _load_acquire(ctrl, C_SEQ)
         while seq == last:
             _pause()
             n += 1
-            if n > spins:
-                return 1
+            if n > lim:
+                return count
             seq = _load_acquire(ctrl, C_SEQ)
         if seq < 0:
-            return 0
+            return -1
         _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks,
                  srcs, mics, order, par, ipar)
         _store_release(ctrl, done, seq)
         last = seq
+        count += 1
+        lim = spins_next
 
 
 def _source_stamp() -> int:
