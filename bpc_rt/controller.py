@@ -745,24 +745,9 @@ class FxlmsController:
             return v
         return a
 
-    def process(self, x, e, out=None):
-        """Run one block: output with the current weights, then adapt.
-
-        Parameters
-        ----------
-        x : (K, B) ndarray
-            Reference block, in the controller's dtype.
-        e : (M, B) ndarray
-            Error-mic block, measured during the same samples.
-        out : (J, B) ndarray, optional
-            Caller-owned output; with it nothing is allocated (C-contiguous
-            arrays avoid a staging copy).
-
-        Returns
-        -------
-        y : (J, B) ndarray
-            The secondary-source signals (``out`` if given).
-        """
+    def _block_args(self, x, e, out):
+        """``process``'s arguments checked and staged: ``(x, e, y, target)``, where
+        the kernel writes ``target`` and the caller gets ``y`` (``out`` if given)."""
         x = self._block_arg(x, self.n_refs, "x", self._stage_x)
         nb = x.shape[1]
         if nb < 1 or nb > self.max_block:
@@ -785,6 +770,27 @@ class FxlmsController:
             y = out
             target = out if (out.flags.c_contiguous and out.flags.aligned) else \
                 self._stage_y[:out.size].reshape(out.shape)
+        return x, e, y, target
+
+    def process(self, x, e, out=None):
+        """Run one block: output with the current weights, then adapt.
+
+        Parameters
+        ----------
+        x : (K, B) ndarray
+            Reference block, in the controller's dtype.
+        e : (M, B) ndarray
+            Error-mic block, measured during the same samples.
+        out : (J, B) ndarray, optional
+            Caller-owned output; with it nothing is allocated (C-contiguous
+            arrays avoid a staging copy).
+
+        Returns
+        -------
+        y : (J, B) ndarray
+            The secondary-source signals (``out`` if given).
+        """
+        x, e, y, target = self._block_args(x, e, out)
         pool = self._pool
         if pool is None:
             fxlms_block(x, e, target, *self._args)
@@ -796,7 +802,7 @@ class FxlmsController:
             pool.ctrl[2] = time.perf_counter_ns()    # the workers learn the block rhythm
             if not par_block(x, e, target, *self._pargs, pool.ctrl, pool.wait_spins):
                 pool.finish()
-                par_end(nb, target, self._sy, self._a["xh"], self._ipar)
+                par_end(x.shape[1], target, self._sy, self._a["xh"], self._ipar)
         if target is not y:
             y[...] = target
         return y

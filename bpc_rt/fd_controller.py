@@ -276,29 +276,7 @@ class FdBlockController(FxlmsController):
         -------
         y : (J, B) ndarray
         """
-        from .controller import BlockError
-        x = self._block_arg(x, self.n_refs, "x", self._stage_x)
-        nb = x.shape[1]
-        if nb < 1 or nb > self.max_block:
-            raise BlockError(f"x: block length {nb} not in 1..max_block={self.max_block}")
-        e = self._block_arg(e, self.n_mics, "e", self._stage_e)
-        if e.shape[1] != nb:
-            raise BlockError(f"e: block length {e.shape[1]} differs from x's {nb}")
-        if out is None:
-            y = np.empty((self.n_sources, nb), self.dtype)
-            target = y
-        else:
-            if not isinstance(out, np.ndarray) or out.dtype != self.dtype:
-                raise BlockError(f"out: expected a {self.dtype} ndarray, got "
-                                 f"{getattr(out, 'dtype', type(out).__name__)}")
-            if out.shape != (self.n_sources, nb):
-                raise BlockError(f"out: expected shape (J, B) = {(self.n_sources, nb)}, "
-                                 f"got {out.shape}")
-            if not out.flags.writeable:
-                raise BlockError("out: array is read-only")
-            y = out
-            target = out if (out.flags.c_contiguous and out.flags.aligned) else \
-                self._stage_y[:out.size].reshape(out.shape)
+        x, e, y, target = self._block_args(x, e, out)
         fd_block(x, e, target, *self._args)
         if target is not y:
             y[...] = target
