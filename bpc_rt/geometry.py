@@ -30,14 +30,13 @@ source j is nearest mic j, as in the paper.
 from __future__ import annotations
 
 import functools
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 __all__ = ["Geometry", "fibonacci_sphere", "ring_sphere", "ring_counts", "paper_mic_layout",
-           "cache_dir", "homothetic", "observation_mesh", "spherical_to_cartesian",
+           "homothetic", "observation_mesh", "spherical_to_cartesian",
            "build_geometry", "groups_from_config"]
 
 
@@ -119,6 +118,16 @@ def ring_sphere(n: int, radius: float, n_rings: int = 8, *, counts=None,
     counts = ring_counts(n, n_rings) if counts is None else np.asarray(counts, dtype=int)
     if counts.sum() != n or counts[0] != 1 or counts[-1] != 1 or (counts < 1).any():
         raise ValueError(f"ring counts {counts.tolist()} do not fit {n} points with poles")
+    x, unpack = _ring_start(counts)
+    if optimise and n <= 600:
+        x = _optimised_rings(counts)
+    return _ring_points(counts, *unpack(x), radius)
+
+
+def _ring_start(counts: np.ndarray):
+    """The unoptimised ring layout's parameters (equally spaced latitudes, every other
+    ring turned by half its spacing), ``(2 inner,)``, and their unpacking into
+    per-ring (latitudes, azimuth offsets) with the poles added."""
     inner = len(counts) - 2
     theta0 = np.pi * np.arange(1, inner + 1) / (inner + 1)
     off0 = np.where(np.arange(inner) % 2 == 0, 0.0, 0.5) * 2.0 * np.pi / counts[1:-1]
@@ -128,10 +137,7 @@ def ring_sphere(n: int, radius: float, n_rings: int = 8, *, counts=None,
         offs = np.concatenate([[0.0], v[inner:2 * inner], [0.0]])
         return theta, offs
 
-    x = np.concatenate([theta0, off0])
-    if optimise and n <= 600:
-        x = _optimised_rings(counts)
-    return _ring_points(counts, *unpack(x), radius)
+    return np.concatenate([theta0, off0]), unpack
 
 
 def _optimise_rings(counts: np.ndarray) -> np.ndarray:
@@ -140,13 +146,8 @@ def _optimise_rings(counts: np.ndarray) -> np.ndarray:
 
     n = int(counts.sum())
     inner = len(counts) - 2
-    theta0 = np.pi * np.arange(1, inner + 1) / (inner + 1)
-    off0 = np.where(np.arange(inner) % 2 == 0, 0.0, 0.5) * 2.0 * np.pi / counts[1:-1]
-
-    def unpack(v):
-        theta = np.concatenate([[0.0], v[:inner], [np.pi]])
-        offs = np.concatenate([[0.0], v[inner:2 * inner], [0.0]])
-        return theta, offs
+    best, unpack = _ring_start(counts)
+    theta0 = best[:inner]
 
     iu = np.triu_indices(n, 1)
 
@@ -157,7 +158,6 @@ def _optimise_rings(counts: np.ndarray) -> np.ndarray:
     grad = np.zeros(2 * inner + 1)
     grad[-1] = -1.0
     bounds = [(1e-3, np.pi - 1e-3)] * inner + [(-np.pi, np.pi)] * inner + [(0.0, 2.0)]
-    best = np.concatenate([theta0, off0])
     for stagger in (0.5, 0.25):  # two starts: half- and quarter-spacing offsets
         off = np.where(np.arange(inner) % 2 == 0, 0.0, stagger) * 2.0 * np.pi / counts[1:-1]
         start = np.concatenate([theta0, off])
@@ -171,19 +171,6 @@ def _optimise_rings(counts: np.ndarray) -> np.ndarray:
     return best
 
 
-def cache_dir() -> Path | None:
-    """bpc-rt's per-user cache folder: ``$BPC_RT_CACHE_DIR``, systemd's
-    ``$CACHE_DIRECTORY``, ``$XDG_CACHE_HOME/bpc-rt`` or ``~/.cache/bpc-rt``
-    (None when there is no home to put it in)."""
-    for var, sub in (("BPC_RT_CACHE_DIR", ""), ("CACHE_DIRECTORY", ""),
-                     ("XDG_CACHE_HOME", "bpc-rt")):
-        v = os.environ.get(var)
-        if v:
-            return Path(v.split(":")[0]) / sub
-    home = Path.home() if "HOME" in os.environ else None
-    return None if home is None else home / ".cache" / "bpc-rt"
-
-
 def _optimised_rings(counts: np.ndarray) -> np.ndarray:
     """:func:`_optimise_rings`, kept on disk between runs (it takes seconds).
 
@@ -193,35 +180,14 @@ def _optimised_rings(counts: np.ndarray) -> np.ndarray:
     length is recomputed. Any failure to read or write the cache only costs
     the optimisation.
     """
-    import hashlib
-
     import scipy
 
-    key = hashlib.sha256(repr((tuple(int(c) for c in counts), np.__version__,
-                               scipy.__version__)).encode() + _SOURCE).hexdigest()[:24]
-    folder = cache_dir()
-    path = None if folder is None else folder / f"rings-{key}.npy"
-    if path is not None:
-        try:
-            x = np.load(path, allow_pickle=False)
-            if x.shape == (2 * (len(counts) - 2),) and x.dtype == np.float64 \
-                    and np.all(np.isfinite(x)):
-                return x
-        except (OSError, ValueError):
-            pass
-    x = _optimise_rings(counts)
-    if path is not None:
-        try:
-            import io
-
-            from .store import atomic_write_bytes
-            folder.mkdir(parents=True, exist_ok=True)
-            buf = io.BytesIO()
-            np.save(buf, x, allow_pickle=False)
-            atomic_write_bytes(path, buf.getvalue())
-        except OSError:
-            pass
-    return x
+    from .store import cached_array
+    inner = len(counts) - 2
+    key = repr((tuple(int(c) for c in counts), np.__version__, scipy.__version__)).encode()
+    return cached_array("rings", key + _SOURCE, lambda: _optimise_rings(counts),
+                        valid=lambda x: x.shape == (2 * inner,) and x.dtype == np.float64
+                        and bool(np.all(np.isfinite(x))))
 
 
 _SOURCE = Path(__file__).read_bytes()

@@ -118,6 +118,50 @@ def atomic_write_bytes(path, data: bytes) -> None:
         f.write(data)
 
 
+def cache_dir() -> Path | None:
+    """bpc-rt's per-user cache folder: ``$BPC_RT_CACHE_DIR``, systemd's
+    ``$CACHE_DIRECTORY``, ``$XDG_CACHE_HOME/bpc-rt`` or ``~/.cache/bpc-rt``
+    (None when there is no home to put it in)."""
+    for var, sub in (("BPC_RT_CACHE_DIR", ""), ("CACHE_DIRECTORY", ""),
+                     ("XDG_CACHE_HOME", "bpc-rt")):
+        v = os.environ.get(var)
+        if v:
+            return Path(v.split(":")[0]) / sub
+    home = Path.home() if "HOME" in os.environ else None
+    return None if home is None else home / ".cache" / "bpc-rt"
+
+
+def cached_array(name: str, key: bytes, compute, *, valid) -> np.ndarray:
+    """``compute()``, kept in :func:`cache_dir` as ``{name}-{sha256(key)}.npy``.
+
+    A file that cannot be read, or whose array ``valid(a)`` refuses, is
+    recomputed and rewritten (atomically); any failure to read or write the
+    cache costs only the computation.
+    """
+    import hashlib
+    import io
+
+    folder = cache_dir()
+    path = None if folder is None else folder / f"{name}-{hashlib.sha256(key).hexdigest()[:24]}.npy"
+    if path is not None:
+        try:
+            a = np.load(path, allow_pickle=False)
+            if valid(a):
+                return a
+        except (OSError, ValueError):
+            pass
+    a = compute()
+    if path is not None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            buf = io.BytesIO()
+            np.save(buf, a, allow_pickle=False)
+            atomic_write_bytes(path, buf.getvalue())
+        except OSError:
+            pass
+    return a
+
+
 def to_jsonable(obj):
     """numpy arrays and scalars to plain lists and numbers; NaN and inf to None."""
     if isinstance(obj, dict):

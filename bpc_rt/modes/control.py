@@ -472,33 +472,13 @@ def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:
 def _eigenfrequencies(radius: float, c: float, f_max: float, compute) -> np.ndarray:
     """``compute(radius, c, f_max)``, kept in the user cache (scipy.special and the
     Bessel zeros cost 0.3-0.8 s at every start); keyed by the inputs and the source."""
-    import hashlib
-
     from ..acoustics import dirichlet
-    from ..geometry import cache_dir
-    from ..store import atomic_write_bytes
-    key = hashlib.sha256(repr((float(radius), float(c), float(f_max))).encode()
-                         + Path(dirichlet.__file__).read_bytes()).hexdigest()[:24]
-    folder = cache_dir()
-    path = None if folder is None else folder / f"dirichlet-{key}.npy"
-    if path is not None:
-        try:
-            f = np.load(path, allow_pickle=False)
-            if f.ndim == 1 and f.dtype == np.float64 and np.all(np.isfinite(f)):
-                return f
-        except (OSError, ValueError):
-            pass
-    f = np.asarray(compute(radius, c, f_max), dtype=np.float64)
-    if path is not None:
-        try:
-            import io
-            folder.mkdir(parents=True, exist_ok=True)
-            buf = io.BytesIO()
-            np.save(buf, f, allow_pickle=False)
-            atomic_write_bytes(path, buf.getvalue())
-        except OSError:
-            pass
-    return f
+    from ..store import cached_array
+    key = repr((float(radius), float(c), float(f_max))).encode()
+    return cached_array("dirichlet", key + Path(dirichlet.__file__).read_bytes(),
+                        lambda: np.asarray(compute(radius, c, f_max), dtype=np.float64),
+                        valid=lambda f: f.ndim == 1 and f.dtype == np.float64
+                        and bool(np.all(np.isfinite(f))))
 
 
 def _model_checksum(cfg, paths_arg, g_hat) -> str:
