@@ -487,14 +487,7 @@ class FxlmsController:
                  dtype="float64", *, variant="sample", parallel=False, max_block=256,
                  eps=1e-6, n_threads=None, spin_s=2e-3,
                  min_parallel_macs=PARALLEL_MIN_MACS):
-        g = self._check_model(g_hat)
-        self.n_mics, self.n_sources, self.n_path = (int(s) for s in g.shape)
-        self.n_taps = self._check_int(n_taps, "n_taps", 1)
-        self.n_refs = self._check_int(n_refs, "n_refs", 1)
-        self.max_block = self._check_int(max_block, "max_block", 1)
-        self.step = self._check_float(step, "step", 0.0, False)
-        self.leakage = self._check_float(leakage, "leakage", 0.0, False)
-        self.eps = self._check_float(eps, "eps", 0.0, True)
+        g = self._check_common(g_hat, n_taps, n_refs, max_block, step, leakage, eps)
         if variant not in ("sample", "block"):
             raise ConfigError(f"variant: expected 'sample' or 'block', got {variant!r} "
                               f"(or 'fd-block': the block update by FFTs)")
@@ -533,6 +526,18 @@ class FxlmsController:
         self.n_threads = len(order)
 
     # ---------------------------------------------------------------- checks
+    def _check_common(self, g_hat, n_taps, n_refs, max_block, step, leakage, eps):
+        """Check and set what every variant shares; returns the model as float64."""
+        g = self._check_model(g_hat)
+        self.n_mics, self.n_sources, self.n_path = (int(s) for s in g.shape)
+        self.n_taps = self._check_int(n_taps, "n_taps", 1)
+        self.n_refs = self._check_int(n_refs, "n_refs", 1)
+        self.max_block = self._check_int(max_block, "max_block", 1)
+        self.step = self._check_float(step, "step", 0.0, False)
+        self.leakage = self._check_float(leakage, "leakage", 0.0, False)
+        self.eps = self._check_float(eps, "eps", 0.0, True)
+        return g
+
     @staticmethod
     def _check_model(g_hat):
         if np.iscomplexobj(g_hat):

@@ -106,14 +106,7 @@ class FdBlockController(FxlmsController):
         if parallel:
             raise ConfigError("parallel: the fd-block variant runs on one thread "
                               "(set control.parallel: false)")
-        g = self._check_model(g_hat)
-        self.n_mics, self.n_sources, self.n_path = (int(s) for s in g.shape)
-        self.n_taps = self._check_int(n_taps, "n_taps", 1)
-        self.n_refs = self._check_int(n_refs, "n_refs", 1)
-        self.max_block = self._check_int(max_block, "max_block", 1)
-        self.step = self._check_float(step, "step", 0.0, False)
-        self.leakage = self._check_float(leakage, "leakage", 0.0, False)
-        self.eps = self._check_float(eps, "eps", 0.0, True)
+        g = self._check_common(g_hat, n_taps, n_refs, max_block, step, leakage, eps)
         self.variant = "fd-block"
         self.normalized = bool(normalized)
         self.parallel = False
@@ -237,15 +230,6 @@ class FdBlockController(FxlmsController):
         out = np.zeros_like(self._a["w"]) if out is None else out
         out[:] = w
         return out
-
-    def set_tunables(self, *, step=None, leakage=None):
-        """Change the step and the leakage live (the kernel reads them every block)."""
-        if step is not None:
-            self.step = self._check_float(step, "step", 0.0, False)
-            self._par[0] = self.step
-        if leakage is not None:
-            self.leakage = self._check_float(leakage, "leakage", 0.0, False)
-            self._par[1] = self.leakage
 
     def reset(self):
         """Zero the weights and the history (the model is kept)."""

@@ -53,6 +53,8 @@ import numpy as np
 from numba import njit
 from scipy.fft import next_fast_len
 
+from .mimo_fir import check_fir
+
 __all__ = ["BlockFir"]
 
 
@@ -132,15 +134,7 @@ class BlockFir:
     """
 
     def __init__(self, h, max_block: int, dtype=np.float64, skip_zero_pairs: bool = True):
-        h = np.asarray(h)
-        if h.ndim != 3 or min(h.shape) < 1:
-            raise ValueError(f"h must have shape (n_out, n_in, N) with all sizes >= 1, "
-                             f"got {h.shape}")
-        if not np.all(np.isfinite(h)):
-            raise ValueError("h contains NaN or inf")
-        max_block = int(max_block)
-        if max_block < 1:
-            raise ValueError(f"max_block must be >= 1, got {max_block}")
+        h, max_block = check_fir(h, max_block)
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
             raise ValueError(f"dtype must be float64 or float32, got {self.dtype}")

@@ -58,7 +58,7 @@ from numba import njit
 
 from ..kernels.fft import irfft_planes, rfft_plan, rfft_planes
 
-__all__ = ["MimoFir", "default_partition"]
+__all__ = ["MimoFir", "default_partition", "check_fir"]
 
 
 def default_partition(n_taps: int) -> int:
@@ -297,6 +297,21 @@ def _levels(n_taps: int, p_len: int, n_part: int):
     return out
 
 
+def check_fir(h, max_block):
+    """A FIR matrix ``(n_out, n_in, N)`` of finite taps and a block bound >= 1, checked
+    (ValueError); returns ``(h as an array, max_block as an int)``."""
+    h = np.asarray(h)
+    if h.ndim != 3 or min(h.shape) < 1:
+        raise ValueError(f"h must have shape (n_out, n_in, N) with all sizes >= 1, "
+                         f"got {h.shape}")
+    if not np.all(np.isfinite(h)):
+        raise ValueError("h contains NaN or inf")
+    max_block = int(max_block)
+    if max_block < 1:
+        raise ValueError(f"max_block must be >= 1, got {max_block}")
+    return h, max_block
+
+
 class MimoFir:
     """Streaming MIMO FIR filter (partitioned, block-size independent, zero pairs skipped).
 
@@ -328,15 +343,7 @@ class MimoFir:
 
     def __init__(self, h, max_block: int, *, partition: int | None = None,
                  parts: int | None = None, skip_zero_pairs: bool = True):
-        h = np.asarray(h)
-        if h.ndim != 3 or min(h.shape) < 1:
-            raise ValueError(f"h must have shape (n_out, n_in, N) with all sizes >= 1, "
-                             f"got {h.shape}")
-        if not np.all(np.isfinite(h)):
-            raise ValueError("h contains NaN or inf")
-        max_block = int(max_block)
-        if max_block < 1:
-            raise ValueError(f"max_block must be >= 1, got {max_block}")
+        h, max_block = check_fir(h, max_block)
         h = np.asarray(h, dtype=np.float64)
         self.n_out, self.n_in, self.n_taps = h.shape
         self.max_block = max_block
