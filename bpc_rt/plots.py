@@ -263,8 +263,10 @@ def draw_psd(ax, spec: dict, *, interior_names=(), eig=None, off="off", on="on",
     ax.legend(loc="lower left", fontsize=7, ncol=2)
 
 
-def figure_title(report: dict, *, what: str = "bpc-rt control") -> str:
-    """Two lines: what was run, and how it ended."""
+def figure_title(report: dict, *, what: str = "bpc-rt control",
+                 headline: str = "headline", headline_sign: float = 1.0) -> str:
+    """Two lines: what was run, and how it ended (``headline``: the name of the
+    error-mic figure, ``headline_sign``: -1 to show attenuation as an error)."""
     ch = report.get("channels") or {}
     n_m = len(report.get("attenuation_mics_db") or [])
     n_s = len((ch.get("outputs") or {}).get("sources") or []) or "?"
@@ -278,7 +280,8 @@ def figure_title(report: dict, *, what: str = "bpc-rt control") -> str:
     oc = report.get("outcome", "?")
     why = report.get("outcome_reason")
     l2 = (f"outcome: {oc.upper()}" + (f" ({why})" if why else "")
-          + (f"; headline {head:.1f} dB at the error mics" if head is not None else "")
+          + (f"; {headline} {headline_sign * head:.1f} dB at the error mics"
+             if head is not None else "")
           + f"; {report.get('duration_s', 0):.0f} s, xruns {report.get('xruns', 0)}, "
           f"{len(report.get('trips') or [])} trip(s); {report.get('date', '')}")
     if len(l2) > 150:
@@ -370,7 +373,7 @@ def _reproduction_figure(report: dict, *, radius=None, c=None, output_limit=None
     draw_output(ax_o, hist, trips=trips, limit=output_limit)
     inner = report.get("reproduction_error_interior_db") or {}
     ax_b = fig.add_subplot(gs[2, 0])
-    draw_bars(ax_b, [-a for a in report.get("attenuation_mics_db") or []],
+    draw_bars(ax_b, report.get("reproduction_error_mics_db") or [],
               [inner[n] for n in names if n in inner], names,
               headline=report.get("mean_reproduction_error_mics_db"), ylabel=lab,
               higher_is_better=False)
@@ -391,10 +394,8 @@ def _reproduction_figure(report: dict, *, radius=None, c=None, output_limit=None
         ax_p = fig.add_subplot(gs[3, 1], sharex=ax_s)
         draw_psd(ax_p, spec, interior_names=names, eig=eig, off="target", on="error",
                  title="target (solid) and what is left of it, p - target (dashed)")
-    fig.suptitle(figure_title(report, what="bpc-rt reproduce").replace(
-        "headline", "reproduction error").replace(
-        f"{report.get('mean_attenuation_mics_db', 0):.1f} dB at",
-        f"{-(report.get('mean_attenuation_mics_db') or 0):.1f} dB at"), fontsize=10)
+    fig.suptitle(figure_title(report, what="bpc-rt reproduce", headline="reproduction error",
+                              headline_sign=-1.0), fontsize=10)
     fig.tight_layout()
     return fig
 
