@@ -98,10 +98,15 @@ def _counts(cfg):
     return M, J, Q, n_in, n_out
 
 
-def _ir_bytes(points, sources, fft_size) -> float:
-    """Peak of ``impulse_responses``: three complex (F, P, S) arrays and the real IFFT."""
-    F = fft_size // 2 + 1
-    return points * sources * (3 * 16 * F + 8 * fft_size)
+#: Peak bytes per (point, source, tap) of ``impulse_responses``' closed form: five
+#: float64 (P, S, n_taps) temporaries and a boolean mask (41.0-41.1 measured with
+#: tracemalloc for 33 x 31 x 256, 32 x 31 x 1024 and 60 x 61 x 512).
+IR_BYTES_PER_TAP = 42
+
+
+def _ir_bytes(points, sources, n_taps) -> float:
+    """Peak of ``impulse_responses`` for ``n_taps`` taps (independent of its FFT size)."""
+    return float(points * sources * n_taps * IR_BYTES_PER_TAP)
 
 
 def _pow2(n) -> int:
@@ -116,8 +121,8 @@ def _groups(cfg, M):
 
 def _plant_items(cfg, M, J, Q, n_in, n_out) -> list:
     ac, B = cfg.acoustics, cfg.audio.block
-    items = [Item("the plant's impulse responses", _ir_bytes(M + Q, J + 1, ac.ir_fft_size),
-                  ("geometry.n_mics", "acoustics.ir_fft_size"), True),
+    items = [Item("the plant's impulse responses", _ir_bytes(M + Q, J + 1, ac.ir_taps),
+                  ("geometry.n_mics", "acoustics.ir_taps"), True),
              Item("the plant's channel matrix", 8.0 * n_in * n_out * ac.ir_taps,
                   ("audio.inputs", "audio.outputs", "acoustics.ir_taps"))]
     nfft = ac.ir_taps + B
@@ -172,8 +177,8 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
         duration = c.duration_s if duration is None else duration
         if c.paths == "from-plant":
             items.append(Item("the from-plant model's impulse responses",
-                              _ir_bytes(M, J, max(ac.ir_fft_size, I)),
-                              ("geometry.n_mics", "acoustics.ir_fft_size"), True))
+                              _ir_bytes(M, J, max(ac.ir_taps, I)),
+                              ("geometry.n_mics", "control.path_taps"), True))
         from .controller import working_set_bytes
         ws = working_set_bytes(M, J, I, L, groups=_groups(cfg, M), dtype=c.dtype,
                                max_block=B)
@@ -224,8 +229,8 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
         items.append(Item("the per-repetition models", 8.0 * (idf.repetitions + 3) * M * J * I,
                           ("identify.repetitions", "geometry.n_mics", "control.path_taps")))
         if loopback:
-            items.append(Item("the plant's true paths", _ir_bytes(M, J, max(ac.ir_fft_size, I)),
-                              ("geometry.n_mics", "acoustics.ir_fft_size"), True))
+            items.append(Item("the plant's true paths", _ir_bytes(M, J, max(ac.ir_taps, I)),
+                              ("geometry.n_mics", "control.path_taps"), True))
         n_seg = idf.repetitions * (1 if Jp > 1 else J)
         n_solve = n_seg + (1 if Jp > 1 else J)
         per_solve = (Jp * I) ** 3 / 3 if dense else 500 * F * Jp * (Jp + M)

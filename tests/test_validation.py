@@ -132,12 +132,16 @@ def test_weak_paths_are_marked_and_refused_by_control(tmp_path, write_yaml, caps
 
 def test_resource_estimate_names_the_fields(monkeypatch):
     from bpc_rt import preflight
-    cfg = loads_config("acoustics: {ir_fft_size: 4194304}")
+    # the closed-form responses cost memory by their taps, not by the FFT size
+    small = preflight.estimate(loads_config(""), "control").nbytes
+    assert preflight.estimate(loads_config("acoustics: {ir_fft_size: 4194304}"),
+                              "control").nbytes < 2 * small
+    cfg = loads_config("acoustics: {ir_taps: 1048576, ir_fft_size: 1048576}")
     est = preflight.estimate(cfg, "control")
-    assert est.largest().fields[-1] == "acoustics.ir_fft_size"
-    assert est.nbytes > 100 * 2 ** 30
+    assert est.largest().fields[-1] == "acoustics.ir_taps"
+    assert est.nbytes > 40 * 2 ** 30
     monkeypatch.setattr(preflight, "available_bytes", lambda: (8 * 2.0 ** 30, "test"))
     with pytest.raises(preflight.ResourceError, match=r"control would need about .* GiB .*"
-                                                      r"acoustics.ir_fft_size"):
+                                                      r"acoustics.ir_taps"):
         preflight.check_resources(cfg, "control")
     preflight.check_resources(loads_config(""), "identify")   # the default fits in 8 GiB
