@@ -193,8 +193,15 @@ def _partition(groups, n_threads, split_groups, n_path=1, n_taps=1):
     return tasks, order
 
 
-def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_block):
-    """Sizes of every array of the controller (no allocation)."""
+def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_block,
+            variant="sample"):
+    """Sizes of every array of the controller (no allocation).
+
+    The filtered-reference history ``rh`` is one row per pair for the block
+    variant, and chunked per source for the sample variant (see
+    ``fxlms._update_sample``): ``(sum_t ns_t mp_t, K, TR)`` elements, task
+    ``t``'s at ``rc0[t]``, with ``mp_t`` its mics up to a multiple of 8.
+    """
     it = np.dtype(dtype).itemsize
     lanes = 64 // it
     ip = _ceil(n_path, 8)
@@ -213,20 +220,24 @@ def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_blo
         r0.append(n_refs * max_block * cols[t])
         assert nc % lanes == 0
     tr = _ceil(lp + max_block + lanes, lanes)
-    mmax = max(len(m) for m, _ in groups)
+    mmax = _ceil(max(len(m) for m, _ in groups), 8)
+    rc0, rows = [], 0
+    for g, _, ns in tasks:
+        rc0.append(rows * n_refs * tr)
+        rows += ns * _ceil(len(groups[g][0]), 8)
     shapes = {
         "xh": (n_refs, _ceil(h0 + max_block + lanes, lanes)),
         "gt": (ip * ncol,),
         "rout": (n_refs * max_block * ncol,),
-        "rh": (ncol, n_refs, tr),
+        "rh": (ncol if variant == "block" else rows, n_refs, tr),
         "w": (n_src, n_refs, lp + 2 * lanes),
         "sh": (len(groups), tr),
         "cbuf": (len(tasks), max_block * mmax),
         "lamb": (len(tasks), max_block),
     }
     nbytes = {k: int(np.prod(v)) * it for k, v in shapes.items()}
-    return dict(ip=ip, lp=lp, h0=h0, lanes=lanes, cols=cols, gt0=gt0, rout0=r0,
-                shapes=shapes, nbytes=nbytes)
+    return dict(ip=ip, lp=lp, h0=h0, tr=tr, lanes=lanes, cols=cols, gt0=gt0, rout0=r0,
+                rc0=rc0, shapes=shapes, nbytes=nbytes)
 
 
 def _l2_bytes():
@@ -580,7 +591,7 @@ class FxlmsController:
     def _build(self, tasks, order):
         dt = self.dtype
         lay = _layout(self.n_mics, self.n_sources, self.n_refs, self.n_path, self.n_taps,
-                      self.groups, tasks, dt, self.max_block)
+                      self.groups, tasks, dt, self.max_block, self.variant)
         self._lay = lay
         self._ip, self._lp, self._h0 = lay["ip"], lay["lp"], lay["h0"]
         a = {k: _aligned_zeros(s, dt) for k, s in lay["shapes"].items()}
@@ -592,7 +603,7 @@ class FxlmsController:
             mg, sg = self.groups[g]
             nc = _ceil(ns * len(mg), 64 // dt.itemsize)
             trows.append([g, len(srcs), ns, mic_off[g], len(mg), lay["cols"][t], nc,
-                          lay["gt0"][t], lay["rout0"][t], 0])
+                          lay["gt0"][t], lay["rout0"][t], lay["rc0"][t]])
             gtt = a["gt"][lay["gt0"][t]:lay["gt0"][t] + self._ip * nc].reshape(self._ip, nc)
             for jl in range(ns):
                 j = sg[first + jl]
@@ -608,7 +619,7 @@ class FxlmsController:
             self._order[th, :len(o)] = o
         self._par = np.array([self.step, self.leakage, self.eps, 0.0, 1.0], dt)
         self._ipar = np.array([self.n_taps, int(self.normalized), int(self.variant == "block"),
-                               self._h0, self._ip], np.int64)
+                               self._h0, self._ip, lay["tr"]], np.int64)
         self._a = a
         self._stage_x = np.zeros(self.n_refs * self.max_block, dt)
         self._stage_e = np.zeros(self.n_mics * self.max_block, dt)

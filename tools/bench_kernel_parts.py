@@ -66,7 +66,7 @@ def _append(reps, nb, xh, gt, rout, rh, w, tasks, ipar, lamb):
     for _ in range(reps):
         for t in range(tasks.shape[0]):
             gtt, rt = F._task_views(t, gt, rout, tasks, ipar, xh.shape[0], lamb.shape[1])
-            F._append_history(t, nb, lp, rt, rh, tasks)
+            F._append_history(t, nb, lp, rt, rh, tasks, ipar)
 
 
 @njit(**JIT)
@@ -93,7 +93,7 @@ def _shift(reps, nb, rh, w, sh, tasks, ipar):
     lp = w.shape[2] - 2 * (64 // w.itemsize)
     for _ in range(reps):
         for t in range(tasks.shape[0]):
-            F._shift_history(t, nb, lp, rh, sh, tasks, ipar[F.I_NORM] != 0)
+            F._shift_history(t, nb, lp, rh, sh, tasks, ipar)
 
 
 @njit(**JIT)

@@ -31,6 +31,8 @@ unsigned index, so that numba emits no negative-index wrap-around code and
 LLVM vectorises it; ``fastmath`` allows re-association and fused
 multiply-adds but keeps NaN/infinity semantics (a diverging filter still
 shows as NaN). Helpers take element offsets into flat views of the arrays.
+The sample update's pass (:func:`pass_rows`) is written in LLVM IR, as
+vectors: numba's loops cannot give it one base address for 16 history rows.
 
 Everything jitted for the FXLMS lives in this one module on purpose: numba's
 on-disk cache is invalidated per source file, so a helper kept in another
@@ -57,19 +59,25 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
 * ``rout`` flat; task ``t``'s block at ``rout0`` is (K, Bmax, nc): scratch, the
   filtered reference of the block. Per-task blocks keep the threads' written
   memory apart (no false sharing, not even through the prefetchers).
-* ``rh`` (P, K, TR): filtered-reference history; ``rh[p, k, Lp - 1 + b]`` is
-  block sample ``b`` (``TR >= Lp + Bmax + U``).
+* ``rh``: filtered-reference history, ``TR >= Lp + Bmax + U`` entries per
+  row, entry ``Lp - 1 + b`` holding block sample ``b``. Block variant: (P, K,
+  TR), one row per pair, ``rh[p, k, Lp - 1 + b]``. Sample variant: chunked
+  per source (see :func:`_update_sample`), task ``t``'s ``n_src * mp`` rows
+  (``mp``: its mics up to a multiple of 8, the extra rows zero) from flat
+  offset ``rc0``.
 * ``w`` (J, K, Lp + 2U): weights, taps reversed behind ``U`` guard entries:
   ``w[j, k, U + q] = W[j, k, Lp-1-q]``; the guards and the ``Lp - L`` padding
   taps ``q < Lp - L`` are kept at zero.
 * ``sh`` (G, TS): per-group power history (normalised variant),
   ``sh[g, Lp - 1 + b] = sum_{p in g, k} R_p,k(n0+b)**2``.
-* ``cbuf`` (T, Bmax * Mmax), ``lamb`` (T, Bmax): per-task scratch.
+* ``cbuf`` (T, Bmax * Mmax), ``lamb`` (T, Bmax): per-task scratch (``Mmax``
+  the largest group's mics up to a multiple of 8; the entries beyond a
+  task's mics stay zero, the sample update reads them as zero coefficients).
 * ``tasks`` (T, 10) int64: ``group, src_off, n_src, mic_off, n_mic, c0, nc,
-  gt0, rout0, 0``; ``srcs``/``mics`` list global source/mic indices.
+  gt0, rout0, rc0``; ``srcs``/``mics`` list global source/mic indices.
 * ``order`` (n_threads, n_slots) int64: tasks per thread, ``-1`` = none.
-* ``par`` (5,): ``alpha, beta', eps, 0, 1`` (in the state dtype); ``ipar`` (5,)
-  int64: ``L, normalised, block_variant, H0, Ip``.
+* ``par`` (5,): ``alpha, beta', eps, 0, 1`` (in the state dtype); ``ipar`` (6,)
+  int64: ``L, normalised, block_variant, H0, Ip, TR``.
 """
 
 import hashlib
@@ -288,10 +296,107 @@ def shift_left(f, o, n, by):
         f[a + i] = f[s + i]
 
 
+@intrinsic
+def pass_rows(typingctx, wf, wo, nch, xf, xo, rf, p0, cstride, lam, coefs):
+    """One pass of the sample update over ``nch`` chunks of ``U`` lanes, in vectors.
+
+    For chunk ``c`` and lane ``l`` (``i = c U + l``): ``acc += wf[wo+i] *
+    xf[xo+i]`` with the weights as on entry, then ``wf[wo+i] = lam * wf[wo+i] +
+    sum_r coefs[r] * rf[p0 + c cstride + r U + l]`` (``r < len(coefs)``, rows in
+    four partial sums). Returns ``acc`` (the lanes summed in order).
+
+    Written in LLVM IR because numba's loops cannot say it: each chunk of a
+    history row is one aligned vector at a constant offset from one base
+    pointer (the chunked history layout, see :func:`_update_sample`), so the
+    16 rows of a pass cost one address register, not 16, and no load splits
+    a cache line. ``xo``, ``p0`` and ``cstride`` are multiples of ``U``; the
+    weight row is read and written unaligned. The coefficients are one
+    tuple of the state dtype (their broadcasts stay in registers).
+    """
+    nrows = coefs.count
+
+    def codegen(context, builder, sig, args):
+        wfa = context.make_array(sig.args[0])(context, builder, args[0])
+        xfa = context.make_array(sig.args[3])(context, builder, args[3])
+        rfa = context.make_array(sig.args[5])(context, builder, args[5])
+        wo_, nch_, xo_, p0_, cs_, lam_, co_ = (args[1], args[2], args[4], args[6], args[7],
+                                                args[8], args[9])
+        elt = context.get_value_type(sig.args[0].dtype)
+        width = 512 // sig.args[0].dtype.bitwidth
+        vec = ir.VectorType(elt, width)
+        vptr = vec.as_pointer()
+        i64, i32 = ir.IntType(64), ir.IntType(32)
+        name = f"llvm.fma.v{width}f{sig.args[0].dtype.bitwidth}"
+        fma = cgutils.get_or_insert_function(builder.module,
+                                             ir.FunctionType(vec, [vec, vec, vec]), name)
+        zeros = ir.Constant(ir.VectorType(i32, width), [0] * width)
+        undef = ir.Constant(vec, ir.Undefined)
+
+        def bcast(v):
+            v = builder.insert_element(undef, v, ir.Constant(i32, 0))
+            return builder.shuffle_vector(v, undef, zeros)
+
+        def at(ary, off):
+            return builder.bitcast(builder.gep(ary.data, [off]), vptr)
+
+        lamv = bcast(lam_)
+        av = [bcast(builder.extract_value(co_, r)) for r in range(nrows)]
+        accp = cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * width))
+        al = sig.args[0].dtype.bitwidth // 8
+        nc = context.cast(builder, nch_, sig.args[2], types.int64)
+        wo64 = context.cast(builder, wo_, sig.args[1], types.int64)
+        xo64 = context.cast(builder, xo_, sig.args[4], types.int64)
+        p064 = context.cast(builder, p0_, sig.args[6], types.int64)
+        cs64 = context.cast(builder, cs_, sig.args[7], types.int64)
+        with cgutils.for_range(builder, nc) as loop:
+            lane0 = builder.mul(loop.index, ir.Constant(i64, width))
+            wp = at(wfa, builder.add(wo64, lane0))
+            wv = builder.load(wp, align=al)
+            xv = builder.load(at(xfa, builder.add(xo64, lane0)), align=al)
+            builder.store(builder.call(fma, [wv, xv, builder.load(accp)]), accp)
+            base = builder.add(p064, builder.mul(loop.index, cs64))
+            rows = [builder.load(at(rfa, builder.add(base, ir.Constant(i64, width * r))),
+                                 align=al) for r in range(nrows)]
+            parts = []
+            for g in range(min(4, nrows)):
+                acc = None
+                for r in range(g, nrows, 4):
+                    acc = (builder.fmul(av[r], rows[r]) if acc is None
+                           else builder.call(fma, [av[r], rows[r], acc]))
+                parts.append(acc)
+            t = builder.call(fma, [lamv, wv, parts[0]])
+            if len(parts) > 1:
+                t = builder.fadd(t, parts[1])
+            if len(parts) > 3:
+                t = builder.fadd(t, builder.fadd(parts[2], parts[3]))
+            elif len(parts) > 2:
+                t = builder.fadd(t, parts[2])
+            builder.store(t, wp, align=al)
+        accv = builder.load(accp)
+        out = builder.extract_element(accv, ir.Constant(i32, 0))
+        for i in range(1, width):
+            out = builder.fadd(out, builder.extract_element(accv, ir.Constant(i32, i)))
+        return out
+
+    return wf.dtype(wf, wo, nch, xf, xo, rf, p0, cstride, lam, coefs), codegen
+
+
+@njit(**JIT_INLINE)
+def _coefs16(cf, c):
+    return (cf[c], cf[c + 1], cf[c + 2], cf[c + 3], cf[c + 4], cf[c + 5], cf[c + 6], cf[c + 7],
+            cf[c + 8], cf[c + 9], cf[c + 10], cf[c + 11], cf[c + 12], cf[c + 13], cf[c + 14],
+            cf[c + 15])
+
+
+@njit(**JIT_INLINE)
+def _coefs8(cf, c):
+    return (cf[c], cf[c + 1], cf[c + 2], cf[c + 3], cf[c + 4], cf[c + 5], cf[c + 6], cf[c + 7])
+
+
 # ipar slots
-I_L, I_NORM, I_BLOCK, I_H0, I_IP = 0, 1, 2, 3, 4
+I_L, I_NORM, I_BLOCK, I_H0, I_IP, I_TR = 0, 1, 2, 3, 4, 5
 # tasks columns
-T_GROUP, T_SRC0, T_NSRC, T_MIC0, T_NMIC, T_COL0, T_NCOL, T_GT0, T_ROUT0 = range(9)
+T_GROUP, T_SRC0, T_NSRC, T_MIC0, T_NMIC, T_COL0, T_NCOL, T_GT0, T_ROUT0, T_RC0 = range(10)
 # par slots
 P_ALPHA, P_BETA, P_EPS, P_ZERO, P_ONE = 0, 1, 2, 3, 4
 
@@ -319,34 +424,82 @@ def _filtered_reference(nb, xh, gtt, rt, h0):
         fr_gemm(gtt, xf, k * hx + h0 - (ip - 1), nb, rt[k], 0, gtt.shape[1])
 
 
+@njit(**JIT_INLINE)
+def _padded_mics(nm):
+    """Rows per source in the sample variant's chunked history: ``nm`` up to a multiple of 8."""
+    return (nm + 7) // 8 * 8
+
+
 @njit(**JIT)
-def _append_history(t, nb, lp, rt, rh, tasks):
-    """``rh[c0 + c, k, lp - 1 + b] = rt[k, b, c]`` for the task's real pairs."""
+def _append_history(t, nb, lp, rt, rh, tasks, ipar):
+    """The block's filtered reference into the task's history (layout by variant).
+
+    Block variant: ``rh[c0 + c, k, lp - 1 + b] = rt[k, b, c]``. Sample variant:
+    the chunked layout of :func:`_update_sample`.
+    """
     kk = rt.shape[0]
-    tr = rh.shape[2]
     c0 = tasks[t, T_COL0]
-    npairs = tasks[t, T_NSRC] * tasks[t, T_NMIC]
+    nj = tasks[t, T_NSRC]
+    nm = tasks[t, T_NMIC]
     rf = rh.reshape(rh.size)
-    for c in range(npairs):
+    if ipar[I_BLOCK] != 0:
+        tr = rh.shape[2]
+        for c in range(nj * nm):
+            for k in range(kk):
+                o = ((c0 + c) * kk + k) * tr + lp - 1
+                rk = rt[k]
+                for b in range(nb):
+                    rf[o + b] = rk[b, c]
+        return
+    lanes = 64 // rh.itemsize
+    mp = _padded_mics(nm)
+    cs = mp * lanes
+    tr = ipar[I_TR]
+    r0 = tasks[t, T_RC0]
+    for jl in range(nj):
         for k in range(kk):
-            o = ((c0 + c) * kk + k) * tr + lp - 1
+            ro = r0 + (jl * kk + k) * tr * mp
             rk = rt[k]
             for b in range(nb):
-                rf[o + b] = rk[b, c]
+                n = lp - 1 + b
+                o = ro + (n // lanes) * cs + n % lanes
+                rb = rk[b]
+                for ml in range(nm):
+                    rf[o + ml * lanes] = rb[jl * nm + ml]
 
 
 @njit(**JIT)
-def _shift_history(t, nb, lp, rh, sh, tasks, normalized):
+def _shift_history(t, nb, lp, rh, sh, tasks, ipar):
     """Drop the block's oldest ``nb`` samples from the task's histories."""
-    kk = rh.shape[1]
-    tr = rh.shape[2]
     c0 = tasks[t, T_COL0]
-    npairs = tasks[t, T_NSRC] * tasks[t, T_NMIC]
+    nj = tasks[t, T_NSRC]
+    nm = tasks[t, T_NMIC]
+    kk = rh.shape[1]
     rf = rh.reshape(rh.size)
-    for p in range(c0, c0 + npairs):
-        for k in range(kk):
-            shift_left(rf, (p * kk + k) * tr, lp - 1, nb)
-    if normalized:
+    if ipar[I_BLOCK] != 0:
+        tr = rh.shape[2]
+        for p in range(c0, c0 + nj * nm):
+            for k in range(kk):
+                shift_left(rf, (p * kk + k) * tr, lp - 1, nb)
+    else:
+        lanes = 64 // rh.itemsize
+        mp = _padded_mics(nm)
+        cs = mp * lanes
+        tr = ipar[I_TR]
+        r0 = tasks[t, T_RC0]
+        keep = (lp - 1 + lanes - 1) // lanes        # chunks holding the kept samples
+        for q in range(nj * kk):
+            ro = r0 + q * tr * mp
+            if nb % lanes == 0:                     # whole chunks move
+                shift_left(rf, ro, keep * cs, (nb // lanes) * cs)
+            else:
+                for n in range(lp - 1):
+                    a = ro + (n // lanes) * cs + n % lanes
+                    m = n + nb
+                    f = ro + (m // lanes) * cs + m % lanes
+                    for ml in range(nm):
+                        rf[a + ml * lanes] = rf[f + ml * lanes]
+    if ipar[I_NORM] != 0:
         g = tasks[t, T_GROUP]
         shift_left(sh[g], 0, lp - 1, nb)
 
@@ -417,26 +570,39 @@ def _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar):
 def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     """Sample-exact output and update for the task's sources.
 
-    At sample ``b`` weight tap ``i`` (reversed, ``i < Lp``) meets history
-    entry ``b + i``: the weight row is read and written aligned, the history
-    rows are read unaligned. (Aligning the history instead, with the weight
-    row shifted by ``b mod U``, made every weight store straddle two cache
-    lines and the next pass's loads of it wait on them: 10-25 % slower.) The
-    ``Lp - L`` padding taps are zeroed again after each sample.
+    The history is chunked: for source ``jl`` of the task and reference
+    ``k``, entry ``n`` (``n < TR``) of mic ``ml`` sits at ``ro + (n // U) *
+    mp U + ml U + n % U`` (``mp`` = the task's mics up to a multiple of 8,
+    the extra rows kept at zero), so one chunk of ``U`` entries of 16 mics
+    is 16 aligned vectors at constant offsets from one address
+    (:func:`pass_rows`). At sample ``b`` a pass runs over the ``Lp + U``
+    entries from the chunk boundary ``b - b mod U``, with the weight row
+    shifted by ``b mod U`` into its guard taps (read and written unaligned,
+    once per pass); passes take 16 rows, or 8 for the last 8, and only the
+    first leaks and gives the output. The guard and padding taps are zeroed
+    again after each sample (they are zero whenever an output is computed).
+    (Against one row per pair read unaligned with the weight row aligned, the
+    layout before: the update stage of ``paper-broadband`` went from 110 to
+    72.5 us per block, ``tools/bench_kernel_parts.py``; by a micro-benchmark
+    of the pass alone, 1.6x at 16 mics and 1.8x at 30.)
     """
     zero = par[P_ZERO]
+    one = par[P_ONE]
     ll = ipar[I_L]
     h0 = ipar[I_H0]
+    tr = ipar[I_TR]
     kk = xh.shape[0]
     hx = xh.shape[1]
-    tr = rh.shape[2]
     wl = w.shape[2]
     lanes = 64 // w.itemsize
     lp = wl - 2 * lanes
     so = tasks[t, T_SRC0]
     nj = tasks[t, T_NSRC]
     nm = tasks[t, T_NMIC]
-    c0 = tasks[t, T_COL0]
+    r0 = tasks[t, T_RC0]
+    mp = _padded_mics(nm)
+    cs = mp * lanes
+    nch = lp // lanes + 1
     bmax = lamb.shape[1]
     mmax = cbuf.shape[1] // bmax
     xf = xh.reshape(xh.size)
@@ -444,24 +610,40 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     wf = w.reshape(w.size)
     cf = cbuf[t]
     lam = lamb[t]
-    rs = kk * tr
     for jl in range(nj):
         j = srcs[so + jl]
         yj = y[j]
         for b in range(nb):
             yj[b] = zero
-        pb = c0 + jl * nm
         for k in range(kk):
-            wo = (j * kk + k) * wl + lanes
+            base = (j * kk + k) * wl
             xo = k * hx + h0 - (lp - 1)
-            ro = (pb * kk + k) * tr
+            ro = r0 + (jl * kk + k) * tr * mp
             for b in range(nb):
+                sh = b % lanes
+                ba = b - sh
+                wo = base + lanes - sh
                 co = b * mmax
-                acc, done = out_leak_axpy(wf, wo, lp, xf, xo + b, lam[b], rf, ro + b, rs,
-                                          cf, co, nm, zero)
-                axpy_rows(wf, wo, lp, rf, ro + b + done * rs, rs, cf, co + done, nm - done,
-                          zero)
-                fill(wf, wo, lp - ll, zero)
+                p = ro + (ba // lanes) * cs
+                if mp > 8:
+                    acc = pass_rows(wf, wo, nch, xf, xo + ba, rf, p, cs, lam[b],
+                                    _coefs16(cf, co))
+                    done = 16
+                else:
+                    acc = pass_rows(wf, wo, nch, xf, xo + ba, rf, p, cs, lam[b],
+                                    _coefs8(cf, co))
+                    done = 8
+                while done < mp:
+                    if mp - done > 8:
+                        pass_rows(wf, wo, nch, xf, xo + ba, rf, p + done * lanes, cs, one,
+                                  _coefs16(cf, co + done))
+                        done += 16
+                    else:
+                        pass_rows(wf, wo, nch, xf, xo + ba, rf, p + done * lanes, cs, one,
+                                  _coefs8(cf, co + done))
+                        done += 8
+                fill(wf, base, lanes + lp - ll, zero)
+                fill(wf, base + lanes + lp, lanes, zero)
                 yj[b] += acc
 
 
@@ -514,13 +696,13 @@ def run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, m
     h0 = ipar[I_H0]
     gtt, rt = _task_views(t, gt, rout, tasks, ipar, xh.shape[0], lamb.shape[1])
     _filtered_reference(nb, xh, gtt, rt, h0)
-    _append_history(t, nb, lp, rt, rh, tasks)
+    _append_history(t, nb, lp, rt, rh, tasks, ipar)
     _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar)
     if ipar[I_BLOCK] != 0:
         _update_block(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar)
     else:
         _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar)
-    _shift_history(t, nb, lp, rh, sh, tasks, ipar[I_NORM] != 0)
+    _shift_history(t, nb, lp, rh, sh, tasks, ipar)
 
 
 @njit(**JIT)
@@ -554,8 +736,8 @@ def fxlms_block(x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
         Work description.
     par : (5,) ndarray
         ``alpha, beta', eps, 0, 1`` in the state dtype.
-    ipar : (5,) ndarray of int64
-        ``L, normalised, block_variant, H0, Ip``.
+    ipar : (6,) ndarray of int64
+        ``L, normalised, block_variant, H0, Ip, TR``.
     """
     nb = x.shape[1]
     h0 = ipar[I_H0]
