@@ -425,6 +425,13 @@ def _filtered_reference(nb, xh, gtt, rt, h0):
 
 
 @njit(**JIT_INLINE)
+def _lane_bits(itemsize):
+    """``log2(U)`` for elements of ``itemsize`` bytes (chunk arithmetic by shifts, not
+    divisions: the lane count is not a compile-time constant to numba)."""
+    return 3 if itemsize == 8 else 4
+
+
+@njit(**JIT_INLINE)
 def _padded_mics(nm):
     """Rows per source in the sample variant's chunked history: ``nm`` up to a multiple of 8."""
     return (nm + 7) // 8 * 8
@@ -452,6 +459,7 @@ def _append_history(t, nb, lp, rt, rh, tasks, ipar):
                     rf[o + b] = rk[b, c]
         return
     lanes = 64 // rh.itemsize
+    lb = _lane_bits(rh.itemsize)
     mp = _padded_mics(nm)
     cs = mp * lanes
     tr = ipar[I_TR]
@@ -462,7 +470,7 @@ def _append_history(t, nb, lp, rt, rh, tasks, ipar):
             rk = rt[k]
             for b in range(nb):
                 n = lp - 1 + b
-                o = ro + (n // lanes) * cs + n % lanes
+                o = ro + (n >> lb) * cs + (n & (lanes - 1))
                 rb = rk[b]
                 for ml in range(nm):
                     rf[o + ml * lanes] = rb[jl * nm + ml]
@@ -483,6 +491,7 @@ def _shift_history(t, nb, lp, rh, sh, tasks, ipar):
                 shift_left(rf, (p * kk + k) * tr, lp - 1, nb)
     else:
         lanes = 64 // rh.itemsize
+        lb = _lane_bits(rh.itemsize)
         mp = _padded_mics(nm)
         cs = mp * lanes
         tr = ipar[I_TR]
@@ -494,9 +503,9 @@ def _shift_history(t, nb, lp, rh, sh, tasks, ipar):
                 shift_left(rf, ro, keep * cs, (nb // lanes) * cs)
             else:
                 for n in range(lp - 1):
-                    a = ro + (n // lanes) * cs + n % lanes
+                    a = ro + (n >> lb) * cs + (n & (lanes - 1))
                     m = n + nb
-                    f = ro + (m // lanes) * cs + m % lanes
+                    f = ro + (m >> lb) * cs + (m & (lanes - 1))
                     for ml in range(nm):
                         rf[a + ml * lanes] = rf[f + ml * lanes]
     if ipar[I_NORM] != 0:
@@ -595,6 +604,7 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     hx = xh.shape[1]
     wl = w.shape[2]
     lanes = 64 // w.itemsize
+    lb = _lane_bits(w.itemsize)
     lp = wl - 2 * lanes
     so = tasks[t, T_SRC0]
     nj = tasks[t, T_NSRC]
@@ -620,11 +630,11 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
             xo = k * hx + h0 - (lp - 1)
             ro = r0 + (jl * kk + k) * tr * mp
             for b in range(nb):
-                sh = b % lanes
+                sh = b & (lanes - 1)
                 ba = b - sh
                 wo = base + lanes - sh
                 co = b * mmax
-                p = ro + (ba // lanes) * cs
+                p = ro + (ba >> lb) * cs
                 if mp > 8:
                     acc = pass_rows(wf, wo, nch, xf, xo + ba, rf, p, cs, lam[b],
                                     _coefs16(cf, co))
