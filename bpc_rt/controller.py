@@ -193,6 +193,11 @@ def _partition(groups, n_threads, split_groups, n_path=1, n_taps=1):
     return tasks, order
 
 
+#: Blocks of room in the sample variant's history ring: its kept entries move back
+#: once in about this many blocks (``fxlms._ring_begin``), not after every block.
+RING_BLOCKS = 4
+
+
 def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_block,
             variant="sample"):
     """Sizes of every array of the controller (no allocation).
@@ -220,6 +225,8 @@ def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_blo
         r0.append(n_refs * max_block * cols[t])
         assert nc % lanes == 0
     tr = _ceil(lp + max_block + lanes, lanes)
+    if variant != "block":
+        tr = _ceil(lp + RING_BLOCKS * max_block + 2 * lanes, lanes)
     mmax = _ceil(max(len(m) for m, _ in groups), 8)
     rc0, rows = [], 0
     for g, _, ns in tasks:
@@ -619,7 +626,7 @@ class FxlmsController:
             self._order[th, :len(o)] = o
         self._par = np.array([self.step, self.leakage, self.eps, 0.0, 1.0], dt)
         self._ipar = np.array([self.n_taps, int(self.normalized), int(self.variant == "block"),
-                               self._h0, self._ip, lay["tr"]], np.int64)
+                               self._h0, self._ip, lay["tr"], 0, -1], np.int64)
         self._a = a
         self._stage_x = np.zeros(self.n_refs * self.max_block, dt)
         self._stage_e = np.zeros(self.n_mics * self.max_block, dt)
@@ -733,6 +740,7 @@ class FxlmsController:
         """Zero the weights and every history (the model is kept)."""
         for k in ("xh", "rh", "w", "sh", "rout", "cbuf", "lamb"):
             self._a[k][:] = 0
+        self._ipar[6] = 0                       # the sample variant's history ring origin
 
     def warm_up(self):
         """Compile the kernel this controller uses (no effect on its state).

@@ -18,7 +18,11 @@ disturbed one), next to the whole block timed the same way:
   power history);
 * ``update``: output and weight update (sample or block variant; ``pairs K L
   + J K L`` multiply-adds per sample);
-* ``history shift``: the histories moved back by one block.
+* ``history shift``: the histories moved back by one block (block
+  variant, and the normalised power history); for the sample variant, whose
+  history is a ring, one move of its kept entries to the row's start, which
+  happens once in about ``controller.RING_BLOCKS`` blocks (timed here as if
+  every block, an upper bound).
 
 Printed per stage: microseconds per block, its share of the sum of stages,
 the multiply-adds it does, its GMAC/s, and that rate over the same-run
@@ -94,6 +98,8 @@ def _shift(reps, nb, rh, w, sh, tasks, ipar):
     for _ in range(reps):
         for t in range(tasks.shape[0]):
             F._shift_history(t, nb, lp, rh, sh, tasks, ipar)
+            if ipar[F.I_BLOCK] == 0:
+                F._ring_move(t, lp, rh, tasks, ipar)
 
 
 @njit(**JIT)
@@ -133,11 +139,27 @@ def parts(sc, reps: int, rounds: int, peak: float) -> list[tuple]:
                                          tasks, srcs, mics, par, ipar),
          (pairs * K * (I + L) + J * K * L) * B),
     ]
-    for _, f, _ in stages:
+    lanes = 64 // dt.itemsize
+    lp = w.shape[2] - 2 * lanes
+    wrap_at = 0                                    # the origin at which the ring wraps
+    while wrap_at + 2 * B + lp + lanes <= ipar[F.I_TR]:
+        wrap_at += B
+
+    def ready(name):
+        """A valid ring origin for the stages called without the block's own start."""
+        F._ring_begin(B, w, ipar)
+        if name == "history shift":
+            ipar[F.I_MOVE] = wrap_at               # force the ring's move each repetition
+        elif name != "whole block":
+            ipar[F.I_MOVE] = -1
+
+    for name, f, _ in stages:
+        ready(name)
         f(1)                                  # compile
     best = {name: np.inf for name, _, _ in stages}
     for _ in range(rounds):
         for name, f, _ in stages:
+            ready(name)
             t0 = time.perf_counter()
             f(reps)
             best[name] = min(best[name], (time.perf_counter() - t0) / reps)

@@ -59,12 +59,13 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
 * ``rout`` flat; task ``t``'s block at ``rout0`` is (K, Bmax, nc): scratch, the
   filtered reference of the block. Per-task blocks keep the threads' written
   memory apart (no false sharing, not even through the prefetchers).
-* ``rh``: filtered-reference history, ``TR >= Lp + Bmax + U`` entries per
-  row, entry ``Lp - 1 + b`` holding block sample ``b``. Block variant: (P, K,
-  TR), one row per pair, ``rh[p, k, Lp - 1 + b]``. Sample variant: chunked
+* ``rh``: filtered-reference history. Block variant: (P, K, TR), one row
+  per pair, ``rh[p, k, Lp - 1 + b]`` is block sample ``b`` (``TR >= Lp +
+  Bmax + U``), moved back by the block after each. Sample variant: chunked
   per source (see :func:`_update_sample`), task ``t``'s ``n_src * mp`` rows
   (``mp``: its mics up to a multiple of 8, the extra rows zero) from flat
-  offset ``rc0``.
+  offset ``rc0``, each a ring of ``TR >= Lp + 4 Bmax + 2U`` entries: sample
+  ``b`` at ``org + Lp - 1 + b`` (see :func:`_ring_begin`).
 * ``w`` (J, K, Lp + 2U): weights, taps reversed behind ``U`` guard entries:
   ``w[j, k, U + q] = W[j, k, Lp-1-q]``; the guards and the ``Lp - L`` padding
   taps ``q < Lp - L`` are kept at zero.
@@ -76,8 +77,10 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
 * ``tasks`` (T, 10) int64: ``group, src_off, n_src, mic_off, n_mic, c0, nc,
   gt0, rout0, rc0``; ``srcs``/``mics`` list global source/mic indices.
 * ``order`` (n_threads, n_slots) int64: tasks per thread, ``-1`` = none.
-* ``par`` (5,): ``alpha, beta', eps, 0, 1`` (in the state dtype); ``ipar`` (6,)
-  int64: ``L, normalised, block_variant, H0, Ip, TR``.
+* ``par`` (5,): ``alpha, beta', eps, 0, 1`` (in the state dtype); ``ipar`` (8,)
+  int64: ``L, normalised, block_variant, H0, Ip, TR``, and the sample
+  variant's history ring: ``org`` (the origin, advanced by the kernel each
+  block) and ``move`` (set for one block when the ring wraps).
 """
 
 import hashlib
@@ -394,7 +397,7 @@ def _coefs8(cf, c):
 
 
 # ipar slots
-I_L, I_NORM, I_BLOCK, I_H0, I_IP, I_TR = 0, 1, 2, 3, 4, 5
+I_L, I_NORM, I_BLOCK, I_H0, I_IP, I_TR, I_ORG, I_MOVE = 0, 1, 2, 3, 4, 5, 6, 7
 # tasks columns
 T_GROUP, T_SRC0, T_NSRC, T_MIC0, T_NMIC, T_COL0, T_NCOL, T_GT0, T_ROUT0, T_RC0 = range(10)
 # par slots
@@ -464,12 +467,13 @@ def _append_history(t, nb, lp, rt, rh, tasks, ipar):
     cs = mp * lanes
     tr = ipar[I_TR]
     r0 = tasks[t, T_RC0]
+    org = ipar[I_ORG]
     for jl in range(nj):
         for k in range(kk):
             ro = r0 + (jl * kk + k) * tr * mp
             rk = rt[k]
             for b in range(nb):
-                n = lp - 1 + b
+                n = org + lp - 1 + b
                 o = ro + (n >> lb) * cs + (n & (lanes - 1))
                 rb = rk[b]
                 for ml in range(nm):
@@ -478,39 +482,86 @@ def _append_history(t, nb, lp, rt, rh, tasks, ipar):
 
 @njit(**JIT)
 def _shift_history(t, nb, lp, rh, sh, tasks, ipar):
-    """Drop the block's oldest ``nb`` samples from the task's histories."""
-    c0 = tasks[t, T_COL0]
-    nj = tasks[t, T_NSRC]
-    nm = tasks[t, T_NMIC]
-    kk = rh.shape[1]
-    rf = rh.reshape(rh.size)
+    """Drop the block's oldest ``nb`` samples from the task's histories.
+
+    Block variant: the rows move back by ``nb``. Sample variant: nothing moves
+    (its history is a ring, see :func:`_ring_begin`). The normalised
+    variant's power history moves back by ``nb``.
+    """
     if ipar[I_BLOCK] != 0:
+        c0 = tasks[t, T_COL0]
+        kk = rh.shape[1]
         tr = rh.shape[2]
-        for p in range(c0, c0 + nj * nm):
+        rf = rh.reshape(rh.size)
+        for p in range(c0, c0 + tasks[t, T_NSRC] * tasks[t, T_NMIC]):
             for k in range(kk):
                 shift_left(rf, (p * kk + k) * tr, lp - 1, nb)
-    else:
-        lanes = 64 // rh.itemsize
-        lb = _lane_bits(rh.itemsize)
-        mp = _padded_mics(nm)
-        cs = mp * lanes
-        tr = ipar[I_TR]
-        r0 = tasks[t, T_RC0]
-        keep = (lp - 1 + lanes - 1) // lanes        # chunks holding the kept samples
-        for q in range(nj * kk):
-            ro = r0 + q * tr * mp
-            if nb % lanes == 0:                     # whole chunks move
-                shift_left(rf, ro, keep * cs, (nb // lanes) * cs)
-            else:
-                for n in range(lp - 1):
-                    a = ro + (n >> lb) * cs + (n & (lanes - 1))
-                    m = n + nb
-                    f = ro + (m >> lb) * cs + (m & (lanes - 1))
-                    for ml in range(nm):
-                        rf[a + ml * lanes] = rf[f + ml * lanes]
     if ipar[I_NORM] != 0:
         g = tasks[t, T_GROUP]
         shift_left(sh[g], 0, lp - 1, nb)
+
+
+@njit(**JIT)
+def _ring_begin(nb, w, ipar):
+    """Start a block on the sample variant's history ring (the calling thread, before
+    any task runs).
+
+    The block's sample ``b`` goes to entry ``org + Lp - 1 + b``, ``org`` a
+    multiple of ``U`` (so that a window's chunks sit as they would with no
+    ring, and the results do not depend on where the ring stands); a window
+    reads up to entry ``org + nb + Lp + U - 1``. When that would pass the
+    row's end ``TR``, or the last block left ``org`` off a multiple of ``U``,
+    the kept ``Lp - 1`` entries go back to the row's start (``ipar[I_MOVE]`` =
+    where they are: every task moves its own rows, :func:`_ring_move`) and
+    ``org`` is 0. With ``TR >= Lp + R Bmax + 2U`` and blocks of a multiple of
+    ``U`` that happens once in about ``R`` blocks; each move is the per-block
+    shift it replaces.
+    """
+    ipar[I_MOVE] = -1
+    if ipar[I_BLOCK] != 0:
+        return
+    lanes = 64 // w.itemsize
+    lp = w.shape[2] - 2 * lanes
+    org = ipar[I_ORG]
+    if (org & (lanes - 1)) != 0 or org + nb + lp + lanes > ipar[I_TR]:
+        ipar[I_MOVE] = org
+        ipar[I_ORG] = 0
+
+
+@njit(**JIT)
+def _ring_end(nb, ipar):
+    """End a block on the ring (the calling thread, after every task): the origin moves
+    on by ``nb``."""
+    if ipar[I_BLOCK] == 0:
+        ipar[I_ORG] += nb
+
+
+@njit(**JIT)
+def _ring_move(t, lp, rh, tasks, ipar):
+    """Move the task's kept history entries to the start of their rows (see
+    :func:`_ring_begin`): whole chunks when they start on one, else entry by entry."""
+    old = ipar[I_MOVE]
+    if old <= 0:
+        return
+    lanes = 64 // rh.itemsize
+    lb = _lane_bits(rh.itemsize)
+    nm = tasks[t, T_NMIC]
+    mp = _padded_mics(nm)
+    cs = mp * lanes
+    tr = ipar[I_TR]
+    rf = rh.reshape(rh.size)
+    r0 = tasks[t, T_RC0]
+    for q in range(tasks[t, T_NSRC] * rh.shape[1]):
+        ro = r0 + q * tr * mp
+        if (old & (lanes - 1)) == 0:
+            shift_left(rf, ro, ((lp - 1 + lanes - 1) >> lb) * cs, (old >> lb) * cs)
+        else:
+            for n in range(lp - 1):
+                a = ro + (n >> lb) * cs + (n & (lanes - 1))
+                m = old + n
+                f = ro + (m >> lb) * cs + (m & (lanes - 1))
+                for ml in range(nm):
+                    rf[a + ml * lanes] = rf[f + ml * lanes]
 
 
 @njit(**JIT)
@@ -610,6 +661,7 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     nj = tasks[t, T_NSRC]
     nm = tasks[t, T_NMIC]
     r0 = tasks[t, T_RC0]
+    org = ipar[I_ORG]
     mp = _padded_mics(nm)
     cs = mp * lanes
     nch = lp // lanes + 1
@@ -630,27 +682,26 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
             xo = k * hx + h0 - (lp - 1)
             ro = r0 + (jl * kk + k) * tr * mp
             for b in range(nb):
-                sh = b & (lanes - 1)
-                ba = b - sh
+                sh = b & (lanes - 1)        # org is a multiple of U
                 wo = base + lanes - sh
                 co = b * mmax
-                p = ro + (ba >> lb) * cs
+                p = ro + ((org + b) >> lb) * cs
                 if mp > 8:
-                    acc = pass_rows(wf, wo, nch, xf, xo + ba, rf, p, cs, lam[b],
+                    acc = pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p, cs, lam[b],
                                     _coefs16(cf, co))
                     done = 16
                 else:
-                    acc = pass_rows(wf, wo, nch, xf, xo + ba, rf, p, cs, lam[b],
+                    acc = pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p, cs, lam[b],
                                     _coefs8(cf, co))
                     done = 8
                 while done < mp:
                     if mp - done > 8:
-                        pass_rows(wf, wo, nch, xf, xo + ba, rf, p + done * lanes, cs, one,
-                                  _coefs16(cf, co + done))
+                        pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p + done * lanes, cs,
+                                  one, _coefs16(cf, co + done))
                         done += 16
                     else:
-                        pass_rows(wf, wo, nch, xf, xo + ba, rf, p + done * lanes, cs, one,
-                                  _coefs8(cf, co + done))
+                        pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p + done * lanes, cs,
+                                  one, _coefs8(cf, co + done))
                         done += 8
                 fill(wf, base, lanes + lp - ll, zero)
                 fill(wf, base + lanes + lp, lanes, zero)
@@ -706,6 +757,8 @@ def run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, m
     h0 = ipar[I_H0]
     gtt, rt = _task_views(t, gt, rout, tasks, ipar, xh.shape[0], lamb.shape[1])
     _filtered_reference(nb, xh, gtt, rt, h0)
+    if ipar[I_BLOCK] == 0:
+        _ring_move(t, lp, rh, tasks, ipar)
     _append_history(t, nb, lp, rt, rh, tasks, ipar)
     _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar)
     if ipar[I_BLOCK] != 0:
@@ -746,16 +799,19 @@ def fxlms_block(x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
         Work description.
     par : (5,) ndarray
         ``alpha, beta', eps, 0, 1`` in the state dtype.
-    ipar : (6,) ndarray of int64
-        ``L, normalised, block_variant, H0, Ip, TR``.
+    ipar : (8,) ndarray of int64
+        ``L, normalised, block_variant, H0, Ip, TR, org, move`` (the last two
+        written here).
     """
     nb = x.shape[1]
     h0 = ipar[I_H0]
     _x_append(nb, x, xh, h0)
+    _ring_begin(nb, w, ipar)
     for t in range(tasks.shape[0]):
         run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, par,
                  ipar)
     _x_shift(xh, h0, nb)
+    _ring_end(nb, ipar)
 
 
 # ---------------------------------------------------------------- threads
@@ -842,6 +898,7 @@ def par_wait(ctrl, n_workers, spins):
 def par_end(nb, y, sy, xh, ipar):
     """Finish a parallel block: shift the reference history, copy the output out."""
     _x_shift(xh, ipar[I_H0], nb)
+    _ring_end(nb, ipar)
     for j in range(y.shape[0]):
         for b in range(nb):
             y[j, b] = sy[j, b]
@@ -866,6 +923,7 @@ def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, s
         for b in range(nb):
             se[m, b] = e[m, b]
     _x_append(nb, sx, xh, ipar[I_H0])
+    _ring_begin(nb, w, ipar)
     ctrl[C_NB] = nb
     _store_release(ctrl, C_SEQ, ctrl[C_SEQ] + 1)
     _run_row(0, nb, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
