@@ -50,13 +50,8 @@ relative to the signals' size (``tests/test_mimo_fir.py`` holds 1e-12).
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-
 import numpy as np
 from numba import njit
-
-from ..kernels.fft import irfft_planes, rfft_plan, rfft_planes
 
 __all__ = ["MimoFir", "default_partition", "check_fir"]
 
@@ -79,204 +74,6 @@ def default_parts(n_taps: int) -> int:
     3 at 256 and 1024 taps (``tools/bench_plant.py``).
     """
     return 1
-
-
-def _fft_stamp() -> int:
-    """A hash of ``kernels/fft.py``: recompiles ``_run`` when the FFT changes.
-
-    numba's disk cache keys a function on its own file only (see
-    ``SOURCE_STAMP`` in ``bpc_rt/kernels/fxlms.py``).
-    """
-    src = Path(__file__).resolve().parents[1] / "kernels" / "fft.py"
-    return int(hashlib.sha256(src.read_bytes()).hexdigest()[:15], 16)
-
-
-def _make_kernels():
-    global _level
-    # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
-    # key and a dispatcher pickles differently in every process; the int stamp is a
-    # cell in both functions, so both recompile when fft.py changes
-    stamp = _fft_stamp()
-
-    @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-    def level(lv, m1, n_b, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr, hi,
-              xr, xi, rev, tw, split, lout, yr, yi, zin, zjn, zout, zjout, tmp):
-        """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + n_b - 1``.
-
-        Uniformly partitioned overlap-save with FFT length ``2b``: the spectra
-        of the input windows ``[n - 2b, n)`` join the level's delay line; the
-        output block ``[n, n + b)`` is the inverse transform of
-        ``sum_j H_j X_{m - d - j}`` (``d = s / b >= 1``: spectra already in the
-        line). All the boundaries of one card block are done together, each
-        transfer function read once for all of them; each boundary's sums run
-        in the same order whatever their number. The products skip the inputs
-        whose paths are all zero in this level (``lact``); for the others they
-        run over all outputs, padded to the vector width.
-        """
-        n_in = buf.shape[1]
-        n_out = lout.shape[2]
-        cap = buf.shape[0] // 2
-        lmask = lout.shape[1] - 1
-        n_pad = yr.shape[2]
-        b = lb[lv]
-        nbin = b + 1
-        n_part = lk[lv]
-        ring = lr[lv]
-        if stamp < 0:  # never: keeps the FFT's stamp in the cache key
-            return
-        rv = rev[lrev[lv]:lrev[lv] + b]
-        tv = tw[ltw[lv]:ltw[lv] + max(b // 2, 1)]
-        sv = split[lsp[lv]:lsp[lv] + b + 1]
-        for g in range(n_b):
-            m = m1 + g
-            start = (m * b - 2 * b) & (cap - 1)
-            x0 = lx[lv] + ((m - 1) % ring) * nbin * n_in
-            rfft_planes(buf[start:start + 2 * b], yr[g, :nbin, :n_in], yi[g, :nbin, :n_in],
-                        zin[:b], zjn[:b], rv, tv, sv)
-            for k in range(nbin):
-                for i in range(n_in):
-                    xr[x0 + k * n_in + i] = yr[g, k, i]
-                    xi[x0 + k * n_in + i] = yi[g, k, i]
-            for k in range(nbin):
-                for o in range(n_pad):
-                    yr[g, k, o] = 0.0
-                    yi[g, k, o] = 0.0
-        r0 = lv * n_in
-        d = ld[lv]
-        for j in range(n_part):
-            s0 = (m1 - d - j) % ring          # the slot of X_{m - d - j} for the first m
-            for k in range(nbin):
-                hrow = lh[lv] + (j * nbin + k) * n_in * n_pad
-                for i in range(n_in):
-                    if lact[r0 + i] == 0:
-                        continue
-                    h0 = hrow + i * n_pad
-                    hrv = hr[h0:h0 + n_pad]
-                    hiv = hi[h0:h0 + n_pad]
-                    for g in range(n_b):
-                        sl = s0 + g
-                        if sl >= ring:
-                            sl -= ring
-                        xs = lx[lv] + (sl * nbin + k) * n_in + i
-                        c = xr[xs]
-                        e = xi[xs]
-                        ry = yr[g, k]
-                        iy = yi[g, k]
-                        for o in range(n_pad):
-                            a = hrv[o]
-                            bb = hiv[o]
-                            ry[o] += a * c - bb * e
-                            iy[o] += a * e + bb * c
-        for g in range(n_b):
-            n = (m1 + g) * b
-            irfft_planes(yr[g, :nbin, :n_out], yi[g, :nbin, :n_out], tmp[:2 * b], zout[:b],
-                         zjout[:b], rv, tv, sv)
-            for t in range(b):
-                q = (n + t) & lmask
-                for o in range(n_out):
-                    lout[lv, q, o] = tmp[b + t, o]
-
-    _level = level
-
-    @njit(cache=True, nogil=True, _nrt=False)
-    def _run(x, out, state, buf, acc, z, w, hd, dact, lb, ld, lk, lr, lrev, ltw, lsp, lh,
-             lx, lact, hr, hi, xr, xi, rev, tw, split, lout, yr, yi, zin, zjn,
-             zout, zjout, tmp):
-        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
-
-        First the block enters the input ring and every level computes its
-        outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all
-        in). Then the direct part: for each input sample in time order,
-        ``z = H_head x(m)`` (inputs in a fixed order), added into the next
-        ``P`` outputs of ``acc`` (2P, n_out), so that every output gets its
-        terms in the same order whatever the blocks; each output sample is
-        that plus each level's, in level order. Not ``fastmath``: no fused
-        multiply-adds that a loop of another length would not also have.
-        """
-        n_in, nb = x.shape
-        n_out = out.shape[0]
-        cap = buf.shape[0] // 2
-        mask = cap - 1
-        lmask = lout.shape[1] - 1
-        p_len = acc.shape[0] // 2
-        n_lev = lb.shape[0] if stamp >= 0 else 0   # (always: the stamp's use)
-        n0 = state[0]
-        for j in range(nb):
-            q = (n0 + j) & mask
-            for i in range(n_in):
-                v = x[i, j]
-                buf[q, i] = v
-                buf[q + cap, i] = v
-        for lv in range(n_lev):
-            b = lb[lv]
-            m1 = n0 // b + 1
-            n_b = (n0 + nb) // b - m1 + 1
-            while n_b > 0:
-                g = min(n_b, yr.shape[0])
-                _level(lv, m1, g, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr,
-                       hi, xr, xi, rev, tw, split, lout, yr, yi, zin, zjn, zout, zjout, tmp)
-                m1 += g
-                n_b -= g
-        n = n0
-        pos = 0
-        nz = z.shape[1]
-        while pos < nb:
-            c = min(nb - pos, p_len - n % p_len)     # never crosses a multiple of P
-            r = n % p_len
-            for j0 in range(0, c, 4):           # four samples share each head row read
-                g = min(4, c - j0)
-                for jj in range(4):
-                    for u in range(nz):
-                        z[jj, u] = 0.0
-                for i in range(n_in):
-                    if dact[i] == 0:
-                        continue
-                    if g == 4:
-                        a0 = x[i, pos + j0]
-                        a1 = x[i, pos + j0 + 1]
-                        a2 = x[i, pos + j0 + 2]
-                        a3 = x[i, pos + j0 + 3]
-                        for u in range(nz):
-                            hv = hd[i, u]
-                            z[0, u] += hv * a0
-                            z[1, u] += hv * a1
-                            z[2, u] += hv * a2
-                            z[3, u] += hv * a3
-                    else:                         # the same sums, one sample at a time
-                        for jj in range(g):
-                            a = x[i, pos + j0 + jj]
-                            for u in range(nz):
-                                z[jj, u] += hd[i, u] * a
-                for jj in range(g):
-                    j = j0 + jj
-                    for o in range(n_out):
-                        for t in range(p_len):
-                            acc[r + j + t, o] += z[jj, o * p_len + t]
-            for j in range(c):
-                t = r + j
-                for o in range(n_out):
-                    w[o] = acc[t, o]
-                q = (n + j) & lmask
-                for lv in range(n_lev):
-                    for o in range(n_out):
-                        w[o] += lout[lv, q, o]
-                for o in range(n_out):
-                    out[o, pos + j] = w[o]
-            n += c
-            pos += c
-            if r + c == p_len:
-                for t in range(p_len):
-                    for o in range(n_out):
-                        acc[t, o] = acc[p_len + t, o]
-                        acc[p_len + t, o] = 0.0
-        state[0] = n
-
-    return _run
-
-
-_level = None
-_BATCH = 16          # boundaries of one level done together (bounds the scratch)
-_run = _make_kernels()
 
 
 def _levels(n_taps: int, p_len: int, n_part: int):
@@ -312,6 +109,266 @@ def check_fir(h, max_block):
     return h, max_block
 
 
+# --- the jitted kernels -------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _cfft(zr, zi, m, nc, twr, twi, t0, sign):
+    """In place, the complex radix-2 FFT of the first ``m`` rows of ``zr + 1j zi``
+    (rows already in bit-reversed order), over the first ``nc`` lanes of each row.
+
+    Stage ``h`` (half-length 1, 2, 4, ...) uses the twiddles
+    ``twr/twi[t0 + h + k] = exp(-2j pi k / 2h)``; ``sign`` -1 conjugates them.
+    """
+    h = 1
+    while h < m:
+        for st in range(0, m, 2 * h):
+            for k in range(h):
+                wr = twr[t0 + h + k]
+                wi = sign * twi[t0 + h + k]
+                a = st + k
+                b = a + h
+                for c in range(nc):
+                    br = zr[b, c] * wr - zi[b, c] * wi
+                    bi = zr[b, c] * wi + zi[b, c] * wr
+                    ar = zr[a, c]
+                    ai = zi[a, c]
+                    zr[a, c] = ar + br
+                    zi[a, c] = ai + bi
+                    zr[b, c] = ar - br
+                    zi[b, c] = ai - bi
+        h *= 2
+
+
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0):
+    """The spectrum (``b + 1`` bins x ``ci`` lanes) of the window ``buf[start:start + 2b]``
+    into the rows ``x0 .. x0 + b`` of ``xr/xi``: a length-``b`` complex FFT of the
+    packed pairs (bit reversal folded into the packing), then the even/odd split."""
+    for k in range(b):
+        r = rev[t0 + k]
+        for c in range(ci):
+            zr[r, c] = buf[start + 2 * k, c]
+            zi[r, c] = buf[start + 2 * k + 1, c]
+    _cfft(zr, zi, b, ci, twr, twi, t0, 1.0)
+    for c in range(ci):
+        xr[x0, c] = zr[0, c] + zi[0, c]
+        xi[x0, c] = 0.0
+        xr[x0 + b, c] = zr[0, c] - zi[0, c]
+        xi[x0 + b, c] = 0.0
+    for k in range(1, b):
+        sr = spr[t0 + k]
+        si = spi[t0 + k]
+        o = x0 + k
+        for c in range(ci):
+            ar = zr[k, c]
+            ai = zi[k, c]
+            br = zr[b - k, c]
+            bi = -zi[b - k, c]
+            er = 0.5 * (ar + br)
+            ei = 0.5 * (ai + bi)
+            orr = 0.5 * (ai - bi)           # odd = -0.5j (a - conj(z[b - k]))
+            oi = -0.5 * (ar - br)
+            xr[o, c] = er + sr * orr - si * oi
+            xi[o, c] = ei + sr * oi + si * orr
+
+
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n, lmask):
+    """``acc[(n + t) & lmask] += irfft(Y)[b + t]`` for ``t < b`` (the valid half of an
+    overlap-save block), ``Y`` the rows ``y0 .. y0 + b`` of ``yr/yi`` (bins; the ``1/b``
+    of the inverse is folded into the transfer functions)."""
+    for k in range(b):
+        sr = spr[t0 + k]
+        si = -spi[t0 + k]                   # conj(split[k])
+        r = rev[t0 + k]
+        o1 = y0 + k
+        o2 = y0 + b - k
+        for c in range(co):
+            ar = yr[o1, c]
+            ai = yi[o1, c]
+            br = yr[o2, c]
+            bi = -yi[o2, c]
+            er = 0.5 * (ar + br)
+            ei = 0.5 * (ai + bi)
+            dr = 0.5 * (ar - br)
+            di = 0.5 * (ai - bi)
+            orr = dr * sr - di * si
+            oi = dr * si + di * sr
+            zr[r, c] = er - oi              # even + 1j odd
+            zi[r, c] = ei + orr
+    _cfft(zr, zi, b, co, twr, twi, t0, -1.0)
+    h = b // 2
+    for k in range(h, b):
+        q0 = (n + 2 * k - b) & lmask
+        q1 = (n + 2 * k + 1 - b) & lmask
+        for c in range(co):
+            acc[q0, c] += zr[k, c]
+            acc[q1, c] += zi[k, c]
+
+
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, xr,
+           xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc):
+    """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + g_n - 1``,
+    added into ``acc``.
+
+    Uniformly partitioned overlap-save with FFT length ``2b``: the spectrum of
+    the input window ``[n - 2b, n)`` joins the level's delay line; the output
+    block ``[n, n + b)`` is the inverse transform of ``sum_j H_j X_{m - d + 1 - j}``
+    (``d = s / b >= 1``: spectra already in the line). The boundaries are done
+    together, each transfer function read once for all of them; each one's sums
+    run in the same order whatever their number. Only the level's active inputs
+    (``lin``) enter the products, each over all (padded) outputs.
+    """
+    ci = buf.shape[1]
+    co = acc.shape[1]
+    cap = buf.shape[0] // 2
+    lmask = acc.shape[0] - 1
+    b = lb[lv]
+    nbin = b + 1
+    n_part = lk[lv]
+    ring = lr[lv]
+    d = ld[lv]
+    t0 = lt[lv]
+    for g in range(g_n):
+        m = m1 + g
+        start = (m * b - 2 * b) & (cap - 1)
+        x0 = lx[lv] + ((m - 1) % ring) * nbin
+        _forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0)
+    for u in range(g_n * nbin):
+        for o in range(co):
+            yr[u, o] = 0.0
+            yi[u, o] = 0.0
+    i0 = lio[lv]
+    ni = lni[lv]
+    for j in range(n_part):
+        s0 = (m1 - d - j) % ring             # the slot of X_{m - d + 1 - j} for m = m1
+        for k in range(nbin):
+            hrow = lh[lv] + (j * nbin + k) * ni
+            for ii in range(0, ni - 1, 2):       # inputs in pairs
+                i = lin[i0 + ii]
+                i2 = lin[i0 + ii + 1]
+                h0 = hrow + ii
+                for g in range(g_n):
+                    sl = s0 + g
+                    if sl >= ring:
+                        sl -= ring
+                    xs = lx[lv] + sl * nbin + k
+                    c = xr[xs, i]
+                    e = xi[xs, i]
+                    c2 = xr[xs, i2]
+                    e2 = xi[xs, i2]
+                    y0 = g * nbin + k
+                    for o in range(co):
+                        a = hr[h0, o]
+                        bb = hi[h0, o]
+                        a2 = hr[h0 + 1, o]
+                        b2 = hi[h0 + 1, o]
+                        yr[y0, o] += (a * c - bb * e) + (a2 * c2 - b2 * e2)
+                        yi[y0, o] += (a * e + bb * c) + (a2 * e2 + b2 * c2)
+            if ni % 2 == 1:                      # the last input of an odd number
+                i = lin[i0 + ni - 1]
+                h0 = hrow + ni - 1
+                for g in range(g_n):
+                    sl = s0 + g
+                    if sl >= ring:
+                        sl -= ring
+                    xs = lx[lv] + sl * nbin + k
+                    c = xr[xs, i]
+                    e = xi[xs, i]
+                    y0 = g * nbin + k
+                    for o in range(co):
+                        a = hr[h0, o]
+                        bb = hi[h0, o]
+                        yr[y0, o] += a * c - bb * e
+                        yi[y0, o] += a * e + bb * c
+    for g in range(g_n):
+        _inverse_add(yr, yi, g * nbin, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc,
+                     (m1 + g) * b, lmask)
+
+
+@njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr,
+         hi, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+    """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
+
+    The block enters the input ring; the levels, largest first, add their
+    outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all in)
+    into the output ring ``acc``; then each output sample is its ``acc`` plus
+    the direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P``, in that
+    order, four samples sharing each row of ``hd``). Every sample thus gets its
+    terms in one order (levels from the largest, then the head) whatever the
+    blocks. Not ``fastmath``: no fused multiply-adds that one path of the
+    head would have and the other not.
+    """
+    n_in, nb = x.shape
+    n_out = out.shape[0]
+    co = acc.shape[1]
+    cap = buf.shape[0] // 2
+    mask = cap - 1
+    lmask = acc.shape[0] - 1
+    p_len = hd.shape[0]
+    nh = hin.shape[0]
+    n0 = state[0]
+    for j in range(nb):
+        q = (n0 + j) & mask
+        for i in range(n_in):
+            v = x[i, j]
+            buf[q, i] = v
+            buf[q + cap, i] = v
+    for lv in range(lb.shape[0] - 1, -1, -1):
+        b = lb[lv]
+        m1 = n0 // b + 1
+        n_b = (n0 + nb) // b - m1 + 1
+        while n_b > 0:
+            g = min(n_b, gmax)
+            _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, xr,
+                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
+            m1 += g
+            n_b -= g
+    for j0 in range(0, nb, 4):
+        g = min(4, nb - j0)
+        n = n0 + j0
+        for jj in range(4):
+            for o in range(co):
+                hz[jj, o] = 0.0
+        if g == 4:
+            for t in range(0, p_len, 2):         # taps in pairs (P is even)
+                r0 = (n - t - 1) & mask          # sample n - t - 1; the mirror: r0 + 4 < 2 cap
+                for ii in range(nh):
+                    i = hin[ii]
+                    b0 = buf[r0, i]
+                    a0 = buf[r0 + 1, i]
+                    a1 = buf[r0 + 2, i]
+                    a2 = buf[r0 + 3, i]
+                    a3 = buf[r0 + 4, i]
+                    for o in range(co):
+                        hv = hd[t, ii, o]
+                        hw = hd[t + 1, ii, o]
+                        hz[0, o] += hv * a0 + hw * b0
+                        hz[1, o] += hv * a1 + hw * a0
+                        hz[2, o] += hv * a2 + hw * a1
+                        hz[3, o] += hv * a3 + hw * a2
+        else:                                    # the same sums, one sample at a time
+            for jj in range(g):
+                for t in range(0, p_len, 2):
+                    r0 = (n + jj - t - 1) & mask
+                    for ii in range(nh):
+                        i = hin[ii]
+                        b0 = buf[r0, i]
+                        a0 = buf[r0 + 1, i]
+                        for o in range(co):
+                            hz[jj, o] += hd[t, ii, o] * a0 + hd[t + 1, ii, o] * b0
+        for jj in range(g):
+            q = (n + jj) & lmask
+            for o in range(n_out):
+                out[o, j0 + jj] = acc[q, o] + hz[jj, o]
+            for o in range(co):
+                acc[q, o] = 0.0
+    state[0] = n0 + nb
+
+
 class MimoFir:
     """Streaming MIMO FIR filter (partitioned, block-size independent, zero pairs skipped).
 
@@ -327,18 +384,21 @@ class MimoFir:
         :func:`default_partition` of ``N``. Results are bit-for-bit
         independent of the block split for any fixed ``P``; different ``P``
         agree to rounding.
+    parts : int, optional
+        Partitions per FFT level (``2**k - 1``); default :func:`default_parts`.
     skip_zero_pairs : bool
         Skip the (o, i) pairs whose taps are all zero, and in every
-        partition the pairs whose taps there are all zero (default). False
+        partition the inputs whose taps there are all zero (default). False
         computes every pair everywhere (for tests).
 
     Attributes
     ----------
-    n_out, n_in, n_taps, max_block, partition
-    levels : list of (b, s, e, F)
-        The FFT levels: block ``b``, taps ``[s, e)``, FFT length ``F``.
+    n_out, n_in, n_taps, max_block, partition, parts
+    levels : list of (b, s, K)
+        The FFT levels: block ``b``, first tap ``s``, ``K`` partitions (FFT
+        length ``2b``).
     pairs : ndarray, shape (n_pairs, 2)
-        The (o, i) pairs that are not all-zero, the only ones computed.
+        The (o, i) pairs that are not all-zero.
     """
 
     def __init__(self, h, max_block: int, *, partition: int | None = None,
@@ -363,86 +423,93 @@ class MimoFir:
         self._pi = pi.astype(np.int64)
         self.pairs = np.stack([self._po, self._pi], axis=1)
         i64 = np.int64
+        ci = -(-self.n_in // 8) * 8                     # lanes: channels padded to 8
+        co = -(-self.n_out // 8) * 8
 
-        n_pad = -(-self.n_out // 8) * 8                     # outputs padded to 8 lanes
-        # direct part: taps [0, P) of the inputs with any there
+        # direct part: taps [0, P) of the inputs with any there, (P, n_active, co)
         w = min(p_len, self.n_taps)
-        self._dact = nz[:, :, :w].any(axis=(0, 2)).astype(i64)
-        hd = np.zeros((self.n_in, self.n_out, p_len))
-        hd[:, :, :w] = h[:, :, :w].transpose(1, 0, 2)
-        self._hd = hd.reshape(self.n_in, self.n_out * p_len)
+        self._hin = np.flatnonzero(nz[:, :, :w].any(axis=(0, 2))).astype(i64)
+        hd = np.zeros((p_len, self._hin.size, co))
+        hd[:w, :, :self.n_out] = h[:, self._hin, :w].transpose(2, 1, 0)
+        self._hd = hd
 
-        # FFT levels: per partition and bin the (n_in, n_out) matrix of transfer functions
-        # a level's delay line: d + K - 1 spectra, plus one batch of boundaries (at
-        # most _BATCH: they share each read of the transfer functions)
-        gmax = min(_BATCH, max([max_block // lv[0] + 1 for lv in self.levels], default=1))
-        lh, lx, lact, hr, hi = [], [], [], [], []
-        rev, tw, split, lrev, ltw, lsp = [], [], [], [], [], []
-        hoff = xoff = roff = toff = soff = 0
+        # FFT levels: per partition and bin the (n_active, co) transfer functions / b
+        gmax = max([max_block // lv[0] + 1 for lv in self.levels], default=1)
+        gmax = min(gmax, 16)            # boundaries done together (bounds the scratch)
+        lh, lx, lt, lio, lni, lin, hr, hi = [], [], [], [], [], [], [], []
+        rev, twr, twi, spr, spi = [], [], [], [], []
+        hoff = xoff = toff = ioff = 0
         for b, s0, k in self.levels:
             e = min(s0 + k * b, self.n_taps)
-            lact.append(nz[:, :, s0:e].any(axis=(0, 2)).astype(i64))
-            seg = np.zeros((n_pad, self.n_in, k * b))
-            seg[:self.n_out, :, :e - s0] = h[:, :, s0:e]
-            spec = np.fft.rfft(seg.reshape(n_pad, self.n_in, k, b), n=2 * b, axis=3)
-            spec = spec.transpose(2, 3, 1, 0)               # (K, nbin, n_in, n_pad)
+            act = np.flatnonzero(nz[:, :, s0:e].any(axis=(0, 2)))
+            lio.append(ioff)
+            lni.append(act.size)
+            lin.append(act)
+            ioff += act.size
+            seg = np.zeros((co, act.size, k * b))
+            seg[:self.n_out, :, :e - s0] = h[:, act, s0:e]
+            spec = np.fft.rfft(seg.reshape(co, act.size, k, b), n=2 * b, axis=3) / b
+            spec = spec.transpose(2, 3, 1, 0)           # (K, b + 1, n_active, co)
             lh.append(hoff)
-            hoff += spec.size
-            hr.append(spec.real.ravel())
-            hi.append(spec.imag.ravel())
+            hoff += spec.size // co
+            hr.append(spec.real.reshape(-1, co))
+            hi.append(spec.imag.reshape(-1, co))
             lx.append(xoff)
-            xoff += (s0 // b + k - 1 + gmax) * self.n_in * (b + 1)
-            plan = rfft_plan(2 * b)
-            lrev.append(roff)
-            ltw.append(toff)
-            lsp.append(soff)
-            roff += plan.rev.size
-            toff += plan.tw.size
-            soff += plan.split.size
-            rev.append(plan.rev)
-            tw.append(plan.tw)
-            split.append(plan.split)
+            xoff += (s0 // b + k - 1 + gmax) * (b + 1)
+            lt.append(toff)
+            toff += b + 1
+            bits = b.bit_length() - 1
+            idx = np.arange(b)
+            r = np.zeros(b, i64)
+            for t in range(bits):
+                r |= ((idx >> t) & 1) << (bits - 1 - t)
+            rev.append(np.append(r, 0))
+            tw = np.zeros(b + 1, complex)
+            hh = 1
+            while hh < b:
+                tw[hh:2 * hh] = np.exp(-1j * np.pi * np.arange(hh) / hh)
+                hh *= 2
+            twr.append(tw.real)
+            twi.append(tw.imag)
+            sp = np.exp(-1j * np.pi * np.arange(b + 1) / b)
+            spr.append(sp.real)
+            spi.append(sp.imag)
         lev = np.array(self.levels, i64).reshape(-1, 3)
         self._lb = np.ascontiguousarray(lev[:, 0])
         self._ld = np.ascontiguousarray(lev[:, 1] // np.maximum(lev[:, 0], 1))
         self._lk = np.ascontiguousarray(lev[:, 2])
         self._lr = self._ld + self._lk - 1 + gmax
-        self._lh, self._lx = np.array(lh, i64), np.array(lx, i64)
-        self._lrev, self._ltw, self._lsp = (np.array(a, i64) for a in (lrev, ltw, lsp))
+        self._lh, self._lx, self._lt = (np.array(a, i64) for a in (lh, lx, lt))
+        self._lio, self._lni = np.array(lio, i64), np.array(lni, i64)
 
-        def cat(parts, dt):
-            return np.concatenate(parts).astype(dt) if parts else np.zeros(1, dt)
+        def cat(parts, dt, lanes=0):
+            if not parts:
+                return np.zeros((1, lanes) if lanes else 1, dt)
+            return np.ascontiguousarray(np.concatenate(parts).astype(dt))
 
-        self._lact = cat(lact, i64)
-        self._hr, self._hi = cat(hr, np.float64), cat(hi, np.float64)
+        self._lin = cat(lin, i64)
+        self._hr, self._hi = cat(hr, np.float64, co), cat(hi, np.float64, co)
         self._rev = cat(rev, i64)
-        self._tw, self._split = cat(tw, np.complex128), cat(split, np.complex128)
+        self._twr, self._twi = cat(twr, np.float64), cat(twi, np.float64)
+        self._spr, self._spi = cat(spr, np.float64), cat(spi, np.float64)
 
         bmax = max([lv[0] for lv in self.levels], default=2)
-        nch = max(self.n_in, n_pad)
-        cap = 1 << (2 * bmax + max_block - 1).bit_length()  # ring: a block + 2 bmax before
-        self._buf = np.zeros((2 * cap, self.n_in))        # mirrored: windows contiguous
-        self._acc = np.zeros((2 * p_len, self.n_out))
-        self._z = np.zeros((4, self.n_out * p_len))
-        self._w = np.zeros(self.n_out)
-        self._xr = np.zeros(max(xoff, 1))
-        self._xi = np.zeros(max(xoff, 1))
-        lring = 1 << (bmax + max_block - 1).bit_length()   # levels' outputs, by sample
-        self._lout = np.zeros((max(len(self.levels), 1), lring, self.n_out))
-        self._yr = np.zeros((gmax, bmax + 1, nch))
-        self._yi = np.zeros((gmax, bmax + 1, nch))
-        self._zin = np.zeros((bmax, self.n_in))
-        self._zjn = np.zeros((bmax, self.n_in))
-        self._zout = np.zeros((bmax, self.n_out))
-        self._zjout = np.zeros((bmax, self.n_out))
-        self._tmp = np.zeros((2 * bmax, self.n_out))
+        cap = 1 << (max(2 * bmax, p_len) + max_block + 4).bit_length()
+        self._buf = np.zeros((2 * cap, ci))             # mirrored: windows contiguous
+        self._acc = np.zeros((1 << (bmax + max_block).bit_length(), co))   # output ring
+        self._hz = np.zeros((4, co))
+        self._xr = np.zeros((max(xoff, 1), ci))          # the levels' delay lines
+        self._xi = np.zeros((max(xoff, 1), ci))
+        self._yr = np.zeros((gmax * (bmax + 1), co))
+        self._yi = np.zeros((gmax * (bmax + 1), co))
+        self._zr = np.zeros((bmax, max(ci, co)))
+        self._zi = np.zeros((bmax, max(ci, co)))
         self._state = np.zeros(1, np.int64)
-        self._args = (self._state, self._buf, self._acc, self._z, self._w, self._hd,
-                      self._dact, self._lb, self._ld, self._lk, self._lr, self._lrev,
-                      self._ltw, self._lsp, self._lh, self._lx, self._lact, self._hr,
-                      self._hi, self._xr, self._xi, self._rev, self._tw, self._split,
-                      self._lout, self._yr, self._yi, self._zin, self._zjn, self._zout,
-                      self._zjout, self._tmp)
+        self._args = (self._state, self._buf, self._acc, self._hz, self._hd, self._hin,
+                      self._lb, self._ld, self._lk, self._lr, self._lt, self._lh, self._lx,
+                      self._lio, self._lni, self._lin, self._hr, self._hi, self._xr,
+                      self._xi, self._rev, self._twr, self._twi, self._spr, self._spi,
+                      self._yr, self._yi, self._zr, self._zi, np.int64(gmax))
 
     @property
     def n_pairs(self) -> int:
@@ -460,7 +527,7 @@ class MimoFir:
 
     def reset(self) -> None:
         """Forget the input history (as if all past input were zero)."""
-        for a in (self._buf, self._acc, self._xr, self._xi, self._lout):
+        for a in (self._buf, self._acc, self._xr, self._xi):
             a[:] = 0.0
         self._state[0] = 0
 
