@@ -296,11 +296,11 @@ def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, 
     The block enters the input ring; the levels, largest first, add their
     outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all in)
     into the output ring ``acc``; then each output sample is its ``acc`` plus
-    the direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P``, in that
-    order, four samples sharing each row of ``hd``). Every sample thus gets its
-    terms in one order (levels from the largest, then the head) whatever the
-    blocks. Not ``fastmath``: no fused multiply-adds that one path of the
-    head would have and the other not.
+    the direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P`` in fours, then
+    ``i``; four samples share each row of ``hd``). Every sample
+    thus gets its terms in one order (levels from the largest, then the head)
+    whatever the blocks. ``fastmath`` only to contract multiply-adds (no
+    reassociation), the same in every call.
     """
     n_in, nb = x.shape
     n_out = out.shape[0]
@@ -308,7 +308,7 @@ def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, 
     cap = buf.shape[0] // 2
     mask = cap - 1
     lmask = acc.shape[0] - 1
-    p_len = hd.shape[0]
+    p_len = hd.shape[0]                          # P, rounded up to 4
     nh = hin.shape[0]
     n0 = state[0]
     for j in range(nb):
@@ -327,41 +327,32 @@ def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, 
                    xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
             m1 += g
             n_b -= g
-    for j0 in range(0, nb, 4):
-        g = min(4, nb - j0)
-        n = n0 + j0
-        for jj in range(4):
+    for j0 in range(0, nb, 4):                   # four samples at a time, always: the
+        for jj in range(4):                      # sums of samples past the block unused
             for o in range(co):
                 hz[jj, o] = 0.0
-        if g == 4:
-            for t in range(0, p_len, 2):         # taps in pairs (P is even)
-                r0 = (n - t - 1) & mask          # sample n - t - 1; the mirror: r0 + 4 < 2 cap
-                for ii in range(nh):
-                    i = hin[ii]
-                    b0 = buf[r0, i]
-                    a0 = buf[r0 + 1, i]
-                    a1 = buf[r0 + 2, i]
-                    a2 = buf[r0 + 3, i]
-                    a3 = buf[r0 + 4, i]
-                    for o in range(co):
-                        hv = hd[t, ii, o]
-                        hw = hd[t + 1, ii, o]
-                        hz[0, o] += hv * a0 + hw * b0
-                        hz[1, o] += hv * a1 + hw * a0
-                        hz[2, o] += hv * a2 + hw * a1
-                        hz[3, o] += hv * a3 + hw * a2
-        else:                                    # the same sums, one sample at a time
-            for jj in range(g):
-                for t in range(0, p_len, 2):
-                    r0 = (n + jj - t - 1) & mask
-                    for ii in range(nh):
-                        i = hin[ii]
-                        b0 = buf[r0, i]
-                        a0 = buf[r0 + 1, i]
-                        for o in range(co):
-                            hz[jj, o] += hd[t, ii, o] * a0 + hd[t + 1, ii, o] * b0
-        for jj in range(g):
-            q = (n + jj) & lmask
+        for t in range(0, p_len, 4):             # taps in fours (hd zero-padded to them)
+            r0 = (n0 + j0 - t - 3) & mask        # sample n - t - 3; the mirror: r0 + 6 < 2 cap
+            for ii in range(nh):
+                i = hin[ii]
+                x0 = buf[r0, i]
+                x1 = buf[r0 + 1, i]
+                x2 = buf[r0 + 2, i]
+                x3 = buf[r0 + 3, i]              # sample n - t
+                x4 = buf[r0 + 4, i]
+                x5 = buf[r0 + 5, i]
+                x6 = buf[r0 + 6, i]
+                for o in range(co):
+                    h0 = hd[t, ii, o]
+                    h1 = hd[t + 1, ii, o]
+                    h2 = hd[t + 2, ii, o]
+                    h3 = hd[t + 3, ii, o]
+                    hz[0, o] += (h0 * x3 + h1 * x2) + (h2 * x1 + h3 * x0)
+                    hz[1, o] += (h0 * x4 + h1 * x3) + (h2 * x2 + h3 * x1)
+                    hz[2, o] += (h0 * x5 + h1 * x4) + (h2 * x3 + h3 * x2)
+                    hz[3, o] += (h0 * x6 + h1 * x5) + (h2 * x4 + h3 * x3)
+        for jj in range(min(4, nb - j0)):
+            q = (n0 + j0 + jj) & lmask
             for o in range(n_out):
                 out[o, j0 + jj] = acc[q, o] + hz[jj, o]
             for o in range(co):
@@ -429,7 +420,7 @@ class MimoFir:
         # direct part: taps [0, P) of the inputs with any there, (P, n_active, co)
         w = min(p_len, self.n_taps)
         self._hin = np.flatnonzero(nz[:, :, :w].any(axis=(0, 2))).astype(i64)
-        hd = np.zeros((p_len, self._hin.size, co))
+        hd = np.zeros((-(-p_len // 4) * 4, self._hin.size, co))
         hd[:w, :, :self.n_out] = h[:, self._hin, :w].transpose(2, 1, 0)
         self._hd = hd
 
@@ -497,7 +488,7 @@ class MimoFir:
         cap = 1 << (max(2 * bmax, p_len) + max_block + 4).bit_length()
         self._buf = np.zeros((2 * cap, ci))             # mirrored: windows contiguous
         self._acc = np.zeros((1 << (bmax + max_block).bit_length(), co))   # output ring
-        self._hz = np.zeros((4, co))
+        self._hz = np.zeros((4, co))             # the head's sums
         self._xr = np.zeros((max(xoff, 1), ci))          # the levels' delay lines
         self._xi = np.zeros((max(xoff, 1), ci))
         self._yr = np.zeros((gmax * (bmax + 1), co))
