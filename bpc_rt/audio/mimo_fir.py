@@ -113,44 +113,125 @@ def check_fir(h, max_block):
 
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _cfft(zr, zi, m, nc, twr, twi, t0, sign):
-    """In place, the complex radix-2 FFT of the first ``m`` rows of ``zr + 1j zi``
-    (rows already in bit-reversed order), over the first ``nc`` lanes of each row.
+def _cfft_from(zr, zi, m, nc, twr, twi, t0, sign, h):
+    """In place, the stages ``h, 2h, ..`` of a radix-2 decimation-in-time FFT of the
+    first ``m`` rows of ``zr + 1j zi`` (the stages below ``h`` done), over the first
+    ``nc`` lanes of each row: two stages per pass (radix 4), a last single one
+    if their number is odd.
 
-    Stage ``h`` (half-length 1, 2, 4, ...) uses the twiddles
-    ``twr/twi[t0 + h + k] = exp(-2j pi k / 2h)``; ``sign`` -1 conjugates them.
+    Stage ``h`` uses the twiddles ``twr/twi[t0 + h + k] = exp(-2j pi k / 2h)``;
+    ``sign`` -1 conjugates them (the inverse transform, unscaled).
     """
-    h = 1
     while h < m:
-        for st in range(0, m, 2 * h):
-            for k in range(h):
-                wr = twr[t0 + h + k]
-                wi = sign * twi[t0 + h + k]
-                a = st + k
-                b = a + h
-                for c in range(nc):
-                    br = zr[b, c] * wr - zi[b, c] * wi
-                    bi = zr[b, c] * wi + zi[b, c] * wr
-                    ar = zr[a, c]
-                    ai = zi[a, c]
-                    zr[a, c] = ar + br
-                    zi[a, c] = ai + bi
-                    zr[b, c] = ar - br
-                    zi[b, c] = ai - bi
-        h *= 2
+        if 4 * h <= m:
+            for st in range(0, m, 4 * h):
+                for k in range(h):
+                    wr = twr[t0 + h + k]
+                    wi = sign * twi[t0 + h + k]
+                    vr = twr[t0 + 2 * h + k]
+                    vi = sign * twi[t0 + 2 * h + k]
+                    p0 = st + k
+                    p1 = p0 + h
+                    p2 = p1 + h
+                    p3 = p2 + h
+                    for c in range(nc):
+                        t1r = zr[p1, c] * wr - zi[p1, c] * wi
+                        t1i = zr[p1, c] * wi + zi[p1, c] * wr
+                        t3r = zr[p3, c] * wr - zi[p3, c] * wi
+                        t3i = zr[p3, c] * wi + zi[p3, c] * wr
+                        q0r = zr[p0, c] + t1r
+                        q0i = zi[p0, c] + t1i
+                        q1r = zr[p0, c] - t1r
+                        q1i = zi[p0, c] - t1i
+                        q2r = zr[p2, c] + t3r
+                        q2i = zi[p2, c] + t3i
+                        q3r = zr[p2, c] - t3r
+                        q3i = zi[p2, c] - t3i
+                        u2r = q2r * vr - q2i * vi
+                        u2i = q2r * vi + q2i * vr
+                        u3r = q3r * vr - q3i * vi       # then times -1j sign
+                        u3i = q3r * vi + q3i * vr
+                        zr[p0, c] = q0r + u2r
+                        zi[p0, c] = q0i + u2i
+                        zr[p2, c] = q0r - u2r
+                        zi[p2, c] = q0i - u2i
+                        zr[p1, c] = q1r + sign * u3i
+                        zi[p1, c] = q1i - sign * u3r
+                        zr[p3, c] = q1r - sign * u3i
+                        zi[p3, c] = q1i + sign * u3r
+            h *= 4
+        else:
+            for st in range(0, m, 2 * h):
+                for k in range(h):
+                    wr = twr[t0 + h + k]
+                    wi = sign * twi[t0 + h + k]
+                    a = st + k
+                    b = a + h
+                    for c in range(nc):
+                        br = zr[b, c] * wr - zi[b, c] * wi
+                        bi = zr[b, c] * wi + zi[b, c] * wr
+                        ar = zr[a, c]
+                        ai = zi[a, c]
+                        zr[a, c] = ar + br
+                        zi[a, c] = ai + bi
+                        zr[b, c] = ar - br
+                        zi[b, c] = ai - bi
+            h *= 2
+
+
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _first4(sr, si, off_r, off_i, rev, t, step, zr, zi, st, nc, sign):
+    """Rows ``st .. st + 3`` of ``zr/zi``: the first two FFT stages (trivial twiddles)
+    of the rows ``off + rev[t + q] * step`` (``q < 4``) of ``sr/si`` (bit-reversed
+    sources: ``off_r``/``off_i`` for the real and imaginary parts)."""
+    g0 = rev[t] * step
+    g1 = rev[t + 1] * step
+    g2 = rev[t + 2] * step
+    g3 = rev[t + 3] * step
+    s0 = g0 + off_i
+    s1 = g1 + off_i
+    s2 = g2 + off_i
+    s3 = g3 + off_i
+    g0 += off_r
+    g1 += off_r
+    g2 += off_r
+    g3 += off_r
+    for c in range(nc):
+        q0r = sr[g0, c] + sr[g1, c]
+        q0i = si[s0, c] + si[s1, c]
+        q1r = sr[g0, c] - sr[g1, c]
+        q1i = si[s0, c] - si[s1, c]
+        q2r = sr[g2, c] + sr[g3, c]
+        q2i = si[s2, c] + si[s3, c]
+        q3r = sr[g2, c] - sr[g3, c]
+        q3i = si[s2, c] - si[s3, c]
+        zr[st, c] = q0r + q2r
+        zi[st, c] = q0i + q2i
+        zr[st + 2, c] = q0r - q2r
+        zi[st + 2, c] = q0i - q2i
+        zr[st + 1, c] = q1r + sign * q3i
+        zi[st + 1, c] = q1i - sign * q3r
+        zr[st + 3, c] = q1r - sign * q3i
+        zi[st + 3, c] = q1i + sign * q3r
 
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
 def _forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0):
     """The spectrum (``b + 1`` bins x ``ci`` lanes) of the window ``buf[start:start + 2b]``
     into the rows ``x0 .. x0 + b`` of ``xr/xi``: a length-``b`` complex FFT of the
-    packed pairs (bit reversal folded into the packing), then the even/odd split."""
-    for k in range(b):
-        r = rev[t0 + k]
-        for c in range(ci):
-            zr[r, c] = buf[start + 2 * k, c]
-            zi[r, c] = buf[start + 2 * k + 1, c]
-    _cfft(zr, zi, b, ci, twr, twi, t0, 1.0)
+    packed pairs ``x[2k] + 1j x[2k + 1]`` (read in bit-reversed order, the first
+    two stages done on the way), then the even/odd split."""
+    if b >= 4:
+        for st in range(0, b, 4):
+            _first4(buf, buf, start, start + 1, rev, t0 + st, 2, zr, zi, st, ci, 1.0)
+        _cfft_from(zr, zi, b, ci, twr, twi, t0, 1.0, 4)
+    else:
+        for k in range(b):
+            r = rev[t0 + k]
+            for c in range(ci):
+                zr[r, c] = buf[start + 2 * k, c]
+                zi[r, c] = buf[start + 2 * k + 1, c]
+        _cfft_from(zr, zi, b, ci, twr, twi, t0, 1.0, 1)
     for c in range(ci):
         xr[x0, c] = zr[0, c] + zi[0, c]
         xi[x0, c] = 0.0
@@ -174,14 +255,15 @@ def _forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0)
 
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n, lmask):
+def _inverse_add(yr, yi, y0, b, co, zr, zi, wr, wi, rev, twr, twi, spr, spi, t0, acc, n,
+                 lmask):
     """``acc[(n + t) & lmask] += irfft(Y)[b + t]`` for ``t < b`` (the valid half of an
-    overlap-save block), ``Y`` the rows ``y0 .. y0 + b`` of ``yr/yi`` (bins; the ``1/b``
-    of the inverse is folded into the transfer functions)."""
+    overlap-save block), ``Y`` the rows ``y0 .. y0 + b`` of ``yr/yi`` (bins; the
+    ``1/b`` of the inverse is folded into the transfer functions). ``wr/wi``
+    hold the packed sequence in natural order, ``zr/zi`` its transform."""
     for k in range(b):
         sr = spr[t0 + k]
         si = -spi[t0 + k]                   # conj(split[k])
-        r = rev[t0 + k]
         o1 = y0 + k
         o2 = y0 + b - k
         for c in range(co):
@@ -195,9 +277,19 @@ def _inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n,
             di = 0.5 * (ai - bi)
             orr = dr * sr - di * si
             oi = dr * si + di * sr
-            zr[r, c] = er - oi              # even + 1j odd
-            zi[r, c] = ei + orr
-    _cfft(zr, zi, b, co, twr, twi, t0, -1.0)
+            wr[k, c] = er - oi              # even + 1j odd
+            wi[k, c] = ei + orr
+    if b >= 4:
+        for st in range(0, b, 4):
+            _first4(wr, wi, 0, 0, rev, t0 + st, 1, zr, zi, st, co, -1.0)
+        _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 4)
+    else:
+        for k in range(b):
+            r = rev[t0 + k]
+            for c in range(co):
+                zr[r, c] = wr[k, c]
+                zi[r, c] = wi[k, c]
+        _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 1)
     h = b // 2
     for k in range(h, b):
         q0 = (n + 2 * k - b) & lmask
@@ -209,7 +301,7 @@ def _inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n,
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
 def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, xr,
-           xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc):
+           xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, wr, wi, acc):
     """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + g_n - 1``,
     added into ``acc``.
 
@@ -218,8 +310,9 @@ def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, 
     block ``[n, n + b)`` is the inverse transform of ``sum_j H_j X_{m - d + 1 - j}``
     (``d = s / b >= 1``: spectra already in the line). The boundaries are done
     together, each transfer function read once for all of them; each one's sums
-    run in the same order whatever their number. Only the level's active inputs
-    (``lin``) enter the products, each over all (padded) outputs.
+    run in the same order whatever their number: per bin and output, a dot
+    product over the (padded) inputs, the input lanes innermost. Only the
+    level's active outputs (``lin``) are computed; the others stay zero.
     """
     ci = buf.shape[1]
     co = acc.shape[1]
@@ -240,57 +333,41 @@ def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, 
         for o in range(co):
             yr[u, o] = 0.0
             yi[u, o] = 0.0
-    i0 = lio[lv]
-    ni = lni[lv]
-    for j in range(n_part):
-        s0 = (m1 - d - j) % ring             # the slot of X_{m - d + 1 - j} for m = m1
-        for k in range(nbin):
-            hrow = lh[lv] + (j * nbin + k) * ni
-            for ii in range(0, ni - 1, 2):       # inputs in pairs
-                i = lin[i0 + ii]
-                i2 = lin[i0 + ii + 1]
-                h0 = hrow + ii
-                for g in range(g_n):
-                    sl = s0 + g
+    o0 = lio[lv]
+    no = lni[lv]
+    s0 = (m1 - d) % ring                      # the slot of X_{m - d + 1} for m = m1
+    for k in range(nbin):
+        for oo in range(no):
+            o = lin[o0 + oo]
+            hrow = lh[lv] + (k * no + oo) * n_part
+            for g in range(g_n):
+                sr = 0.0
+                si = 0.0
+                for j in range(n_part):
+                    sl = s0 + g - j
                     if sl >= ring:
                         sl -= ring
+                    elif sl < 0:
+                        sl += ring
                     xs = lx[lv] + sl * nbin + k
-                    c = xr[xs, i]
-                    e = xi[xs, i]
-                    c2 = xr[xs, i2]
-                    e2 = xi[xs, i2]
-                    y0 = g * nbin + k
-                    for o in range(co):
-                        a = hr[h0, o]
-                        bb = hi[h0, o]
-                        a2 = hr[h0 + 1, o]
-                        b2 = hi[h0 + 1, o]
-                        yr[y0, o] += (a * c - bb * e) + (a2 * c2 - b2 * e2)
-                        yi[y0, o] += (a * e + bb * c) + (a2 * e2 + b2 * c2)
-            if ni % 2 == 1:                      # the last input of an odd number
-                i = lin[i0 + ni - 1]
-                h0 = hrow + ni - 1
-                for g in range(g_n):
-                    sl = s0 + g
-                    if sl >= ring:
-                        sl -= ring
-                    xs = lx[lv] + sl * nbin + k
-                    c = xr[xs, i]
-                    e = xi[xs, i]
-                    y0 = g * nbin + k
-                    for o in range(co):
-                        a = hr[h0, o]
-                        bb = hi[h0, o]
-                        yr[y0, o] += a * c - bb * e
-                        yi[y0, o] += a * e + bb * c
+                    hj = hrow + j
+                    for i in range(ci):
+                        a = hr[hj, i]
+                        bb = hi[hj, i]
+                        c = xr[xs, i]
+                        e = xi[xs, i]
+                        sr += a * c - bb * e
+                        si += a * e + bb * c
+                yr[g * nbin + k, o] = sr
+                yi[g * nbin + k, o] = si
     for g in range(g_n):
-        _inverse_add(yr, yi, g * nbin, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc,
+        _inverse_add(yr, yi, g * nbin, b, co, zr, zi, wr, wi, rev, twr, twi, spr, spi, t0, acc,
                      (m1 + g) * b, lmask)
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
 def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr,
-         hi, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+         hi, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, wr, wi, gmax):
     """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
 
     The block enters the input ring; the levels, largest first, add their
@@ -324,7 +401,7 @@ def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, 
         while n_b > 0:
             g = min(n_b, gmax)
             _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, xr,
-                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
+                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, wr, wi, acc)
             m1 += g
             n_b -= g
     for j0 in range(0, nb, 4):                   # four samples at a time, always: the
@@ -424,7 +501,8 @@ class MimoFir:
         hd[:w, :, :self.n_out] = h[:, self._hin, :w].transpose(2, 1, 0)
         self._hd = hd
 
-        # FFT levels: per partition and bin the (n_active, co) transfer functions / b
+        # FFT levels: per bin, active output and partition the ci lanes of transfer
+        # functions from the inputs, divided by b (the inverse FFT's scale)
         gmax = max([max_block // lv[0] + 1 for lv in self.levels], default=1)
         gmax = min(gmax, 16)            # boundaries done together (bounds the scratch)
         lh, lx, lt, lio, lni, lin, hr, hi = [], [], [], [], [], [], [], []
@@ -432,19 +510,19 @@ class MimoFir:
         hoff = xoff = toff = ioff = 0
         for b, s0, k in self.levels:
             e = min(s0 + k * b, self.n_taps)
-            act = np.flatnonzero(nz[:, :, s0:e].any(axis=(0, 2)))
+            act = np.flatnonzero(nz[:, :, s0:e].any(axis=(1, 2)))
             lio.append(ioff)
             lni.append(act.size)
             lin.append(act)
             ioff += act.size
-            seg = np.zeros((co, act.size, k * b))
-            seg[:self.n_out, :, :e - s0] = h[:, act, s0:e]
-            spec = np.fft.rfft(seg.reshape(co, act.size, k, b), n=2 * b, axis=3) / b
-            spec = spec.transpose(2, 3, 1, 0)           # (K, b + 1, n_active, co)
+            seg = np.zeros((act.size, ci, k * b))
+            seg[:, :self.n_in, :e - s0] = h[act, :, s0:e]
+            spec = np.fft.rfft(seg.reshape(act.size, ci, k, b), n=2 * b, axis=3) / b
+            spec = spec.transpose(3, 0, 2, 1)           # (b + 1, n_active, K, ci)
             lh.append(hoff)
-            hoff += spec.size // co
-            hr.append(spec.real.reshape(-1, co))
-            hi.append(spec.imag.reshape(-1, co))
+            hoff += spec.size // ci
+            hr.append(spec.real.reshape(-1, ci))
+            hi.append(spec.imag.reshape(-1, ci))
             lx.append(xoff)
             xoff += (s0 // b + k - 1 + gmax) * (b + 1)
             lt.append(toff)
@@ -479,7 +557,7 @@ class MimoFir:
             return np.ascontiguousarray(np.concatenate(parts).astype(dt))
 
         self._lin = cat(lin, i64)
-        self._hr, self._hi = cat(hr, np.float64, co), cat(hi, np.float64, co)
+        self._hr, self._hi = cat(hr, np.float64, ci), cat(hi, np.float64, ci)
         self._rev = cat(rev, i64)
         self._twr, self._twi = cat(twr, np.float64), cat(twi, np.float64)
         self._spr, self._spi = cat(spr, np.float64), cat(spi, np.float64)
@@ -495,12 +573,15 @@ class MimoFir:
         self._yi = np.zeros((gmax * (bmax + 1), co))
         self._zr = np.zeros((bmax, max(ci, co)))
         self._zi = np.zeros((bmax, max(ci, co)))
+        self._wr = np.zeros((bmax, max(ci, co)))
+        self._wi = np.zeros((bmax, max(ci, co)))
         self._state = np.zeros(1, np.int64)
         self._args = (self._state, self._buf, self._acc, self._hz, self._hd, self._hin,
                       self._lb, self._ld, self._lk, self._lr, self._lt, self._lh, self._lx,
                       self._lio, self._lni, self._lin, self._hr, self._hi, self._xr,
                       self._xi, self._rev, self._twr, self._twi, self._spr, self._spi,
-                      self._yr, self._yi, self._zr, self._zi, np.int64(gmax))
+                      self._yr, self._yi, self._zr, self._zi, self._wr, self._wi,
+                      np.int64(gmax))
 
     @property
     def n_pairs(self) -> int:
