@@ -147,7 +147,8 @@ def main(argv=None) -> int:
               f"default partition {cands[0][1].partition}", flush=True)
         for label, fir in cands:
             t = time_blocks(fir, n_in, n_out, B, a.blocks) * 1e3
-            row[label] = {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
+            row[label] = {"median_ms": float(np.median(t)), "mean_ms": float(np.mean(t)),
+                          "p99_ms": float(np.percentile(t, 99))}
         old = row["old"]["median_ms"]
         if a.control:
             row["callback_ms"] = callback_ms(name)
@@ -156,9 +157,10 @@ def main(argv=None) -> int:
             extra = ""
             if "callback_ms" in row:
                 extra = f", {r['median_ms'] / row['callback_ms']:.2f} of the callback"
-            print(f"  {label:10s} median {r['median_ms']:.4f} ms, p99 {r['p99_ms']:.4f} ms, "
-                  f"{100 * r['median_ms'] / period_ms:.2f} % of the period, "
-                  f"x{r['median_ms'] / old:.2f} of old{extra}", flush=True)
+            print(f"  {label:10s} median {r['median_ms']:.4f} ms, mean {r['mean_ms']:.4f} ms, "
+                  f"p99 {r['p99_ms']:.4f} ms, {100 * r['mean_ms'] / period_ms:.2f} % of the "
+                  f"period, x{r['median_ms'] / old:.2f} of old (mean x"
+                  f"{r['mean_ms'] / row['old']['mean_ms']:.2f}){extra}", flush=True)
         if "callback_ms" in row:
             print(f"  controller callback median {row['callback_ms']:.4f} ms", flush=True)
         card, alone = card_overhead_ms(cfg, min(a.blocks, 700))

@@ -16,8 +16,9 @@ buffers):
 
 * the first ``P`` taps of every path (``P`` = ``partition``, a power of two
   chosen from ``N`` alone, never from the card's block) are applied directly:
-  each input sample, in time order, is multiplied by the ``(n_out, P)`` head
-  matrix (inputs in a fixed order) and added into the next ``P`` outputs;
+  each output sample gathers ``sum_t sum_i h[:, i, t] x_i(n - t)`` from the
+  input ring, vectorised over the outputs, taps in fours, four samples
+  sharing each read of the head taps;
 * the taps from ``P`` on form levels of block ``b = P, 2P, 4P, ...`` (taps
   ``[b, 2b)``, the last level running to ``N``; ``parts = K`` partitions per
   level make the blocks grow ``K + 1`` times), each a uniformly partitioned
@@ -26,26 +27,34 @@ buffers):
   spectra of input windows ending at ``n``: taps ``>= b`` need only inputs
   that have arrived, so there is no added latency. The boundaries that fall
   in one card block are computed together at its start (its inputs are all
-  in), reading each transfer function once for all of them.
+  in), reading each transfer function once for all of them, and added into
+  one output ring.
 
-Each output sample is the direct part plus each level's part, in level
-order, and every level's FFT runs at a fixed absolute sample index on the
-same window with the same code, so neither the block size nor its changes
-affect a bit. Per sample and per path the work is ``P`` multiply-adds plus
-about one complex multiply-add per level (``log2(N / P)`` levels), and the
-FFTs: more than the block method's ``(N + B) / 2B`` complex multiply-adds
-when the card's block ``B`` is large, the price of exactness with zero
-latency (``tools/bench_plant.py``, figures in its docstring: at 256 taps
-and blocks of 32 about the block method's cost, 0.8-1.6x; at 1024 taps and
-blocks of 256, 3x).
-Inputs whose paths are all zero, in the head or in a level, are skipped; for
-the others the products run over all outputs, padded to 8 vector lanes.
+Every sample receives its terms in one order whatever the blocks: the
+levels' parts from the largest level down (a sample's boundary in a larger
+level is never later than in a smaller one, and a card block runs its levels
+largest first), then the direct part; and every level's FFT runs at a fixed
+absolute sample index on the same window with the same code. Per sample and
+per path the work is ``P`` multiply-adds plus about one complex
+multiply-add per level (``log2(N / P)`` levels), and the FFTs.
+
+Layout, for the vector units: every channel axis is innermost and padded to
+8 lanes. The FFTs are this module's own (batched over the channels, radix 4
+with the first two stages fused into the bit-reversed gather, per-stage
+twiddle tables), on 2-D arrays indexed by rows so that numba vectorises the
+lanes; the spectral products are, per bin and output, dot products over the
+input lanes (no stores in the inner loop). Inputs whose head taps are all
+zero, and outputs whose taps in a level are all zero, are skipped.
+What it costs (``tools/bench_plant.py``, figures in its docstring): at 256
+taps and blocks of 32 the transfer functions (4 MB) do not fit the 2 MB L2
+cache, and their streaming sets the floor of the spectral products.
 
 Allocation: ``process`` is one jitted call (``_run``, ``_nrt=False``: numba
-refuses to compile anything that would allocate) on arrays allocated here,
-with the batched allocation-free FFTs of :mod:`bpc_rt.kernels.fft`.
-Accuracy: float64 results agree with direct convolution to about 1e-15
-relative to the signals' size (``tests/test_mimo_fir.py`` holds 1e-12).
+refuses to compile anything that would allocate) on arrays allocated here.
+All the jitted code is in this file (numba's disk cache checks a function's
+own file only). Accuracy: float64 results agree with direct convolution to
+about 1e-15 relative to the signals' size (``tests/test_mimo_fir.py`` holds
+1e-12).
 """
 
 from __future__ import annotations
