@@ -264,40 +264,64 @@ def _forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0)
 
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _inverse_add(yr, yi, y0, b, co, zr, zi, wr, wi, rev, twr, twi, spr, spi, t0, acc, n,
-                 lmask):
+def _packed(yr, yi, y0, b, k, sr, si, c):
+    """The inverse's packed value ``z[k] = even + 1j odd`` of the bins ``k`` and ``b - k``
+    (rows ``y0 + k``, ``y0 + b - k`` of ``yr/yi``, lane ``c``; ``sr + 1j si`` the
+    conjugated split twiddle of ``k``), as ``(real, imag)``."""
+    ar = yr[y0 + k, c]
+    ai = yi[y0 + k, c]
+    br = yr[y0 + b - k, c]
+    bi = -yi[y0 + b - k, c]
+    dr = 0.5 * (ar - br)
+    di = 0.5 * (ai - bi)
+    return 0.5 * (ar + br) - (dr * si + di * sr), 0.5 * (ai + bi) + (dr * sr - di * si)
+
+
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n, lmask):
     """``acc[(n + t) & lmask] += irfft(Y)[b + t]`` for ``t < b`` (the valid half of an
     overlap-save block), ``Y`` the rows ``y0 .. y0 + b`` of ``yr/yi`` (bins; the
-    ``1/b`` of the inverse is folded into the transfer functions). ``wr/wi``
-    hold the packed sequence in natural order, ``zr/zi`` its transform."""
-    for k in range(b):
-        sr = spr[t0 + k]
-        si = -spi[t0 + k]                   # conj(split[k])
-        o1 = y0 + k
-        o2 = y0 + b - k
-        for c in range(co):
-            ar = yr[o1, c]
-            ai = yi[o1, c]
-            br = yr[o2, c]
-            bi = -yi[o2, c]
-            er = 0.5 * (ar + br)
-            ei = 0.5 * (ai + bi)
-            dr = 0.5 * (ar - br)
-            di = 0.5 * (ai - bi)
-            orr = dr * sr - di * si
-            oi = dr * si + di * sr
-            wr[k, c] = er - oi              # even + 1j odd
-            wi[k, c] = ei + orr
+    ``1/b`` of the inverse is folded into the transfer functions): the packed
+    sequence of the even/odd split, gathered in bit-reversed order with the
+    first two stages done on the way, then the rest of the length-``b``
+    inverse FFT."""
     if b >= 4:
         for st in range(0, b, 4):
-            _first4(wr, wi, 0, 0, rev, t0 + st, 1, zr, zi, st, co, -1.0)
+            k0 = rev[t0 + st]
+            k1 = rev[t0 + st + 1]
+            k2 = rev[t0 + st + 2]
+            k3 = rev[t0 + st + 3]
+            c0r, c0i = spr[t0 + k0], -spi[t0 + k0]
+            c1r, c1i = spr[t0 + k1], -spi[t0 + k1]
+            c2r, c2i = spr[t0 + k2], -spi[t0 + k2]
+            c3r, c3i = spr[t0 + k3], -spi[t0 + k3]
+            for c in range(co):
+                x0r, x0i = _packed(yr, yi, y0, b, k0, c0r, c0i, c)
+                x1r, x1i = _packed(yr, yi, y0, b, k1, c1r, c1i, c)
+                x2r, x2i = _packed(yr, yi, y0, b, k2, c2r, c2i, c)
+                x3r, x3i = _packed(yr, yi, y0, b, k3, c3r, c3i, c)
+                q0r = x0r + x1r
+                q0i = x0i + x1i
+                q1r = x0r - x1r
+                q1i = x0i - x1i
+                q2r = x2r + x3r
+                q2i = x2i + x3i
+                q3r = x2r - x3r
+                q3i = x2i - x3i
+                zr[st, c] = q0r + q2r
+                zi[st, c] = q0i + q2i
+                zr[st + 2, c] = q0r - q2r
+                zi[st + 2, c] = q0i - q2i
+                zr[st + 1, c] = q1r - q3i             # times +1j: the inverse
+                zi[st + 1, c] = q1i + q3r
+                zr[st + 3, c] = q1r + q3i
+                zi[st + 3, c] = q1i - q3r
         _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 4)
     else:
         for k in range(b):
             r = rev[t0 + k]
             for c in range(co):
-                zr[r, c] = wr[k, c]
-                zi[r, c] = wi[k, c]
+                zr[r, c], zi[r, c] = _packed(yr, yi, y0, b, k, spr[t0 + k], -spi[t0 + k], c)
         _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 1)
     h = b // 2
     for k in range(h, b):
@@ -309,8 +333,8 @@ def _inverse_add(yr, yi, y0, b, co, zr, zi, wr, wi, rev, twr, twi, spr, spi, t0,
 
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, xr,
-           xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, wr, wi, acc):
+def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+           xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc):
     """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + g_n - 1``,
     added into ``acc``.
 
@@ -361,8 +385,8 @@ def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, 
                     xs = lx[lv] + sl * nbin + k
                     hj = hrow + j
                     for i in range(ci):
-                        a = hr[hj, i]
-                        bb = hi[hj, i]
+                        a = hri[hj, i]
+                        bb = hri[hj, ci + i]
                         c = xr[xs, i]
                         e = xi[xs, i]
                         sr += a * c - bb * e
@@ -370,13 +394,13 @@ def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, 
                 yr[g * nbin + k, o] = sr
                 yi[g * nbin + k, o] = si
     for g in range(g_n):
-        _inverse_add(yr, yi, g * nbin, b, co, zr, zi, wr, wi, rev, twr, twi, spr, spi, t0, acc,
+        _inverse_add(yr, yi, g * nbin, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc,
                      (m1 + g) * b, lmask)
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
-def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr,
-         hi, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, wr, wi, gmax):
+def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+         hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
     """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
 
     The block enters the input ring; the levels, largest first, add their
@@ -409,8 +433,8 @@ def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, 
         n_b = (n0 + nb) // b - m1 + 1
         while n_b > 0:
             g = min(n_b, gmax)
-            _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hr, hi, xr,
-                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, wr, wi, acc)
+            _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
             m1 += g
             n_b -= g
     for j0 in range(0, nb, 4):                   # four samples at a time, always: the
@@ -566,7 +590,9 @@ class MimoFir:
             return np.ascontiguousarray(np.concatenate(parts).astype(dt))
 
         self._lin = cat(lin, i64)
-        self._hr, self._hi = cat(hr, np.float64, ci), cat(hi, np.float64, ci)
+        # one row of 2 ci lanes per (bin, output, partition): real parts, then imaginary
+        self._hri = np.ascontiguousarray(np.concatenate([cat(hr, np.float64, ci),
+                                                         cat(hi, np.float64, ci)], axis=1))
         self._rev = cat(rev, i64)
         self._twr, self._twi = cat(twr, np.float64), cat(twi, np.float64)
         self._spr, self._spi = cat(spr, np.float64), cat(spi, np.float64)
@@ -582,15 +608,12 @@ class MimoFir:
         self._yi = np.zeros((gmax * (bmax + 1), co))
         self._zr = np.zeros((bmax, max(ci, co)))
         self._zi = np.zeros((bmax, max(ci, co)))
-        self._wr = np.zeros((bmax, max(ci, co)))
-        self._wi = np.zeros((bmax, max(ci, co)))
         self._state = np.zeros(1, np.int64)
         self._args = (self._state, self._buf, self._acc, self._hz, self._hd, self._hin,
                       self._lb, self._ld, self._lk, self._lr, self._lt, self._lh, self._lx,
-                      self._lio, self._lni, self._lin, self._hr, self._hi, self._xr,
+                      self._lio, self._lni, self._lin, self._hri, self._xr,
                       self._xi, self._rev, self._twr, self._twi, self._spr, self._spi,
-                      self._yr, self._yi, self._zr, self._zi, self._wr, self._wi,
-                      np.int64(gmax))
+                      self._yr, self._yi, self._zr, self._zi, np.int64(gmax))
 
     @property
     def n_pairs(self) -> int:
