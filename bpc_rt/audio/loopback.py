@@ -36,7 +36,8 @@ def _make_card_block():
     # the stamp of the files it is compiled from, a cell: recompiles when they change
     _fir_run = mimo_fir._run
     h = hashlib.sha256()
-    h.update(Path(mimo_fir.__file__).read_bytes())      # all the plant's jitted code
+    for f in (Path(mimo_fir.__file__), Path(mimo_fir.__file__).with_name("lane_fft.py")):
+        h.update(f.read_bytes())                          # all the plant's jitted code
     stamp = int(h.hexdigest()[:15], 16)
 
     @njit(cache=True, nogil=True, _nrt=False)

@@ -59,8 +59,13 @@ about 1e-15 relative to the signals' size (``tests/test_mimo_fir.py`` holds
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 from numba import njit
+
+from .lane_fft import forward, inverse_add, tables
 
 __all__ = ["MimoFir", "default_partition", "check_fir"]
 
@@ -70,7 +75,10 @@ def default_partition(n_taps: int) -> int:
 
     16, or a filter of at most 16 taps convolved directly as a whole (the
     power of two >= ``n_taps``). Chosen from ``tools/bench_plant.py
-    --partitions 4,8,16``: at 256 taps 8 and 16 tie, at 1024 taps 16 is best.
+    --partitions 8,32`` (33 x 31 paths, mean time per block, one run, load
+    1.5-2): at 256 taps and blocks of 32, P = 8, 16, 32 gave 0.217, 0.202,
+    0.208 ms; at 1024 taps and blocks of 256, 2.37, 2.09, 2.22 ms (within
+    about 5 % of each other in other runs).
     """
     n_taps = int(n_taps)
     return max(2, 1 << (n_taps - 1).bit_length()) if n_taps <= 16 else 16
@@ -79,8 +87,10 @@ def default_partition(n_taps: int) -> int:
 def default_parts(n_taps: int) -> int:
     """Partitions per FFT level (each level's block grows ``parts + 1`` times): 1.
 
-    One partition per level (blocks doubling) measured best or tied against
-    3 at 256 and 1024 taps (``tools/bench_plant.py``).
+    One partition per level (blocks doubling) measured tied with 3 (blocks
+    growing 4 times) at 256 and 1024 taps, within about 5 % either way
+    (``MimoFir(h, B, parts=3)`` timed side by side on the plants of
+    ``tools/bench_plant.py``); doubling needs no more transfer functions.
     """
     return 1
 
@@ -121,353 +131,167 @@ def check_fir(h, max_block):
 # --- the jitted kernels -------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _cfft_from(zr, zi, m, nc, twr, twi, t0, sign, h):
-    """In place, the stages ``h, 2h, ..`` of a radix-2 decimation-in-time FFT of the
-    first ``m`` rows of ``zr + 1j zi`` (the stages below ``h`` done), over the first
-    ``nc`` lanes of each row: two stages per pass (radix 4), a last single one
-    if their number is odd.
-
-    Stage ``h`` uses the twiddles ``twr/twi[t0 + h + k] = exp(-2j pi k / 2h)``;
-    ``sign`` -1 conjugates them (the inverse transform, unscaled).
-    """
-    while h < m:
-        if 4 * h <= m:
-            for st in range(0, m, 4 * h):
-                for k in range(h):
-                    wr = twr[t0 + h + k]
-                    wi = sign * twi[t0 + h + k]
-                    vr = twr[t0 + 2 * h + k]
-                    vi = sign * twi[t0 + 2 * h + k]
-                    p0 = st + k
-                    p1 = p0 + h
-                    p2 = p1 + h
-                    p3 = p2 + h
-                    for c in range(nc):
-                        t1r = zr[p1, c] * wr - zi[p1, c] * wi
-                        t1i = zr[p1, c] * wi + zi[p1, c] * wr
-                        t3r = zr[p3, c] * wr - zi[p3, c] * wi
-                        t3i = zr[p3, c] * wi + zi[p3, c] * wr
-                        q0r = zr[p0, c] + t1r
-                        q0i = zi[p0, c] + t1i
-                        q1r = zr[p0, c] - t1r
-                        q1i = zi[p0, c] - t1i
-                        q2r = zr[p2, c] + t3r
-                        q2i = zi[p2, c] + t3i
-                        q3r = zr[p2, c] - t3r
-                        q3i = zi[p2, c] - t3i
-                        u2r = q2r * vr - q2i * vi
-                        u2i = q2r * vi + q2i * vr
-                        u3r = q3r * vr - q3i * vi       # then times -1j sign
-                        u3i = q3r * vi + q3i * vr
-                        zr[p0, c] = q0r + u2r
-                        zi[p0, c] = q0i + u2i
-                        zr[p2, c] = q0r - u2r
-                        zi[p2, c] = q0i - u2i
-                        zr[p1, c] = q1r + sign * u3i
-                        zi[p1, c] = q1i - sign * u3r
-                        zr[p3, c] = q1r - sign * u3i
-                        zi[p3, c] = q1i + sign * u3r
-            h *= 4
-        else:
-            for st in range(0, m, 2 * h):
-                for k in range(h):
-                    wr = twr[t0 + h + k]
-                    wi = sign * twi[t0 + h + k]
-                    a = st + k
-                    b = a + h
-                    for c in range(nc):
-                        br = zr[b, c] * wr - zi[b, c] * wi
-                        bi = zr[b, c] * wi + zi[b, c] * wr
-                        ar = zr[a, c]
-                        ai = zi[a, c]
-                        zr[a, c] = ar + br
-                        zi[a, c] = ai + bi
-                        zr[b, c] = ar - br
-                        zi[b, c] = ai - bi
-            h *= 2
+def _lane_fft_stamp() -> int:
+    """A hash of ``lane_fft.py``: recompiles the kernels when the FFT changes (numba's
+    disk cache keys a function on its own file only; see ``SOURCE_STAMP`` in
+    ``bpc_rt/kernels/fxlms.py``)."""
+    return int(hashlib.sha256(Path(__file__).with_name("lane_fft.py").read_bytes())
+               .hexdigest()[:15], 16)
 
 
-@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _first4(sr, si, off_r, off_i, rev, t, step, zr, zi, st, nc, sign):
-    """Rows ``st .. st + 3`` of ``zr/zi``: the first two FFT stages (trivial twiddles)
-    of the rows ``off + rev[t + q] * step`` (``q < 4``) of ``sr/si`` (bit-reversed
-    sources: ``off_r``/``off_i`` for the real and imaginary parts)."""
-    g0 = rev[t] * step
-    g1 = rev[t + 1] * step
-    g2 = rev[t + 2] * step
-    g3 = rev[t + 3] * step
-    s0 = g0 + off_i
-    s1 = g1 + off_i
-    s2 = g2 + off_i
-    s3 = g3 + off_i
-    g0 += off_r
-    g1 += off_r
-    g2 += off_r
-    g3 += off_r
-    for c in range(nc):
-        q0r = sr[g0, c] + sr[g1, c]
-        q0i = si[s0, c] + si[s1, c]
-        q1r = sr[g0, c] - sr[g1, c]
-        q1i = si[s0, c] - si[s1, c]
-        q2r = sr[g2, c] + sr[g3, c]
-        q2i = si[s2, c] + si[s3, c]
-        q3r = sr[g2, c] - sr[g3, c]
-        q3i = si[s2, c] - si[s3, c]
-        zr[st, c] = q0r + q2r
-        zi[st, c] = q0i + q2i
-        zr[st + 2, c] = q0r - q2r
-        zi[st + 2, c] = q0i - q2i
-        zr[st + 1, c] = q1r + sign * q3i
-        zi[st + 1, c] = q1i - sign * q3r
-        zr[st + 3, c] = q1r - sign * q3i
-        zi[st + 3, c] = q1i + sign * q3r
+def _make_kernels():
+    global _level
+    # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
+    # key and a dispatcher pickles differently in every process; the int stamp is a
+    # cell in both functions, so both recompile when lane_fft.py changes
+    stamp = _lane_fft_stamp()
 
+    @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+    def level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+               xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc):
+        """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + g_n - 1``,
+        added into ``acc``.
 
-@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0):
-    """The spectrum (``b + 1`` bins x ``ci`` lanes) of the window ``buf[start:start + 2b]``
-    into the rows ``x0 .. x0 + b`` of ``xr/xi``: a length-``b`` complex FFT of the
-    packed pairs ``x[2k] + 1j x[2k + 1]`` (read in bit-reversed order, the first
-    two stages done on the way), then the even/odd split."""
-    if b >= 4:
-        for st in range(0, b, 4):
-            _first4(buf, buf, start, start + 1, rev, t0 + st, 2, zr, zi, st, ci, 1.0)
-        _cfft_from(zr, zi, b, ci, twr, twi, t0, 1.0, 4)
-    else:
-        for k in range(b):
-            r = rev[t0 + k]
-            for c in range(ci):
-                zr[r, c] = buf[start + 2 * k, c]
-                zi[r, c] = buf[start + 2 * k + 1, c]
-        _cfft_from(zr, zi, b, ci, twr, twi, t0, 1.0, 1)
-    for c in range(ci):
-        xr[x0, c] = zr[0, c] + zi[0, c]
-        xi[x0, c] = 0.0
-        xr[x0 + b, c] = zr[0, c] - zi[0, c]
-        xi[x0 + b, c] = 0.0
-    for k in range(1, b):
-        sr = spr[t0 + k]
-        si = spi[t0 + k]
-        o = x0 + k
-        for c in range(ci):
-            ar = zr[k, c]
-            ai = zi[k, c]
-            br = zr[b - k, c]
-            bi = -zi[b - k, c]
-            er = 0.5 * (ar + br)
-            ei = 0.5 * (ai + bi)
-            orr = 0.5 * (ai - bi)           # odd = -0.5j (a - conj(z[b - k]))
-            oi = -0.5 * (ar - br)
-            xr[o, c] = er + sr * orr - si * oi
-            xi[o, c] = ei + sr * oi + si * orr
-
-
-@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _packed(yr, yi, y0, b, k, sr, si, c):
-    """The inverse's packed value ``z[k] = even + 1j odd`` of the bins ``k`` and ``b - k``
-    (rows ``y0 + k``, ``y0 + b - k`` of ``yr/yi``, lane ``c``; ``sr + 1j si`` the
-    conjugated split twiddle of ``k``), as ``(real, imag)``."""
-    ar = yr[y0 + k, c]
-    ai = yi[y0 + k, c]
-    br = yr[y0 + b - k, c]
-    bi = -yi[y0 + b - k, c]
-    dr = 0.5 * (ar - br)
-    di = 0.5 * (ai - bi)
-    return 0.5 * (ar + br) - (dr * si + di * sr), 0.5 * (ai + bi) + (dr * sr - di * si)
-
-
-@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n, lmask):
-    """``acc[(n + t) & lmask] += irfft(Y)[b + t]`` for ``t < b`` (the valid half of an
-    overlap-save block), ``Y`` the rows ``y0 .. y0 + b`` of ``yr/yi`` (bins; the
-    ``1/b`` of the inverse is folded into the transfer functions): the packed
-    sequence of the even/odd split, gathered in bit-reversed order with the
-    first two stages done on the way, then the rest of the length-``b``
-    inverse FFT."""
-    if b >= 4:
-        for st in range(0, b, 4):
-            k0 = rev[t0 + st]
-            k1 = rev[t0 + st + 1]
-            k2 = rev[t0 + st + 2]
-            k3 = rev[t0 + st + 3]
-            c0r, c0i = spr[t0 + k0], -spi[t0 + k0]
-            c1r, c1i = spr[t0 + k1], -spi[t0 + k1]
-            c2r, c2i = spr[t0 + k2], -spi[t0 + k2]
-            c3r, c3i = spr[t0 + k3], -spi[t0 + k3]
-            for c in range(co):
-                x0r, x0i = _packed(yr, yi, y0, b, k0, c0r, c0i, c)
-                x1r, x1i = _packed(yr, yi, y0, b, k1, c1r, c1i, c)
-                x2r, x2i = _packed(yr, yi, y0, b, k2, c2r, c2i, c)
-                x3r, x3i = _packed(yr, yi, y0, b, k3, c3r, c3i, c)
-                q0r = x0r + x1r
-                q0i = x0i + x1i
-                q1r = x0r - x1r
-                q1i = x0i - x1i
-                q2r = x2r + x3r
-                q2i = x2i + x3i
-                q3r = x2r - x3r
-                q3i = x2i - x3i
-                zr[st, c] = q0r + q2r
-                zi[st, c] = q0i + q2i
-                zr[st + 2, c] = q0r - q2r
-                zi[st + 2, c] = q0i - q2i
-                zr[st + 1, c] = q1r - q3i             # times +1j: the inverse
-                zi[st + 1, c] = q1i + q3r
-                zr[st + 3, c] = q1r + q3i
-                zi[st + 3, c] = q1i - q3r
-        _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 4)
-    else:
-        for k in range(b):
-            r = rev[t0 + k]
-            for c in range(co):
-                zr[r, c], zi[r, c] = _packed(yr, yi, y0, b, k, spr[t0 + k], -spi[t0 + k], c)
-        _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 1)
-    h = b // 2
-    for k in range(h, b):
-        q0 = (n + 2 * k - b) & lmask
-        q1 = (n + 2 * k + 1 - b) & lmask
-        for c in range(co):
-            acc[q0, c] += zr[k, c]
-            acc[q1, c] += zi[k, c]
-
-
-@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
-           xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc):
-    """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + g_n - 1``,
-    added into ``acc``.
-
-    Uniformly partitioned overlap-save with FFT length ``2b``: the spectrum of
-    the input window ``[n - 2b, n)`` joins the level's delay line; the output
-    block ``[n, n + b)`` is the inverse transform of ``sum_j H_j X_{m - d + 1 - j}``
-    (``d = s / b >= 1``: spectra already in the line). The boundaries are done
-    together, each transfer function read once for all of them; each one's sums
-    run in the same order whatever their number: per bin and output, a dot
-    product over the (padded) inputs, the input lanes innermost. Only the
-    level's active outputs (``lin``) are computed; the others stay zero.
-    """
-    ci = buf.shape[1]
-    co = acc.shape[1]
-    cap = buf.shape[0] // 2
-    lmask = acc.shape[0] - 1
-    b = lb[lv]
-    nbin = b + 1
-    n_part = lk[lv]
-    ring = lr[lv]
-    d = ld[lv]
-    t0 = lt[lv]
-    for g in range(g_n):
-        m = m1 + g
-        start = (m * b - 2 * b) & (cap - 1)
-        x0 = lx[lv] + ((m - 1) % ring) * nbin
-        _forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0)
-    for u in range(g_n * nbin):
-        for o in range(co):
-            yr[u, o] = 0.0
-            yi[u, o] = 0.0
-    o0 = lio[lv]
-    no = lni[lv]
-    s0 = (m1 - d) % ring                      # the slot of X_{m - d + 1} for m = m1
-    for k in range(nbin):
-        for oo in range(no):
-            o = lin[o0 + oo]
-            hrow = lh[lv] + (k * no + oo) * n_part
-            for g in range(g_n):
-                sr = 0.0
-                si = 0.0
-                for j in range(n_part):
-                    sl = s0 + g - j
-                    if sl >= ring:
-                        sl -= ring
-                    elif sl < 0:
-                        sl += ring
-                    xs = lx[lv] + sl * nbin + k
-                    hj = hrow + j
-                    for i in range(ci):
-                        a = hri[hj, i]
-                        bb = hri[hj, ci + i]
-                        c = xr[xs, i]
-                        e = xi[xs, i]
-                        sr += a * c - bb * e
-                        si += a * e + bb * c
-                yr[g * nbin + k, o] = sr
-                yi[g * nbin + k, o] = si
-    for g in range(g_n):
-        _inverse_add(yr, yi, g * nbin, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc,
-                     (m1 + g) * b, lmask)
-
-
-@njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
-def _run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
-         hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
-    """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
-
-    The block enters the input ring; the levels, largest first, add their
-    outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all in)
-    into the output ring ``acc``; then each output sample is its ``acc`` plus
-    the direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P`` in fours, then
-    ``i``; four samples share each row of ``hd``). Every sample
-    thus gets its terms in one order (levels from the largest, then the head)
-    whatever the blocks. ``fastmath`` only to contract multiply-adds (no
-    reassociation), the same in every call.
-    """
-    n_in, nb = x.shape
-    n_out = out.shape[0]
-    co = acc.shape[1]
-    cap = buf.shape[0] // 2
-    mask = cap - 1
-    lmask = acc.shape[0] - 1
-    p_len = hd.shape[0]                          # P, rounded up to 4
-    nh = hin.shape[0]
-    n0 = state[0]
-    for j in range(nb):
-        q = (n0 + j) & mask
-        for i in range(n_in):
-            v = x[i, j]
-            buf[q, i] = v
-            buf[q + cap, i] = v
-    for lv in range(lb.shape[0] - 1, -1, -1):
+        Uniformly partitioned overlap-save with FFT length ``2b``: the spectrum of
+        the input window ``[n - 2b, n)`` joins the level's delay line; the output
+        block ``[n, n + b)`` is the inverse transform of ``sum_j H_j X_{m - d + 1 - j}``
+        (``d = s / b >= 1``: spectra already in the line). The boundaries are done
+        together, each transfer function read once for all of them; each one's sums
+        run in the same order whatever their number: per bin and output, a dot
+        product over the (padded) inputs, the input lanes innermost. Only the
+        level's active outputs (``lin``) are computed; the others stay zero.
+        """
+        ci = buf.shape[1]
+        co = acc.shape[1]
+        cap = buf.shape[0] // 2
+        lmask = acc.shape[0] - 1
         b = lb[lv]
-        m1 = n0 // b + 1
-        n_b = (n0 + nb) // b - m1 + 1
-        while n_b > 0:
-            g = min(n_b, gmax)
-            _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
-                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
-            m1 += g
-            n_b -= g
-    for j0 in range(0, nb, 4):                   # four samples at a time, always: the
-        for jj in range(4):                      # sums of samples past the block unused
+        nbin = b + 1
+        n_part = lk[lv]
+        ring = lr[lv]
+        d = ld[lv]
+        t0 = lt[lv]
+        if stamp < 0:                            # never: keeps lane_fft's stamp in the cache key
+            return
+        for g in range(g_n):
+            m = m1 + g
+            start = (m * b - 2 * b) & (cap - 1)
+            x0 = lx[lv] + ((m - 1) % ring) * nbin
+            forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0)
+        for u in range(g_n * nbin):
             for o in range(co):
-                hz[jj, o] = 0.0
-        for t in range(0, p_len, 4):             # taps in fours (hd zero-padded to them)
-            r0 = (n0 + j0 - t - 3) & mask        # sample n - t - 3; the mirror: r0 + 6 < 2 cap
-            for ii in range(nh):
-                i = hin[ii]
-                x0 = buf[r0, i]
-                x1 = buf[r0 + 1, i]
-                x2 = buf[r0 + 2, i]
-                x3 = buf[r0 + 3, i]              # sample n - t
-                x4 = buf[r0 + 4, i]
-                x5 = buf[r0 + 5, i]
-                x6 = buf[r0 + 6, i]
+                yr[u, o] = 0.0
+                yi[u, o] = 0.0
+        o0 = lio[lv]
+        no = lni[lv]
+        s0 = (m1 - d) % ring                      # the slot of X_{m - d + 1} for m = m1
+        for k in range(nbin):
+            for oo in range(no):
+                o = lin[o0 + oo]
+                hrow = lh[lv] + (k * no + oo) * n_part
+                for g in range(g_n):
+                    sr = 0.0
+                    si = 0.0
+                    for j in range(n_part):
+                        sl = s0 + g - j
+                        if sl >= ring:
+                            sl -= ring
+                        elif sl < 0:
+                            sl += ring
+                        xs = lx[lv] + sl * nbin + k
+                        hj = hrow + j
+                        for i in range(ci):
+                            a = hri[hj, i]
+                            bb = hri[hj, ci + i]
+                            c = xr[xs, i]
+                            e = xi[xs, i]
+                            sr += a * c - bb * e
+                            si += a * e + bb * c
+                    yr[g * nbin + k, o] = sr
+                    yi[g * nbin + k, o] = si
+        for g in range(g_n):
+            inverse_add(yr, yi, g * nbin, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc,
+                         (m1 + g) * b, lmask)
+
+    _level = level
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+             hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
+
+        The block enters the input ring; the levels, largest first, add their
+        outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all in)
+        into the output ring ``acc``; then each output sample is its ``acc`` plus
+        the direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P`` in fours, then
+        ``i``; four samples share each row of ``hd``). Every sample
+        thus gets its terms in one order (levels from the largest, then the head)
+        whatever the blocks. ``fastmath`` only to contract multiply-adds (no
+        reassociation), the same in every call.
+        """
+        n_in, nb = x.shape
+        n_out = out.shape[0]
+        co = acc.shape[1]
+        cap = buf.shape[0] // 2
+        mask = cap - 1
+        lmask = acc.shape[0] - 1
+        p_len = hd.shape[0]                          # P, rounded up to 4
+        nh = hin.shape[0]
+        n0 = state[0]
+        for j in range(nb):
+            q = (n0 + j) & mask
+            for i in range(n_in):
+                v = x[i, j]
+                buf[q, i] = v
+                buf[q + cap, i] = v
+        n_lev = lb.shape[0] if stamp >= 0 else 0    # (always: the stamp's use)
+        for lv in range(n_lev - 1, -1, -1):
+            b = lb[lv]
+            m1 = n0 // b + 1
+            n_b = (n0 + nb) // b - m1 + 1
+            while n_b > 0:
+                g = min(n_b, gmax)
+                _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+                       xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
+                m1 += g
+                n_b -= g
+        for j0 in range(0, nb, 4):                   # four samples at a time, always: the
+            for jj in range(4):                      # sums of samples past the block unused
                 for o in range(co):
-                    h0 = hd[t, ii, o]
-                    h1 = hd[t + 1, ii, o]
-                    h2 = hd[t + 2, ii, o]
-                    h3 = hd[t + 3, ii, o]
-                    hz[0, o] += (h0 * x3 + h1 * x2) + (h2 * x1 + h3 * x0)
-                    hz[1, o] += (h0 * x4 + h1 * x3) + (h2 * x2 + h3 * x1)
-                    hz[2, o] += (h0 * x5 + h1 * x4) + (h2 * x3 + h3 * x2)
-                    hz[3, o] += (h0 * x6 + h1 * x5) + (h2 * x4 + h3 * x3)
-        for jj in range(min(4, nb - j0)):
-            q = (n0 + j0 + jj) & lmask
-            for o in range(n_out):
-                out[o, j0 + jj] = acc[q, o] + hz[jj, o]
-            for o in range(co):
-                acc[q, o] = 0.0
-    state[0] = n0 + nb
+                    hz[jj, o] = 0.0
+            for t in range(0, p_len, 4):             # taps in fours (hd zero-padded to them)
+                r0 = (n0 + j0 - t - 3) & mask        # sample n - t - 3; the mirror: r0 + 6 < 2 cap
+                for ii in range(nh):
+                    i = hin[ii]
+                    x0 = buf[r0, i]
+                    x1 = buf[r0 + 1, i]
+                    x2 = buf[r0 + 2, i]
+                    x3 = buf[r0 + 3, i]              # sample n - t
+                    x4 = buf[r0 + 4, i]
+                    x5 = buf[r0 + 5, i]
+                    x6 = buf[r0 + 6, i]
+                    for o in range(co):
+                        h0 = hd[t, ii, o]
+                        h1 = hd[t + 1, ii, o]
+                        h2 = hd[t + 2, ii, o]
+                        h3 = hd[t + 3, ii, o]
+                        hz[0, o] += (h0 * x3 + h1 * x2) + (h2 * x1 + h3 * x0)
+                        hz[1, o] += (h0 * x4 + h1 * x3) + (h2 * x2 + h3 * x1)
+                        hz[2, o] += (h0 * x5 + h1 * x4) + (h2 * x3 + h3 * x2)
+                        hz[3, o] += (h0 * x6 + h1 * x5) + (h2 * x4 + h3 * x3)
+            for jj in range(min(4, nb - j0)):
+                q = (n0 + j0 + jj) & lmask
+                for o in range(n_out):
+                    out[o, j0 + jj] = acc[q, o] + hz[jj, o]
+                for o in range(co):
+                    acc[q, o] = 0.0
+        state[0] = n0 + nb
+
+    return run
+
+
+_level = None
+_run = _make_kernels()
 
 
 class MimoFir:
@@ -560,20 +384,10 @@ class MimoFir:
             xoff += (s0 // b + k - 1 + gmax) * (b + 1)
             lt.append(toff)
             toff += b + 1
-            bits = b.bit_length() - 1
-            idx = np.arange(b)
-            r = np.zeros(b, i64)
-            for t in range(bits):
-                r |= ((idx >> t) & 1) << (bits - 1 - t)
-            rev.append(np.append(r, 0))
-            tw = np.zeros(b + 1, complex)
-            hh = 1
-            while hh < b:
-                tw[hh:2 * hh] = np.exp(-1j * np.pi * np.arange(hh) / hh)
-                hh *= 2
+            r, tw, sp = tables(b)
+            rev.append(r)
             twr.append(tw.real)
             twi.append(tw.imag)
-            sp = np.exp(-1j * np.pi * np.arange(b + 1) / b)
             spr.append(sp.real)
             spi.append(sp.imag)
         lev = np.array(self.levels, i64).reshape(-1, 3)
