@@ -10,25 +10,33 @@ filtered block by block on random input, in one process, side by side:
 partition and at each of ``--partitions``) and ``old``
 (``bpc_rt.audio.block_fir.BlockFir``, the single-partition overlap-save over
 the card's block with numpy's FFT that it replaced in the loopback card;
-still the JACK plant's). Figures: median and p99 time per block, the
-ratio new/old, the share of the block period, and, with ``--control``, the
+still the JACK plant's). Figures: median, mean and p99 time per block (the
+mean counts the FFT levels that run only every ``b`` samples: it is the
+throughput), the ratio new/old, the share of the block period, and, with ``--control``, the
 ratio to the controller's median callback time on the same config (a short
 ``run_control`` on the unpaced loopback card, full coupling as configured);
 last, the loopback card's own per-block cost beyond its plant (CPU time of
 the card with a trivial callback minus its plant's ``process`` alone).
 
 Measured on the development machine (2 cores shared with other jobs, load
-2-4; one run, medians per block; ``--control``): loopback.yaml and
-loopback-broadband.yaml (33 x 31 x 256, B = 32, 2048 Hz): new 0.26 and
-0.23 ms, old 0.27 and 0.29 ms (0.95x and 0.80x), against the controller's
-callback 0.41 and 0.24 ms (0.63 and 0.94 of it); the card beyond its plant
-+0.04 and -0.02 ms (zero within the noise). loopback-48k.yaml (33 x 31 x
-1024, B = 256, 48 kHz): new 3.2 ms, old 1.06 ms (3.1x), 61 % of the block
-period. Under heavier load the same comparison gave 1.3-1.6x at 2048 Hz.
-Why 48 kHz costs more: with zero latency and a partition independent of
-the block, every level (six from 16 to 1024 taps) costs about one complex
-multiply-add per sample and path, against ``(N + B) / 2B`` = 2.5 for one
-overlap-save partition over a block of 256.
+1.9-2.4; ``python tools/bench_plant.py --blocks 2000``, the base commit's
+copy of this tool and this one back to back): loopback.yaml and
+loopback-broadband.yaml (33 x 31 x 256, B = 32, 2048 Hz): new median 0.159
+and 0.149 ms (the base commit's partitioned filter 0.223 and 0.228 ms: 1.4x
+and 1.5x faster), 0.80x and 0.74x of old by median (0.91x and 0.80x by
+mean); the card with a trivial callback 0.162 and 0.195 ms CPU per block
+(0.256 and 0.261 before). loopback-48k.yaml (33 x 31 x 1024, B = 256, 48
+kHz): new median 2.12 ms (2.74 before), old 0.82 ms (2.6x; 3.5x before),
+37 % of the block period. Where it goes at 2048 Hz (kernels timed inside
+numba, hot caches): the direct head about 30 us per block, the FFT levels'
+transforms 27 us, their spectral products 77 us, of which the two largest
+levels' 40 us stream their 3.3 MB of transfer functions from L3 (about 25
+GB/s measured here; the L2 is 2 MB): with zero latency every level costs
+about one transfer-function row per sample and path whatever its block, so
+this part does not shrink with another partition. At 48 kHz, 256-sample
+blocks, six levels of about 0.2-0.3 ms each and the head's 0.25 ms: more
+work per sample than one overlap-save partition over the card's block, the
+price of exactness with zero latency.
 """
 
 from __future__ import annotations
