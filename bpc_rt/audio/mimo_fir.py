@@ -39,10 +39,10 @@ per path the work is ``P`` multiply-adds plus about one complex
 multiply-add per level (``log2(N / P)`` levels), and the FFTs.
 
 Layout, for the vector units: every channel axis is innermost and padded to
-8 lanes. The FFTs are this module's own (batched over the channels, radix 4
-with the first two stages fused into the bit-reversed gather, per-stage
-twiddle tables), on 2-D arrays indexed by rows so that numba vectorises the
-lanes; the spectral products are, per bin and output, dot products over the
+8 lanes. The FFTs are :mod:`bpc_rt.audio.lane_fft`'s (batched over the
+channels, radix 4 with the first two stages fused into the bit-reversed
+gather, per-stage twiddle tables), on 2-D arrays indexed by rows so that
+numba vectorises the lanes; the spectral products are, per bin and output, dot products over the
 input lanes (no stores in the inner loop). Inputs whose head taps are all
 zero, and outputs whose taps in a level are all zero, are skipped.
 What it costs (``tools/bench_plant.py``, figures in its docstring): at 256
@@ -51,10 +51,10 @@ cache, and their streaming sets the floor of the spectral products.
 
 Allocation: ``process`` is one jitted call (``_run``, ``_nrt=False``: numba
 refuses to compile anything that would allocate) on arrays allocated here.
-All the jitted code is in this file (numba's disk cache checks a function's
-own file only). Accuracy: float64 results agree with direct convolution to
-about 1e-15 relative to the signals' size (``tests/test_mimo_fir.py`` holds
-1e-12).
+The kernels' numba cache key holds a hash of ``lane_fft.py`` (numba's disk
+cache checks a function's own file only). Accuracy: float64 results agree
+with direct convolution to about 1e-15 relative to the signals' size
+(``tests/test_mimo_fir.py`` holds 1e-12).
 """
 
 from __future__ import annotations
