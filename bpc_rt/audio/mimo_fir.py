@@ -16,8 +16,9 @@ buffers):
 
 * the first ``P`` taps of every path (``P`` = ``partition``, a power of two
   chosen from ``N`` alone, never from the card's block) are applied directly:
-  each input sample, in time order, is multiplied by the ``(n_out, P)`` head
-  matrix (inputs in a fixed order) and added into the next ``P`` outputs;
+  each output sample gathers ``sum_t sum_i h[:, i, t] x_i(n - t)`` from the
+  input ring, vectorised over the outputs, taps in fours, four samples
+  sharing each read of the head taps;
 * the taps from ``P`` on form levels of block ``b = P, 2P, 4P, ...`` (taps
   ``[b, 2b)``, the last level running to ``N``; ``parts = K`` partitions per
   level make the blocks grow ``K + 1`` times), each a uniformly partitioned
@@ -26,26 +27,34 @@ buffers):
   spectra of input windows ending at ``n``: taps ``>= b`` need only inputs
   that have arrived, so there is no added latency. The boundaries that fall
   in one card block are computed together at its start (its inputs are all
-  in), reading each transfer function once for all of them.
+  in), reading each transfer function once for all of them, and added into
+  one output ring.
 
-Each output sample is the direct part plus each level's part, in level
-order, and every level's FFT runs at a fixed absolute sample index on the
-same window with the same code, so neither the block size nor its changes
-affect a bit. Per sample and per path the work is ``P`` multiply-adds plus
-about one complex multiply-add per level (``log2(N / P)`` levels), and the
-FFTs: more than the block method's ``(N + B) / 2B`` complex multiply-adds
-when the card's block ``B`` is large, the price of exactness with zero
-latency (``tools/bench_plant.py``, figures in its docstring: at 256 taps
-and blocks of 32 about the block method's cost, 0.8-1.6x; at 1024 taps and
-blocks of 256, 3x).
-Inputs whose paths are all zero, in the head or in a level, are skipped; for
-the others the products run over all outputs, padded to 8 vector lanes.
+Every sample receives its terms in one order whatever the blocks: the
+levels' parts from the largest level down (a sample's boundary in a larger
+level is never later than in a smaller one, and a card block runs its levels
+largest first), then the direct part; and every level's FFT runs at a fixed
+absolute sample index on the same window with the same code. Per sample and
+per path the work is ``P`` multiply-adds plus about one complex
+multiply-add per level (``log2(N / P)`` levels), and the FFTs.
+
+Layout, for the vector units: every channel axis is innermost and padded to
+8 lanes. The FFTs are :mod:`bpc_rt.audio.lane_fft`'s (batched over the
+channels, radix 4 with the first two stages fused into the bit-reversed
+gather, per-stage twiddle tables), on 2-D arrays indexed by rows so that
+numba vectorises the lanes; the spectral products are, per bin and output, dot products over the
+input lanes (no stores in the inner loop). Inputs whose head taps are all
+zero, and outputs whose taps in a level are all zero, are skipped.
+What it costs (``tools/bench_plant.py``, figures in its docstring): at 256
+taps and blocks of 32 the transfer functions (4 MB) do not fit the 2 MB L2
+cache, and their streaming sets the floor of the spectral products.
 
 Allocation: ``process`` is one jitted call (``_run``, ``_nrt=False``: numba
-refuses to compile anything that would allocate) on arrays allocated here,
-with the batched allocation-free FFTs of :mod:`bpc_rt.kernels.fft`.
-Accuracy: float64 results agree with direct convolution to about 1e-15
-relative to the signals' size (``tests/test_mimo_fir.py`` holds 1e-12).
+refuses to compile anything that would allocate) on arrays allocated here.
+The kernels' numba cache key holds a hash of ``lane_fft.py`` (numba's disk
+cache checks a function's own file only). Accuracy: float64 results agree
+with direct convolution to about 1e-15 relative to the signals' size
+(``tests/test_mimo_fir.py`` holds 1e-12).
 """
 
 from __future__ import annotations
@@ -56,7 +65,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from ..kernels.fft import irfft_planes, rfft_plan, rfft_planes
+from .lane_fft import forward, inverse_add, tables
 
 __all__ = ["MimoFir", "default_partition", "check_fir"]
 
@@ -66,7 +75,10 @@ def default_partition(n_taps: int) -> int:
 
     16, or a filter of at most 16 taps convolved directly as a whole (the
     power of two >= ``n_taps``). Chosen from ``tools/bench_plant.py
-    --partitions 4,8,16``: at 256 taps 8 and 16 tie, at 1024 taps 16 is best.
+    --partitions 8,32`` (33 x 31 paths, mean time per block, one run, load
+    1.5-2): at 256 taps and blocks of 32, P = 8, 16, 32 gave 0.217, 0.202,
+    0.208 ms; at 1024 taps and blocks of 256, 2.37, 2.09, 2.22 ms (within
+    about 5 % of each other in other runs).
     """
     n_taps = int(n_taps)
     return max(2, 1 << (n_taps - 1).bit_length()) if n_taps <= 16 else 16
@@ -75,208 +87,12 @@ def default_partition(n_taps: int) -> int:
 def default_parts(n_taps: int) -> int:
     """Partitions per FFT level (each level's block grows ``parts + 1`` times): 1.
 
-    One partition per level (blocks doubling) measured best or tied against
-    3 at 256 and 1024 taps (``tools/bench_plant.py``).
+    One partition per level (blocks doubling) measured tied with 3 (blocks
+    growing 4 times) at 256 and 1024 taps, within about 5 % either way
+    (``MimoFir(h, B, parts=3)`` timed side by side on the plants of
+    ``tools/bench_plant.py``); doubling needs no more transfer functions.
     """
     return 1
-
-
-def _fft_stamp() -> int:
-    """A hash of ``kernels/fft.py``: recompiles ``_run`` when the FFT changes.
-
-    numba's disk cache keys a function on its own file only (see
-    ``SOURCE_STAMP`` in ``bpc_rt/kernels/fxlms.py``).
-    """
-    src = Path(__file__).resolve().parents[1] / "kernels" / "fft.py"
-    return int(hashlib.sha256(src.read_bytes()).hexdigest()[:15], 16)
-
-
-def _make_kernels():
-    global _level
-    # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
-    # key and a dispatcher pickles differently in every process; the int stamp is a
-    # cell in both functions, so both recompile when fft.py changes
-    stamp = _fft_stamp()
-
-    @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-    def level(lv, m1, n_b, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr, hi,
-              xr, xi, rev, tw, split, lout, yr, yi, zin, zjn, zout, zjout, tmp):
-        """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + n_b - 1``.
-
-        Uniformly partitioned overlap-save with FFT length ``2b``: the spectra
-        of the input windows ``[n - 2b, n)`` join the level's delay line; the
-        output block ``[n, n + b)`` is the inverse transform of
-        ``sum_j H_j X_{m - d - j}`` (``d = s / b >= 1``: spectra already in the
-        line). All the boundaries of one card block are done together, each
-        transfer function read once for all of them; each boundary's sums run
-        in the same order whatever their number. The products skip the inputs
-        whose paths are all zero in this level (``lact``); for the others they
-        run over all outputs, padded to the vector width.
-        """
-        n_in = buf.shape[1]
-        n_out = lout.shape[2]
-        cap = buf.shape[0] // 2
-        lmask = lout.shape[1] - 1
-        n_pad = yr.shape[2]
-        b = lb[lv]
-        nbin = b + 1
-        n_part = lk[lv]
-        ring = lr[lv]
-        if stamp < 0:  # never: keeps the FFT's stamp in the cache key
-            return
-        rv = rev[lrev[lv]:lrev[lv] + b]
-        tv = tw[ltw[lv]:ltw[lv] + max(b // 2, 1)]
-        sv = split[lsp[lv]:lsp[lv] + b + 1]
-        for g in range(n_b):
-            m = m1 + g
-            start = (m * b - 2 * b) & (cap - 1)
-            x0 = lx[lv] + ((m - 1) % ring) * nbin * n_in
-            rfft_planes(buf[start:start + 2 * b], yr[g, :nbin, :n_in], yi[g, :nbin, :n_in],
-                        zin[:b], zjn[:b], rv, tv, sv)
-            for k in range(nbin):
-                for i in range(n_in):
-                    xr[x0 + k * n_in + i] = yr[g, k, i]
-                    xi[x0 + k * n_in + i] = yi[g, k, i]
-            for k in range(nbin):
-                for o in range(n_pad):
-                    yr[g, k, o] = 0.0
-                    yi[g, k, o] = 0.0
-        r0 = lv * n_in
-        d = ld[lv]
-        for j in range(n_part):
-            s0 = (m1 - d - j) % ring          # the slot of X_{m - d - j} for the first m
-            for k in range(nbin):
-                hrow = lh[lv] + (j * nbin + k) * n_in * n_pad
-                for i in range(n_in):
-                    if lact[r0 + i] == 0:
-                        continue
-                    h0 = hrow + i * n_pad
-                    hrv = hr[h0:h0 + n_pad]
-                    hiv = hi[h0:h0 + n_pad]
-                    for g in range(n_b):
-                        sl = s0 + g
-                        if sl >= ring:
-                            sl -= ring
-                        xs = lx[lv] + (sl * nbin + k) * n_in + i
-                        c = xr[xs]
-                        e = xi[xs]
-                        ry = yr[g, k]
-                        iy = yi[g, k]
-                        for o in range(n_pad):
-                            a = hrv[o]
-                            bb = hiv[o]
-                            ry[o] += a * c - bb * e
-                            iy[o] += a * e + bb * c
-        for g in range(n_b):
-            n = (m1 + g) * b
-            irfft_planes(yr[g, :nbin, :n_out], yi[g, :nbin, :n_out], tmp[:2 * b], zout[:b],
-                         zjout[:b], rv, tv, sv)
-            for t in range(b):
-                q = (n + t) & lmask
-                for o in range(n_out):
-                    lout[lv, q, o] = tmp[b + t, o]
-
-    _level = level
-
-    @njit(cache=True, nogil=True, _nrt=False)
-    def _run(x, out, state, buf, acc, z, w, hd, dact, lb, ld, lk, lr, lrev, ltw, lsp, lh,
-             lx, lact, hr, hi, xr, xi, rev, tw, split, lout, yr, yi, zin, zjn,
-             zout, zjout, tmp):
-        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
-
-        First the block enters the input ring and every level computes its
-        outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all
-        in). Then the direct part: for each input sample in time order,
-        ``z = H_head x(m)`` (inputs in a fixed order), added into the next
-        ``P`` outputs of ``acc`` (2P, n_out), so that every output gets its
-        terms in the same order whatever the blocks; each output sample is
-        that plus each level's, in level order. Not ``fastmath``: no fused
-        multiply-adds that a loop of another length would not also have.
-        """
-        n_in, nb = x.shape
-        n_out = out.shape[0]
-        cap = buf.shape[0] // 2
-        mask = cap - 1
-        lmask = lout.shape[1] - 1
-        p_len = acc.shape[0] // 2
-        n_lev = lb.shape[0] if stamp >= 0 else 0   # (always: the stamp's use)
-        n0 = state[0]
-        for j in range(nb):
-            q = (n0 + j) & mask
-            for i in range(n_in):
-                v = x[i, j]
-                buf[q, i] = v
-                buf[q + cap, i] = v
-        for lv in range(n_lev):
-            b = lb[lv]
-            m1 = n0 // b + 1
-            n_b = (n0 + nb) // b - m1 + 1
-            while n_b > 0:
-                g = min(n_b, yr.shape[0])
-                _level(lv, m1, g, buf, lb, ld, lk, lr, lrev, ltw, lsp, lh, lx, lact, hr,
-                       hi, xr, xi, rev, tw, split, lout, yr, yi, zin, zjn, zout, zjout, tmp)
-                m1 += g
-                n_b -= g
-        n = n0
-        pos = 0
-        nz = z.shape[1]
-        while pos < nb:
-            c = min(nb - pos, p_len - n % p_len)     # never crosses a multiple of P
-            r = n % p_len
-            for j0 in range(0, c, 4):           # four samples share each head row read
-                g = min(4, c - j0)
-                for jj in range(4):
-                    for u in range(nz):
-                        z[jj, u] = 0.0
-                for i in range(n_in):
-                    if dact[i] == 0:
-                        continue
-                    if g == 4:
-                        a0 = x[i, pos + j0]
-                        a1 = x[i, pos + j0 + 1]
-                        a2 = x[i, pos + j0 + 2]
-                        a3 = x[i, pos + j0 + 3]
-                        for u in range(nz):
-                            hv = hd[i, u]
-                            z[0, u] += hv * a0
-                            z[1, u] += hv * a1
-                            z[2, u] += hv * a2
-                            z[3, u] += hv * a3
-                    else:                         # the same sums, one sample at a time
-                        for jj in range(g):
-                            a = x[i, pos + j0 + jj]
-                            for u in range(nz):
-                                z[jj, u] += hd[i, u] * a
-                for jj in range(g):
-                    j = j0 + jj
-                    for o in range(n_out):
-                        for t in range(p_len):
-                            acc[r + j + t, o] += z[jj, o * p_len + t]
-            for j in range(c):
-                t = r + j
-                for o in range(n_out):
-                    w[o] = acc[t, o]
-                q = (n + j) & lmask
-                for lv in range(n_lev):
-                    for o in range(n_out):
-                        w[o] += lout[lv, q, o]
-                for o in range(n_out):
-                    out[o, pos + j] = w[o]
-            n += c
-            pos += c
-            if r + c == p_len:
-                for t in range(p_len):
-                    for o in range(n_out):
-                        acc[t, o] = acc[p_len + t, o]
-                        acc[p_len + t, o] = 0.0
-        state[0] = n
-
-    return _run
-
-
-_level = None
-_BATCH = 16          # boundaries of one level done together (bounds the scratch)
-_run = _make_kernels()
 
 
 def _levels(n_taps: int, p_len: int, n_part: int):
@@ -312,6 +128,172 @@ def check_fir(h, max_block):
     return h, max_block
 
 
+# --- the jitted kernels -------------------------------------------------------------------
+
+
+def _lane_fft_stamp() -> int:
+    """A hash of ``lane_fft.py``: recompiles the kernels when the FFT changes (numba's
+    disk cache keys a function on its own file only; see ``SOURCE_STAMP`` in
+    ``bpc_rt/kernels/fxlms.py``)."""
+    return int(hashlib.sha256(Path(__file__).with_name("lane_fft.py").read_bytes())
+               .hexdigest()[:15], 16)
+
+
+def _make_kernels():
+    global _level
+    # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
+    # key and a dispatcher pickles differently in every process; the int stamp is a
+    # cell in both functions, so both recompile when lane_fft.py changes
+    stamp = _lane_fft_stamp()
+
+    @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+    def level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+               xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc):
+        """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + g_n - 1``,
+        added into ``acc``.
+
+        Uniformly partitioned overlap-save with FFT length ``2b``: the spectrum of
+        the input window ``[n - 2b, n)`` joins the level's delay line; the output
+        block ``[n, n + b)`` is the inverse transform of ``sum_j H_j X_{m - d + 1 - j}``
+        (``d = s / b >= 1``: spectra already in the line). The boundaries are done
+        together, each transfer function read once for all of them; each one's sums
+        run in the same order whatever their number: per bin and output, a dot
+        product over the (padded) inputs, the input lanes innermost. Only the
+        level's active outputs (``lin``) are computed; the others stay zero.
+        """
+        ci = buf.shape[1]
+        co = acc.shape[1]
+        cap = buf.shape[0] // 2
+        lmask = acc.shape[0] - 1
+        b = lb[lv]
+        nbin = b + 1
+        n_part = lk[lv]
+        ring = lr[lv]
+        d = ld[lv]
+        t0 = lt[lv]
+        if stamp < 0:                            # never: keeps lane_fft's stamp in the cache key
+            return
+        for g in range(g_n):
+            m = m1 + g
+            start = (m * b - 2 * b) & (cap - 1)
+            x0 = lx[lv] + ((m - 1) % ring) * nbin
+            forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0)
+        for u in range(g_n * nbin):
+            for o in range(co):
+                yr[u, o] = 0.0
+                yi[u, o] = 0.0
+        o0 = lio[lv]
+        no = lni[lv]
+        s0 = (m1 - d) % ring                      # the slot of X_{m - d + 1} for m = m1
+        for k in range(nbin):
+            for oo in range(no):
+                o = lin[o0 + oo]
+                hrow = lh[lv] + (k * no + oo) * n_part
+                for g in range(g_n):
+                    sr = 0.0
+                    si = 0.0
+                    for j in range(n_part):
+                        sl = s0 + g - j
+                        if sl >= ring:
+                            sl -= ring
+                        elif sl < 0:
+                            sl += ring
+                        xs = lx[lv] + sl * nbin + k
+                        hj = hrow + j
+                        for i in range(ci):
+                            a = hri[hj, i]
+                            bb = hri[hj, ci + i]
+                            c = xr[xs, i]
+                            e = xi[xs, i]
+                            sr += a * c - bb * e
+                            si += a * e + bb * c
+                    yr[g * nbin + k, o] = sr
+                    yi[g * nbin + k, o] = si
+        for g in range(g_n):
+            inverse_add(yr, yi, g * nbin, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc,
+                         (m1 + g) * b, lmask)
+
+    _level = level
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+             hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
+
+        The block enters the input ring; the levels, largest first, add their
+        outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all in)
+        into the output ring ``acc``; then each output sample is its ``acc`` plus
+        the direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P`` in fours, then
+        ``i``; four samples share each row of ``hd``). Every sample
+        thus gets its terms in one order (levels from the largest, then the head)
+        whatever the blocks. ``fastmath`` only to contract multiply-adds (no
+        reassociation), the same in every call.
+        """
+        n_in, nb = x.shape
+        n_out = out.shape[0]
+        co = acc.shape[1]
+        cap = buf.shape[0] // 2
+        mask = cap - 1
+        lmask = acc.shape[0] - 1
+        p_len = hd.shape[0]                          # P, rounded up to 4
+        nh = hin.shape[0]
+        n0 = state[0]
+        for j in range(nb):
+            q = (n0 + j) & mask
+            for i in range(n_in):
+                v = x[i, j]
+                buf[q, i] = v
+                buf[q + cap, i] = v
+        n_lev = lb.shape[0] if stamp >= 0 else 0    # (always: the stamp's use)
+        for lv in range(n_lev - 1, -1, -1):
+            b = lb[lv]
+            m1 = n0 // b + 1
+            n_b = (n0 + nb) // b - m1 + 1
+            while n_b > 0:
+                g = min(n_b, gmax)
+                _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+                       xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
+                m1 += g
+                n_b -= g
+        for j0 in range(0, nb, 4):                   # four samples at a time, always: the
+            for jj in range(4):                      # sums of samples past the block unused
+                for o in range(co):
+                    hz[jj, o] = 0.0
+            for t in range(0, p_len, 4):             # taps in fours (hd zero-padded to them)
+                r0 = (n0 + j0 - t - 3) & mask        # sample n - t - 3; the mirror: r0 + 6 < 2 cap
+                for ii in range(nh):
+                    i = hin[ii]
+                    x0 = buf[r0, i]
+                    x1 = buf[r0 + 1, i]
+                    x2 = buf[r0 + 2, i]
+                    x3 = buf[r0 + 3, i]              # sample n - t
+                    x4 = buf[r0 + 4, i]
+                    x5 = buf[r0 + 5, i]
+                    x6 = buf[r0 + 6, i]
+                    for o in range(co):
+                        h0 = hd[t, ii, o]
+                        h1 = hd[t + 1, ii, o]
+                        h2 = hd[t + 2, ii, o]
+                        h3 = hd[t + 3, ii, o]
+                        hz[0, o] += (h0 * x3 + h1 * x2) + (h2 * x1 + h3 * x0)
+                        hz[1, o] += (h0 * x4 + h1 * x3) + (h2 * x2 + h3 * x1)
+                        hz[2, o] += (h0 * x5 + h1 * x4) + (h2 * x3 + h3 * x2)
+                        hz[3, o] += (h0 * x6 + h1 * x5) + (h2 * x4 + h3 * x3)
+            for jj in range(min(4, nb - j0)):
+                q = (n0 + j0 + jj) & lmask
+                for o in range(n_out):
+                    out[o, j0 + jj] = acc[q, o] + hz[jj, o]
+                for o in range(co):
+                    acc[q, o] = 0.0
+        state[0] = n0 + nb
+
+    return run
+
+
+_level = None
+_run = _make_kernels()
+
+
 class MimoFir:
     """Streaming MIMO FIR filter (partitioned, block-size independent, zero pairs skipped).
 
@@ -327,18 +309,21 @@ class MimoFir:
         :func:`default_partition` of ``N``. Results are bit-for-bit
         independent of the block split for any fixed ``P``; different ``P``
         agree to rounding.
+    parts : int, optional
+        Partitions per FFT level (``2**k - 1``); default :func:`default_parts`.
     skip_zero_pairs : bool
         Skip the (o, i) pairs whose taps are all zero, and in every
-        partition the pairs whose taps there are all zero (default). False
+        partition the inputs whose taps there are all zero (default). False
         computes every pair everywhere (for tests).
 
     Attributes
     ----------
-    n_out, n_in, n_taps, max_block, partition
-    levels : list of (b, s, e, F)
-        The FFT levels: block ``b``, taps ``[s, e)``, FFT length ``F``.
+    n_out, n_in, n_taps, max_block, partition, parts
+    levels : list of (b, s, K)
+        The FFT levels: block ``b``, first tap ``s``, ``K`` partitions (FFT
+        length ``2b``).
     pairs : ndarray, shape (n_pairs, 2)
-        The (o, i) pairs that are not all-zero, the only ones computed.
+        The (o, i) pairs that are not all-zero.
     """
 
     def __init__(self, h, max_block: int, *, partition: int | None = None,
@@ -363,86 +348,86 @@ class MimoFir:
         self._pi = pi.astype(np.int64)
         self.pairs = np.stack([self._po, self._pi], axis=1)
         i64 = np.int64
+        ci = -(-self.n_in // 8) * 8                     # lanes: channels padded to 8
+        co = -(-self.n_out // 8) * 8
 
-        n_pad = -(-self.n_out // 8) * 8                     # outputs padded to 8 lanes
-        # direct part: taps [0, P) of the inputs with any there
+        # direct part: taps [0, P) of the inputs with any there, (P, n_active, co)
         w = min(p_len, self.n_taps)
-        self._dact = nz[:, :, :w].any(axis=(0, 2)).astype(i64)
-        hd = np.zeros((self.n_in, self.n_out, p_len))
-        hd[:, :, :w] = h[:, :, :w].transpose(1, 0, 2)
-        self._hd = hd.reshape(self.n_in, self.n_out * p_len)
+        self._hin = np.flatnonzero(nz[:, :, :w].any(axis=(0, 2))).astype(i64)
+        hd = np.zeros((-(-p_len // 4) * 4, self._hin.size, co))
+        hd[:w, :, :self.n_out] = h[:, self._hin, :w].transpose(2, 1, 0)
+        self._hd = hd
 
-        # FFT levels: per partition and bin the (n_in, n_out) matrix of transfer functions
-        # a level's delay line: d + K - 1 spectra, plus one batch of boundaries (at
-        # most _BATCH: they share each read of the transfer functions)
-        gmax = min(_BATCH, max([max_block // lv[0] + 1 for lv in self.levels], default=1))
-        lh, lx, lact, hr, hi = [], [], [], [], []
-        rev, tw, split, lrev, ltw, lsp = [], [], [], [], [], []
-        hoff = xoff = roff = toff = soff = 0
+        # FFT levels: per bin, active output and partition the ci lanes of transfer
+        # functions from the inputs, divided by b (the inverse FFT's scale)
+        gmax = max([max_block // lv[0] + 1 for lv in self.levels], default=1)
+        gmax = min(gmax, 16)            # boundaries done together (bounds the scratch)
+        lh, lx, lt, lio, lni, lin, hr, hi = [], [], [], [], [], [], [], []
+        rev, twr, twi, spr, spi = [], [], [], [], []
+        hoff = xoff = toff = ioff = 0
         for b, s0, k in self.levels:
             e = min(s0 + k * b, self.n_taps)
-            lact.append(nz[:, :, s0:e].any(axis=(0, 2)).astype(i64))
-            seg = np.zeros((n_pad, self.n_in, k * b))
-            seg[:self.n_out, :, :e - s0] = h[:, :, s0:e]
-            spec = np.fft.rfft(seg.reshape(n_pad, self.n_in, k, b), n=2 * b, axis=3)
-            spec = spec.transpose(2, 3, 1, 0)               # (K, nbin, n_in, n_pad)
+            act = np.flatnonzero(nz[:, :, s0:e].any(axis=(1, 2)))
+            lio.append(ioff)
+            lni.append(act.size)
+            lin.append(act)
+            ioff += act.size
+            seg = np.zeros((act.size, ci, k * b))
+            seg[:, :self.n_in, :e - s0] = h[act, :, s0:e]
+            spec = np.fft.rfft(seg.reshape(act.size, ci, k, b), n=2 * b, axis=3) / b
+            spec = spec.transpose(3, 0, 2, 1)           # (b + 1, n_active, K, ci)
             lh.append(hoff)
-            hoff += spec.size
-            hr.append(spec.real.ravel())
-            hi.append(spec.imag.ravel())
+            hoff += spec.size // ci
+            hr.append(spec.real.reshape(-1, ci))
+            hi.append(spec.imag.reshape(-1, ci))
             lx.append(xoff)
-            xoff += (s0 // b + k - 1 + gmax) * self.n_in * (b + 1)
-            plan = rfft_plan(2 * b)
-            lrev.append(roff)
-            ltw.append(toff)
-            lsp.append(soff)
-            roff += plan.rev.size
-            toff += plan.tw.size
-            soff += plan.split.size
-            rev.append(plan.rev)
-            tw.append(plan.tw)
-            split.append(plan.split)
+            xoff += (s0 // b + k - 1 + gmax) * (b + 1)
+            lt.append(toff)
+            toff += b + 1
+            r, tw, sp = tables(b)
+            rev.append(r)
+            twr.append(tw.real)
+            twi.append(tw.imag)
+            spr.append(sp.real)
+            spi.append(sp.imag)
         lev = np.array(self.levels, i64).reshape(-1, 3)
         self._lb = np.ascontiguousarray(lev[:, 0])
         self._ld = np.ascontiguousarray(lev[:, 1] // np.maximum(lev[:, 0], 1))
         self._lk = np.ascontiguousarray(lev[:, 2])
         self._lr = self._ld + self._lk - 1 + gmax
-        self._lh, self._lx = np.array(lh, i64), np.array(lx, i64)
-        self._lrev, self._ltw, self._lsp = (np.array(a, i64) for a in (lrev, ltw, lsp))
+        self._lh, self._lx, self._lt = (np.array(a, i64) for a in (lh, lx, lt))
+        self._lio, self._lni = np.array(lio, i64), np.array(lni, i64)
 
-        def cat(parts, dt):
-            return np.concatenate(parts).astype(dt) if parts else np.zeros(1, dt)
+        def cat(parts, dt, lanes=0):
+            if not parts:
+                return np.zeros((1, lanes) if lanes else 1, dt)
+            return np.ascontiguousarray(np.concatenate(parts).astype(dt))
 
-        self._lact = cat(lact, i64)
-        self._hr, self._hi = cat(hr, np.float64), cat(hi, np.float64)
+        self._lin = cat(lin, i64)
+        # one row of 2 ci lanes per (bin, output, partition): real parts, then imaginary
+        self._hri = np.ascontiguousarray(np.concatenate([cat(hr, np.float64, ci),
+                                                         cat(hi, np.float64, ci)], axis=1))
         self._rev = cat(rev, i64)
-        self._tw, self._split = cat(tw, np.complex128), cat(split, np.complex128)
+        self._twr, self._twi = cat(twr, np.float64), cat(twi, np.float64)
+        self._spr, self._spi = cat(spr, np.float64), cat(spi, np.float64)
 
         bmax = max([lv[0] for lv in self.levels], default=2)
-        nch = max(self.n_in, n_pad)
-        cap = 1 << (2 * bmax + max_block - 1).bit_length()  # ring: a block + 2 bmax before
-        self._buf = np.zeros((2 * cap, self.n_in))        # mirrored: windows contiguous
-        self._acc = np.zeros((2 * p_len, self.n_out))
-        self._z = np.zeros((4, self.n_out * p_len))
-        self._w = np.zeros(self.n_out)
-        self._xr = np.zeros(max(xoff, 1))
-        self._xi = np.zeros(max(xoff, 1))
-        lring = 1 << (bmax + max_block - 1).bit_length()   # levels' outputs, by sample
-        self._lout = np.zeros((max(len(self.levels), 1), lring, self.n_out))
-        self._yr = np.zeros((gmax, bmax + 1, nch))
-        self._yi = np.zeros((gmax, bmax + 1, nch))
-        self._zin = np.zeros((bmax, self.n_in))
-        self._zjn = np.zeros((bmax, self.n_in))
-        self._zout = np.zeros((bmax, self.n_out))
-        self._zjout = np.zeros((bmax, self.n_out))
-        self._tmp = np.zeros((2 * bmax, self.n_out))
+        cap = 1 << (max(2 * bmax, p_len) + max_block + 4).bit_length()
+        self._buf = np.zeros((2 * cap, ci))             # mirrored: windows contiguous
+        self._acc = np.zeros((1 << (bmax + max_block).bit_length(), co))   # output ring
+        self._hz = np.zeros((4, co))             # the head's sums
+        self._xr = np.zeros((max(xoff, 1), ci))          # the levels' delay lines
+        self._xi = np.zeros((max(xoff, 1), ci))
+        self._yr = np.zeros((gmax * (bmax + 1), co))
+        self._yi = np.zeros((gmax * (bmax + 1), co))
+        self._zr = np.zeros((bmax, max(ci, co)))
+        self._zi = np.zeros((bmax, max(ci, co)))
         self._state = np.zeros(1, np.int64)
-        self._args = (self._state, self._buf, self._acc, self._z, self._w, self._hd,
-                      self._dact, self._lb, self._ld, self._lk, self._lr, self._lrev,
-                      self._ltw, self._lsp, self._lh, self._lx, self._lact, self._hr,
-                      self._hi, self._xr, self._xi, self._rev, self._tw, self._split,
-                      self._lout, self._yr, self._yi, self._zin, self._zjn, self._zout,
-                      self._zjout, self._tmp)
+        self._args = (self._state, self._buf, self._acc, self._hz, self._hd, self._hin,
+                      self._lb, self._ld, self._lk, self._lr, self._lt, self._lh, self._lx,
+                      self._lio, self._lni, self._lin, self._hri, self._xr,
+                      self._xi, self._rev, self._twr, self._twi, self._spr, self._spi,
+                      self._yr, self._yi, self._zr, self._zi, np.int64(gmax))
 
     @property
     def n_pairs(self) -> int:
@@ -460,7 +445,7 @@ class MimoFir:
 
     def reset(self) -> None:
         """Forget the input history (as if all past input were zero)."""
-        for a in (self._buf, self._acc, self._xr, self._xi, self._lout):
+        for a in (self._buf, self._acc, self._xr, self._xi):
             a[:] = 0.0
         self._state[0] = 0
 
