@@ -21,9 +21,14 @@ import numpy as np
 from .controller import FxlmsController, _check_groups
 from .errors import ConfigError
 from .kernels.fdblock import fd_block
-from .kernels.fft import rfft_plan
+from .kernels.fft import lane_plan, rfft_plan
 
 __all__ = ["FdBlockController", "fd_macs_per_block", "fd_sizes"]
+
+
+def _lanes(n):
+    """``n`` rounded up to whole 512-bit vectors of float64 (8 lanes)."""
+    return -(-n // 8) * 8
 
 
 def _pow2(n):
@@ -125,58 +130,60 @@ class FdBlockController(FxlmsController):
     def _build_fd(self):
         M, J, K, I, L = self.n_mics, self.n_sources, self.n_refs, self.n_path, self.n_taps
         B = self.max_block
+        ft = self.dtype
         no, ng = fd_sizes(I, L, B)
         self.fft_sizes = (no, ng)
         po, pg = rfft_plan(no), rfft_plan(ng)
+        lo, lg = lane_plan(no, ft), lane_plan(ng, ft)
         nbo, nbg = no // 2 + 1, ng // 2 + 1
-        grp, srcs, mics = [], [], []
-        pairs = []
+        grp, srcs, mics, pairs = [], [], [], []
         for mg, sg in self.groups:
             grp.append([len(srcs), len(sg), len(mics), len(mg), len(pairs)])
-            for j in sg:
-                for m in mg:
+            for m in mg:
+                for j in sg:
                     pairs.append((m, j))
             srcs.extend(sg)
             mics.extend(mg)
-        buf = np.zeros(ng)
-        gf = np.zeros((len(pairs), nbg), np.complex128)
+        qpos = np.empty(J, np.int64)
+        qpos[srcs] = np.arange(J)
+        qgrp = np.concatenate([np.full(len(sg), g) for g, (_, sg) in enumerate(self.groups)])
+        buf = np.zeros((len(pairs), ng))
         for p, (m, j) in enumerate(pairs):
-            buf[:] = 0.0
-            buf[:I] = self._g64[m, j]
-            gf[p] = np.fft.rfft(buf)
+            buf[p, :I] = self._g64[m, j]
+        gf = np.fft.rfft(buf, axis=1).T                  # (nbg, P)
+        nw, nc, ne = _lanes(K * J), _lanes(J), _lanes(len(mics))
+        z = lambda *shape: np.zeros(shape, ft)           # noqa: E731
+        w3 = z(no, 1, nw)
         a = {
             "xh": np.zeros((K, ng)),
-            "w": np.zeros((J, K, L)),
-            "gre": np.ascontiguousarray(gf.real),
-            "gim": np.ascontiguousarray(gf.imag),
-            "ere": np.zeros((len(mics), nbg)),
-            "eim": np.zeros((len(mics), nbg)),
-            "xg": np.zeros((K, nbg), np.complex128),
-            "xo": np.zeros((K, nbo), np.complex128),
-            "etr": np.zeros(nbg),
-            "eti": np.zeros(nbg),
-            "so": np.zeros(nbo, np.complex128),
-            "sg": np.zeros(nbg, np.complex128),
-            "bo": np.zeros(no),
-            "bg": np.zeros(ng),
-            "xr": np.zeros(ng),
-            "wko": po.work(),
-            "wkg": pg.work(),
+            "w": w3, "wl": w3[:, 0, :],
+            "wsr": z(nbo, nw), "wsi": z(nbo, nw), "osr": z(nbo, nc), "osi": z(nbo, nc),
+            "ob": z(no, nc), "eb": z(ng, ne), "esr": z(nbg, ne), "esi": z(nbg, ne),
+            "gsr": z(nbg, nw), "gsi": z(nbg, nw), "gb": z(ng, nw),
+            "zr": z(ng // 2, max(nw, nc, ne)), "zi": z(ng // 2, max(nw, nc, ne)),
+            "tr": z(nc), "ti": z(nc),
+            "xor": z(nbo, K), "xoi": z(nbo, K), "xgr": z(nbg, K), "xgi": z(nbg, K),
+            "spec": pg.spectrum(), "work": pg.work(), "xr": np.zeros(ng),
+            "gre": np.ascontiguousarray(gf.real, dtype=ft),
+            "gim": np.ascontiguousarray(gf.imag, dtype=ft),
+            "lamv": z(nw), "muv": z(nw),
             "pe": (power_weights(self._g64, self.groups, L, B) if self.normalized
                    else np.zeros((len(self.groups), 1, 1))),
             "psum": np.zeros(len(self.groups)),
         }
         self._a = a
+        self._qpos = qpos
         self._grp = np.array(grp, np.int64).reshape(len(self.groups), 5)
-        self._srcs = np.array(srcs, np.int64)
         self._mics = np.array(mics, np.int64)
+        self._qgrp = qgrp.astype(np.int64)
         self._par = np.array([self.step, self.leakage, self.eps])
         self._ipar = np.array([L, int(self.normalized), I, B], np.int64)
-        self._args = (a["xh"], a["w"], a["gre"], a["gim"], a["ere"], a["eim"], a["xg"], a["xo"],
-                      a["etr"], a["eti"], a["so"], a["sg"], a["bo"], a["bg"], a["xr"], a["wko"],
-                      a["wkg"], po.rev, po.tw,
-                      po.split, pg.rev, pg.tw, pg.split, a["pe"], a["psum"], self._grp,
-                      self._srcs, self._mics, self._par, self._ipar)
+        names = ("xh", "w", "wl", "wsr", "wsi", "osr", "osi", "ob", "eb", "esr", "esi", "gsr",
+                 "gsi", "gb", "zr", "zi", "tr", "ti", "xor", "xoi", "xgr", "xgi", "spec",
+                 "work", "xr", "gre", "gim", "lamv", "muv", "pe", "psum")
+        self._args = tuple(a[k] for k in names) + (
+            po.rev, po.tw, po.split, pg.rev, pg.tw, pg.split, lo.tables, lg.tables,
+            self._grp, self._mics, qpos, self._qgrp, self._par, self._ipar)
         dt = self.dtype
         self._stage_x = np.zeros(K * B, dt)
         self._stage_e = np.zeros(M * B, dt)
@@ -190,7 +197,7 @@ class FdBlockController(FxlmsController):
         a = self._a
         state = a["xh"].nbytes + a["w"].nbytes
         model = a["gre"].nbytes + a["gim"].nbytes + a["pe"].nbytes
-        total = sum(v.nbytes for v in a.values())
+        total = sum(v.nbytes for k, v in a.items() if k != "wl")     # wl: a view of w
         return {"state": state, "model": model, "scratch": total - state - model}
 
     @property
@@ -212,11 +219,15 @@ class FdBlockController(FxlmsController):
     @property
     def weights(self):
         """(J, K, L) ndarray: a copy of the control filters ``W[j, k, l]``."""
-        return self._a["w"].copy()
+        J, K, L = self.n_sources, self.n_refs, self.n_taps
+        w = self._a["wl"][:L, :K * J].reshape(L, K, J)[:, :, self._qpos]
+        return np.ascontiguousarray(w.transpose(2, 1, 0))
 
     @property
     def weight_state(self):
-        """The kernel's own weight array, (J, K, L) float64."""
+        """The kernel's own weight array, (N_o, 1, lanes) in the controller's dtype:
+        ``W[j, k, l]`` at ``[l, 0, k J + q(j)]`` (``q`` the source's lane), zero
+        beyond ``L`` rows and ``K J`` lanes."""
         return self._a["w"]
 
     def pack_weights(self, weights, out=None):
@@ -228,14 +239,17 @@ class FdBlockController(FxlmsController):
         if not np.all(np.isfinite(w)):
             raise ConfigError("set_weights: weights contain NaN or infinity")
         out = np.zeros_like(self._a["w"]) if out is None else out
-        out[:] = w
+        J, K, L = want
+        out[...] = 0
+        out[:L, 0, :K * J] = w.transpose(2, 1, 0)[:, :, np.argsort(self._qpos)] \
+            .reshape(L, K * J)
         return out
 
     def reset(self):
         """Zero the weights and the history (the model is kept)."""
-        for k in ("xh", "w", "ere", "eim", "xg", "xo", "etr", "eti", "so", "sg", "bo", "bg",
-                  "xr", "psum"):
-            self._a[k][...] = 0
+        for k, v in self._a.items():
+            if k not in ("gre", "gim", "pe"):
+                v[...] = 0
 
     def warm_up(self):
         """Compile (or load) the kernel for this controller's dtype; no effect on its state."""

@@ -63,7 +63,7 @@ from pathlib import Path
 
 from numba import njit
 
-from .fft import irfft, rfft
+from .fft import irfft_lanes, rfft, rfft_lanes
 
 FASTMATH = {"reassoc", "contract", "nsz"}
 JIT = dict(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy", _nrt=False)
@@ -111,95 +111,95 @@ def _power_sums(xh, xr, pe, nb, ll, bmax, psum):
 
 
 @njit(**JIT)
-def _spectrum_mac(acc, a, b):
-    """``acc += a * b`` elementwise over bins (complex)."""
-    for f in range(acc.shape[0]):
-        acc[f] += a[f] * b[f]
+def _ref_spectra(xh, n, xsr, xsi, spec, work, rev, tw, split):
+    """The spectra of the last ``n`` reference samples, (nbins, K) planes."""
+    ng = xh.shape[1]
+    for k in range(xh.shape[0]):
+        rfft(xh[k, ng - n:], spec, work, rev, tw, split)
+        for f in range(xsr.shape[0]):
+            xsr[f, k] = spec[f].real
+            xsi[f, k] = spec[f].imag
 
 
 @njit(**JIT)
-def _split(re, im, z):
-    """``re, im = z.real, z.imag`` (the filtered error's loop wants separate planes)."""
-    for f in range(z.shape[0]):
-        v = z[f]
-        re[f] = v.real
-        im[f] = v.imag
+def _output_spectra(osr, osi, wsr, wsi, xsr, xsi, nj):
+    """``O[f, q] = sum_k W[f, k nj + q] X[f, k]`` (lanes ``q < nj``)."""
+    kk = xsr.shape[1]
+    for f in range(osr.shape[0]):
+        ar, ai, wr, wi = osr[f], osi[f], wsr[f], wsi[f]
+        for q in range(nj):
+            ar[q] = 0.0
+            ai[q] = 0.0
+        for k in range(kk):
+            xr, xi = xsr[f, k], xsi[f, k]
+            for q in range(nj):
+                ar[q] += wr[k * nj + q] * xr - wi[k * nj + q] * xi
+                ai[q] += wr[k * nj + q] * xi + wi[k * nj + q] * xr
 
 
 @njit(**JIT)
-def _filtered_error(etr, eti, gre, gim, p0, ere, eim, m0, nm):
-    """``E~ = sum_{ml < nm} conj(G_f[p0 + ml]) E_f[m0 + ml]``, real and imaginary planes.
-
-    Two mics a pass, so that the accumulators are loaded and stored half as often.
-    """
-    nf = etr.shape[0]
-    for f in range(nf):
-        etr[f] = 0.0
-        eti[f] = 0.0
-    ml = 0
-    while ml + 1 < nm:
-        ga, gb = gre[p0 + ml], gim[p0 + ml]
-        gc, gd = gre[p0 + ml + 1], gim[p0 + ml + 1]
-        ea, eb = ere[m0 + ml], eim[m0 + ml]
-        ec, ed = ere[m0 + ml + 1], eim[m0 + ml + 1]
-        for f in range(nf):
-            etr[f] += ga[f] * ea[f] + gb[f] * eb[f] + gc[f] * ec[f] + gd[f] * ed[f]
-            eti[f] += ga[f] * eb[f] - gb[f] * ea[f] + gc[f] * ed[f] - gd[f] * ec[f]
-        ml += 2
-    if ml < nm:
-        ga, gb = gre[p0 + ml], gim[p0 + ml]
-        ea, eb = ere[m0 + ml], eim[m0 + ml]
-        for f in range(nf):
-            etr[f] += ga[f] * ea[f] + gb[f] * eb[f]
-            eti[f] += ga[f] * eb[f] - gb[f] * ea[f]
+def _load_errors(eb, e, mics, nb, bmax):
+    """The error block at the end of ``eb`` (N_g, lanes), mic lane ``r`` = ``mics[r]``; zero
+    before it (rows before ``N_g - bmax`` are never written)."""
+    n = eb.shape[0]
+    for t in range(max(0, n - bmax), n - nb):
+        row = eb[t]
+        for r in range(row.shape[0]):
+            row[r] = 0.0
+    for r in range(mics.shape[0]):
+        src = e[mics[r]]
+        for b in range(nb):
+            eb[n - nb + b, r] = src[b]
 
 
 @njit(**JIT)
-def _mul_conj(out, ar, ai, b):
-    """``out = (ar + 1j ai) * conj(b)`` elementwise."""
-    for f in range(out.shape[0]):
-        out[f] = complex(ar[f], ai[f]) * b[f].conjugate()
+def _gradient_spectra(gsr, gsi, tr, ti, gre, gim, esr, esi, xsr, xsi, grp, nj):
+    """Per bin: the filtered errors ``E~[q] = sum_{m in g(q)} conj(G_f[m, q]) E_f[m]``
+    (lanes: sources in group order), then ``Grad[k nj + q] = E~[q] conj(X[k])``."""
+    kk = xsr.shape[1]
+    nq = tr.shape[0]
+    for f in range(gsr.shape[0]):
+        for q in range(nq):
+            tr[q] = 0.0
+            ti[q] = 0.0
+        gr, gi, er, ei = gre[f], gim[f], esr[f], esi[f]
+        for g in range(grp.shape[0]):
+            s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
+            m0, nm = grp[g, G_MIC0], grp[g, G_NMIC]
+            p0 = grp[g, G_PAIR0]
+            for ml in range(nm):
+                a, b = er[m0 + ml], ei[m0 + ml]
+                base = p0 + ml * ns
+                for jl in range(ns):
+                    u, v = gr[base + jl], gi[base + jl]
+                    tr[s0 + jl] += u * a + v * b
+                    ti[s0 + jl] += u * b - v * a
+        outr, outi = gsr[f], gsi[f]
+        for k in range(kk):
+            xr, xi = xsr[f, k], xsi[f, k]
+            for q in range(nj):
+                outr[k * nj + q] = tr[q] * xr + ti[q] * xi
+                outi[k * nj + q] = ti[q] * xr - tr[q] * xi
 
 
 @njit(**JIT)
-def _zero_c(a):
-    for f in range(a.shape[0]):
-        a[f] = 0.0
-
-
-@njit(**JIT)
-def _load_taps(buf, w, ll):
-    """``buf[:L] = w``, zero beyond (the zero-padded filter)."""
+def _update(w, gb, lamv, muv, ll):
+    """``w = lam * w - mu * grad`` on the first ``L`` rows (the gradient constraint)."""
+    nc = w.shape[1]
     for t in range(ll):
-        buf[t] = w[t]
-    for t in range(ll, buf.shape[0]):
-        buf[t] = 0.0
-
-
-@njit(**JIT)
-def _load_error(buf, e, nb):
-    """The error block at the end of ``buf``, zero before it."""
-    n = buf.shape[0]
-    for t in range(n - nb):
-        buf[t] = 0.0
-    for b in range(nb):
-        buf[n - nb + b] = e[b]
-
-
-@njit(**JIT)
-def _update(w, grad, lam, mu, ll):
-    """``w = lam * w - mu * grad[:L]`` (the gradient constraint: lags ``< L`` only)."""
-    for t in range(ll):
-        w[t] = lam * w[t] - mu * grad[t]
+        wr, gr = w[t], gb[t]
+        for c in range(nc):
+            wr[c] = lamv[c] * wr[c] - muv[c] * gr[c]
 
 
 def _make_fd_block():
     stamp = _fft_stamp()
 
     @njit(**JIT)
-    def fd_block(x, e, y, xh, w, gre, gim, ere, eim, xg, xo, etr, eti, so, sg, bo, bg, xr,
-                 wko, wkg, rev_o, tw_o, split_o, rev_g, tw_g, split_g, pe, psum, grp, srcs, mics,
-                 par, ipar):
+    def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
+                 zi, tr, ti, xor, xoi, xgr, xgi, spec, work, xr, gre, gim, lamv, muv, pe,
+                 psum, rev_o, tw_o, split_o, rev_g, tw_g, split_g, lp_o, lp_g, grp, mics,
+                 qpos, qgrp, par, ipar):
         """One block of the frequency-domain block FXLMS (output, then update).
 
         Parameters
@@ -210,50 +210,50 @@ def _make_fd_block():
             Measured error block.
         y : (J, B) ndarray
             Output, overwritten.
-        xh, w, ... ipar
+        xh, w3, ... ipar
             State, model, scratch and tables (see the module docstring).
         """
         if stamp < 0:  # never: keeps fft.py's stamp in the cache key
             return
         nb = x.shape[1]
-        kk = xh.shape[0]
-        ng = xh.shape[1]
-        no = bo.shape[0]
+        no, nc = ob.shape
+        ng = eb.shape[0]
+        nj = qpos.shape[0]
+        nw = w.shape[1]
         ll = ipar[I_L]
         _shift_append(xh, x, nb)
-        for k in range(kk):
-            rfft(xh[k, ng - no:], xo[k], wko, rev_o, tw_o, split_o)
-            rfft(xh[k], xg[k], wkg, rev_g, tw_g, split_g)
+        _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
+                     split_o)
+        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g)
         # output with the weights of the block's start
-        for j in range(w.shape[0]):
-            _zero_c(so)
-            for k in range(kk):
-                _load_taps(bo, w[j, k], ll)
-                rfft(bo, sg[:so.shape[0]], wko, rev_o, tw_o, split_o)
-                _spectrum_mac(so, sg[:so.shape[0]], xo[k])
-            irfft(so, bo, wko, rev_o, tw_o, split_o)
+        rfft_lanes(w, wsr, wsi, zr[:no // 2], zi[:no // 2], nw, lp_o[0], lp_o[1], lp_o[2],
+                   lp_o[3])
+        _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
+        irfft_lanes(osr, osi, ob, zr[:no // 2], zi[:no // 2], nc, lp_o[0], lp_o[1], lp_o[2],
+                    lp_o[3])
+        for j in range(nj):
+            q = qpos[j]
             for b in range(nb):
-                y[j, b] = bo[no - nb + b]
+                y[j, b] = ob[no - nb + b, q]
+        # the update
         if ipar[I_NORM] != 0:
             _power_sums(xh, xr, pe, nb, ll, ipar[I_BMAX], psum)
         alpha = par[P_ALPHA]
-        for g in range(grp.shape[0]):
-            s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
-            m0, nm = grp[g, G_MIC0], grp[g, G_NMIC]
-            p0 = grp[g, G_PAIR0]
-            mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
-            lam = 1.0 - mu * nb * par[P_BETA]
-            for ml in range(nm):
-                _load_error(bg, e[mics[m0 + ml]], nb)
-                rfft(bg, sg, wkg, rev_g, tw_g, split_g)
-                _split(ere[m0 + ml], eim[m0 + ml], sg)
-            for jl in range(ns):
-                j = srcs[s0 + jl]
-                _filtered_error(etr, eti, gre, gim, p0 + jl * nm, ere, eim, m0, nm)
-                for k in range(kk):
-                    _mul_conj(sg, etr, eti, xg[k])
-                    irfft(sg, bg, wkg, rev_g, tw_g, split_g)
-                    _update(w[j, k], bg, lam, mu, ll)
+        for c in range(nw):
+            lamv[c] = 1.0
+            muv[c] = 0.0
+        for k in range(xh.shape[0]):
+            for q in range(nj):
+                g = qgrp[q]
+                mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
+                lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
+                muv[k * nj + q] = mu
+        _load_errors(eb, e, mics, nb, ipar[I_BMAX])
+        ne = eb.shape[1]
+        rfft_lanes(eb, esr, esi, zr, zi, ne, lp_g[0], lp_g[1], lp_g[2], lp_g[3])
+        _gradient_spectra(gsr, gsi, tr, ti, gre, gim, esr, esi, xgr, xgi, grp, nj)
+        irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3])
+        _update(w, gb, lamv, muv, ll)
 
     return fd_block
 

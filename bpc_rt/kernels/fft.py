@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["RfftPlan", "rfft_plan", "rfft", "irfft", "cfft_inplace", "cfft_planes", "rfft_planes",
-           "irfft_planes"]
+           "irfft_planes", "LanePlan", "lane_plan", "rfft_lanes", "irfft_lanes"]
 
 # ``_nrt=False``: numba refuses to compile anything here that would allocate.
 _JIT = dict(cache=True, nogil=True, _nrt=False)
@@ -300,3 +300,277 @@ def irfft_planes(specr, speci, out, zr, zi, rev, tw, split):
         for c in range(nb):
             out[2 * k, c] = zr[k, c] * scale
             out[2 * k + 1, c] = zi[k, c] * scale
+
+
+# --- Lane-batched transforms (the fd-block kernel, ``bpc_rt/kernels/fdblock.py``): many
+# channels ("lanes") at once, the lane axis innermost and contiguous, so that every
+# butterfly is one vector loop over the lanes. Radix-2^2 passes (two radix-2 stages a pass,
+# three twiddles per butterfly read from one row of a per-pass table, no strided look-up):
+# half the passes over the data of :func:`cfft_planes`. No bit-reversal pass either: the
+# forward transform is decimation-in-frequency (natural order in, bit-reversed out) and
+# the real split reads its bins through the permutation; the inverse is the transpose
+# (the unsplit writes bit-reversed, decimation-in-time brings natural order back).
+
+
+class LanePlan(NamedTuple):
+    """Tables for lane-batched real transforms of length ``n`` (see :func:`lane_plan`).
+
+    Attributes
+    ----------
+    n : int
+        Transform length (a power of two, >= 4).
+    rev : (n // 2,) int64 ndarray
+        Bit-reversal permutation of the half-length complex transform.
+    tw4 : (n // 4, 6) float ndarray
+        Per radix-2^2 pass of span ``h`` (``h = n/4, n/16, ...``), rows ``k < h/2``:
+        ``w^k, w^2k, w^3k`` as (re, im) pairs, ``w = exp(-2j pi / (2 h))``; the
+        passes' rows one after the other (see ``offs``).
+    offs : (n_passes,) int64 ndarray
+        First row of each pass in ``tw4``.
+    spl : (n // 2 + 1, 2) float ndarray
+        ``exp(-2j pi k / n)`` as (re, im): the even/odd split's twiddles.
+    """
+
+    n: int
+    rev: np.ndarray
+    tw4: np.ndarray
+    offs: np.ndarray
+    spl: np.ndarray
+
+    @property
+    def tables(self):
+        """``(rev, tw4, offs, spl)``, the arguments of the lane transforms."""
+        return self.rev, self.tw4, self.offs, self.spl
+
+
+def lane_plan(n: int, dtype=np.float64) -> LanePlan:
+    """Tables for :func:`rfft_lanes` / :func:`irfft_lanes` of length ``n``.
+
+    Parameters
+    ----------
+    n : int
+        A power of two, at least 4.
+    dtype : float64 or float32
+        Of the twiddles: the transforms' arithmetic (use the data's dtype).
+
+    Returns
+    -------
+    plan : LanePlan
+    """
+    base = rfft_plan(n)
+    m = n // 2
+    rows, offs = [], []
+    h = m // 2
+    while h >= 2:
+        k = np.arange(h // 2)
+        w = np.exp(-2j * np.pi * k / (2 * h))
+        offs.append(sum(len(r) for r in rows))
+        rows.append(np.stack([w.real, w.imag, (w ** 2).real, (w ** 2).imag,
+                              (w ** 3).real, (w ** 3).imag], axis=1))
+        h //= 4
+    tw4 = np.concatenate(rows) if rows else np.zeros((1, 6))
+    spl = np.stack([base.split.real, base.split.imag], axis=1)
+    return LanePlan(n, base.rev, np.ascontiguousarray(tw4, dtype=dtype),
+                    np.array(offs, np.int64), np.ascontiguousarray(spl, dtype=dtype))
+
+
+@njit(**_JIT, fastmath=True)
+def _dif_lanes(zr, zi, nl, tw4, offs):
+    """Forward complex FFT along axis 0 of ``zr + 1j zi`` ((m, >= nl)), lanes ``< nl``;
+    natural order in, bit-reversed out (no scaling)."""
+    m = zr.shape[0]
+    h = m // 2
+    p = 0
+    while h >= 2:
+        q = h // 2
+        o = offs[p]
+        for s in range(0, m, 2 * h):
+            for k in range(q):
+                t = tw4[o + k]
+                w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
+                r0, r1, r2, r3 = zr[s + k], zr[s + k + q], zr[s + k + h], zr[s + k + h + q]
+                i0, i1, i2, i3 = zi[s + k], zi[s + k + q], zi[s + k + h], zi[s + k + h + q]
+                for c in range(nl):
+                    t0r = r0[c] + r2[c]
+                    t0i = i0[c] + i2[c]
+                    t1r = r1[c] + r3[c]
+                    t1i = i1[c] + i3[c]
+                    t2r = r0[c] - r2[c]
+                    t2i = i0[c] - i2[c]
+                    t3r = i1[c] - i3[c]             # -1j (x1 - x3)
+                    t3i = r3[c] - r1[c]
+                    r0[c] = t0r + t1r
+                    i0[c] = t0i + t1i
+                    ar = t0r - t1r
+                    ai = t0i - t1i
+                    r1[c] = ar * w2r - ai * w2i
+                    i1[c] = ar * w2i + ai * w2r
+                    ar = t2r + t3r
+                    ai = t2i + t3i
+                    r2[c] = ar * w1r - ai * w1i
+                    i2[c] = ar * w1i + ai * w1r
+                    ar = t2r - t3r
+                    ai = t2i - t3i
+                    r3[c] = ar * w3r - ai * w3i
+                    i3[c] = ar * w3i + ai * w3r
+        h //= 4
+        p += 1
+    if h == 1:
+        for s in range(0, m, 2):
+            r0, r1, i0, i1 = zr[s], zr[s + 1], zi[s], zi[s + 1]
+            for c in range(nl):
+                ar = r0[c]
+                ai = i0[c]
+                r0[c] = ar + r1[c]
+                i0[c] = ai + i1[c]
+                r1[c] = ar - r1[c]
+                i1[c] = ai - i1[c]
+
+
+@njit(**_JIT, fastmath=True)
+def _dit_lanes(zr, zi, nl, tw4, offs):
+    """Inverse complex FFT along axis 0 (no scaling), the transpose of :func:`_dif_lanes`:
+    bit-reversed order in, natural out."""
+    m = zr.shape[0]
+    n_pass = 0
+    h = m // 2
+    while h >= 2:
+        n_pass += 1
+        h //= 4
+    if h == 1:
+        for s in range(0, m, 2):
+            r0, r1, i0, i1 = zr[s], zr[s + 1], zi[s], zi[s + 1]
+            for c in range(nl):
+                ar = r0[c]
+                ai = i0[c]
+                r0[c] = ar + r1[c]
+                i0[c] = ai + i1[c]
+                r1[c] = ar - r1[c]
+                i1[c] = ai - i1[c]
+    for p in range(n_pass - 1, -1, -1):
+        h = (m // 2) >> (2 * p)
+        q = h // 2
+        o = offs[p]
+        for s in range(0, m, 2 * h):
+            for k in range(q):
+                t = tw4[o + k]
+                w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
+                r0, r1, r2, r3 = zr[s + k], zr[s + k + q], zr[s + k + h], zr[s + k + h + q]
+                i0, i1, i2, i3 = zi[s + k], zi[s + k + q], zi[s + k + h], zi[s + k + h + q]
+                for c in range(nl):
+                    u1r = r1[c] * w2r + i1[c] * w2i         # conj twiddles
+                    u1i = i1[c] * w2r - r1[c] * w2i
+                    u2r = r2[c] * w1r + i2[c] * w1i
+                    u2i = i2[c] * w1r - r2[c] * w1i
+                    u3r = r3[c] * w3r + i3[c] * w3i
+                    u3i = i3[c] * w3r - r3[c] * w3i
+                    t0r = r0[c] + u1r
+                    t0i = i0[c] + u1i
+                    t1r = r0[c] - u1r
+                    t1i = i0[c] - u1i
+                    t2r = u2r + u3r
+                    t2i = u2i + u3i
+                    t3r = u2r - u3r
+                    t3i = u2i - u3i
+                    r0[c] = t0r + t2r
+                    i0[c] = t0i + t2i
+                    r2[c] = t0r - t2r
+                    i2[c] = t0i - t2i
+                    r1[c] = t1r - t3i                   # t1 + 1j t3
+                    i1[c] = t1i + t3r
+                    r3[c] = t1r + t3i                   # t1 - 1j t3
+                    i3[c] = t1i - t3r
+
+
+@njit(**_JIT, fastmath=True)
+def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl):
+    """Real forward FFT along axis 0 of lanes ``< nl``: ``outr + 1j outi = rfft(x, axis=0)``.
+
+    Parameters
+    ----------
+    x : (n, >= nl) float ndarray
+        Input, not modified.
+    outr, outi : (n // 2 + 1, >= nl) float ndarray
+        Written (lanes ``< nl``).
+    zr, zi : (n // 2, >= nl) float ndarray
+        Scratch.
+    nl : int
+        Lanes to transform.
+    rev, tw4, offs, spl : ndarray
+        ``lane_plan(n).tables``.
+    """
+    m = zr.shape[0]
+    for k in range(m):
+        a, b, ur, ui = x[2 * k], x[2 * k + 1], zr[k], zi[k]
+        for c in range(nl):
+            ur[c] = a[c]
+            ui[c] = b[c]
+    _dif_lanes(zr, zi, nl, tw4, offs)
+    r0, i0 = zr[0], zi[0]
+    for c in range(nl):
+        outr[0, c] = r0[c] + i0[c]
+        outi[0, c] = 0.0
+        outr[m, c] = r0[c] - i0[c]
+        outi[m, c] = 0.0
+    for k in range(1, m):
+        sr = spl[k, 0]
+        si = spl[k, 1]
+        ra, ia, rb, ib = zr[rev[k]], zi[rev[k]], zr[rev[m - k]], zi[rev[m - k]]
+        orow, oirow = outr[k], outi[k]
+        for c in range(nl):
+            ar = ra[c]
+            ai = ia[c]
+            br = rb[c]
+            bi = -ib[c]
+            er = 0.5 * (ar + br)
+            ei = 0.5 * (ai + bi)
+            dr = 0.5 * (ai - bi)            # odd = -0.5j (a - b)
+            di = -0.5 * (ar - br)
+            orow[c] = er + sr * dr - si * di
+            oirow[c] = ei + sr * di + si * dr
+
+
+@njit(**_JIT, fastmath=True)
+def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl):
+    """Real inverse FFT along axis 0 of lanes ``< nl``: ``out = irfft(specr + 1j speci, n,
+    axis=0)`` (the imaginary parts of the first and last bins ignored).
+
+    Parameters
+    ----------
+    specr, speci : (n // 2 + 1, >= nl) float ndarray
+        Spectrum, not modified.
+    out : (n, >= nl) float ndarray
+        Written (lanes ``< nl``).
+    zr, zi : (n // 2, >= nl) float ndarray
+        Scratch.
+    nl : int
+    rev, tw4, offs, spl : ndarray
+        ``lane_plan(n).tables``.
+    """
+    m = zr.shape[0]
+    for k in range(m):
+        sr = spl[k, 0]
+        si = -spl[k, 1]                     # conj(split[k])
+        ra, ia, rb, ib = specr[k], speci[k], specr[m - k], speci[m - k]
+        ur, ui = zr[rev[k]], zi[rev[k]]
+        f = 0.0 if k == 0 else 1.0
+        for c in range(nl):
+            ar = ra[c]
+            ai = ia[c] * f
+            br = rb[c]
+            bi = -ib[c] * f
+            er = 0.5 * (ar + br)
+            ei = 0.5 * (ai + bi)
+            dr = 0.5 * (ar - br)
+            di = 0.5 * (ai - bi)
+            orr = dr * sr - di * si
+            oi = dr * si + di * sr
+            ur[c] = er - oi                 # even + 1j odd
+            ui[c] = ei + orr
+    _dit_lanes(zr, zi, nl, tw4, offs)
+    scale = 1.0 / m
+    for k in range(m):
+        a, b, ur, ui = out[2 * k], out[2 * k + 1], zr[k], zi[k]
+        for c in range(nl):
+            a[c] = ur[c] * scale
+            b[c] = ui[c] * scale
