@@ -162,3 +162,15 @@ def test_closed_loop_ends_where_the_block_variant_does():
     assert b["outcome"] == "converged" and b["xruns"] == 0 and b["variant"] == "fd-block"
     assert a["mean_attenuation_mics_db"] >= 15.0
     assert abs(b["mean_attenuation_mics_db"] - a["mean_attenuation_mics_db"]) < 0.5
+
+
+@settings(**dict(SETTINGS, max_examples=10))
+@given(p=problems(max_blocks=4, max_block=12), normalized=st.booleans())
+def test_float32_fd_block_tracks_float64(p, normalized):
+    """The float32 controller computes in float32 (its state, spectra and transforms)."""
+    g, x, e = data(p)
+    a = make(p, g, variant="fd-block", normalized=normalized)
+    b = make(p, g, variant="fd-block", normalized=normalized, dtype="float32")
+    assert b.weights.dtype == np.float32 and b.weight_state.dtype == np.float32
+    assert rel(run(b, x, e, p["blocks"]), run(a, x, e, p["blocks"])) < 1e-4
+    assert rel(b.weights, a.weights) < 1e-4

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from bpc_rt.kernels.fft import irfft, rfft, rfft_plan
+from bpc_rt.kernels.fft import irfft, irfft_lanes, lane_plan, rfft, rfft_lanes, rfft_plan
 
 
 @pytest.mark.parametrize("n", [4, 8, 16, 64, 512, 4096])
@@ -37,7 +37,7 @@ assert os.environ["NUMBA_NRT_STATS"] == "1"
 import numpy as np
 from numba import njit
 from numba.core.runtime import rtsys
-from bpc_rt.kernels.fft import irfft, rfft, rfft_plan
+from bpc_rt.kernels.fft import irfft, irfft_lanes, lane_plan, rfft, rfft_lanes, rfft_plan
 
 @njit
 def loop(x, spec, back, work, rev, tw, split, n):
@@ -66,3 +66,26 @@ def test_transforms_allocate_nothing():
     extra, err = res.stdout.split()
     assert int(extra) == 0          # 1000 round trips allocate no more than one call
     assert float(err) < 1e-12
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("n", [4, 8, 32, 128, 1024])
+def test_lane_transforms_match_numpy_and_invert(n, dtype):
+    """Every lane < nl transformed (odd lane counts, an unused lane left alone)."""
+    rng = np.random.default_rng(n)
+    plan = lane_plan(n, dtype)
+    nl, width = 11, 13
+    x = rng.standard_normal((n, width)).astype(dtype)
+    outr, outi = np.full((2, n // 2 + 1, width), 7.0, dtype)
+    zr, zi = np.zeros((2, n // 2, width), dtype)
+    rfft_lanes(x, outr, outi, zr, zi, nl, *plan.tables)
+    ref = np.fft.rfft(x.astype(np.float64), axis=0)[:, :nl]
+    tol = (1e-13 if dtype == np.float64 else 1e-5) * np.log2(n)
+    assert np.abs(outr[:, :nl] + 1j * outi[:, :nl] - ref).max() <= tol * np.abs(ref).max()
+    assert (outr[:, nl:] == 7.0).all()
+    outi[0] += 3.0                      # the imaginary parts of DC and Nyquist are ignored
+    outi[-1] -= 2.0
+    back = np.zeros((n, width), dtype)
+    irfft_lanes(outr, outi, back, zr, zi, nl, *plan.tables)
+    assert np.abs(back[:, :nl] - x[:, :nl]).max() <= tol * np.abs(x).max()
+    assert not back[:, nl:].any()
