@@ -71,29 +71,20 @@ def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
     return float(macs)
 
 
-def power_weights(g_hat, groups, n_taps, max_block):
-    """``pe`` (G, I, 2 Bmax + L + I - 2): running sums of the normalisation's weights.
-
-    For group ``g`` and lag ``tau``: ``D(i) = sum_{(m,j) in g} G[m,j,i]
-    G[m,j,i+tau]``, ``E(a) = (2 - [tau = 0]) sum_{l<L, l+i=a} D(i)`` and
-    ``pe[g, tau, Bmax + u] = sum_{a<=u} E(a)`` (0 for ``u < 0``), so that the
-    block's summed power is ``sum_tau sum_u x(T-u) x(T-u-tau) (pe(u) -
-    pe(u-B))`` (see :mod:`bpc_rt.kernels.fdblock`).
+def power_weights(g_hat, groups):
+    """``D'`` (G, I, I): the normalisation's weights, ``D'[g, i, tau] = (2 - [tau = 0])
+    sum_{(m,j) in g} G[m,j,i] G[m,j,i+tau]`` (0 for ``i + tau >= I``), so that the
+    block's summed power is ``sum_tau sum_i D'[g, i, tau] Z_tau(i)`` (see
+    :mod:`bpc_rt.kernels.fdblock`).
     """
     _, _, n_path = g_hat.shape
-    L, bmax = n_taps, max_block
-    width = 2 * bmax + L + n_path - 2
-    pe = np.zeros((len(groups), n_path, width))
+    dg = np.zeros((len(groups), n_path, n_path))
     for g, (mics, srcs) in enumerate(groups):
         gm = g_hat[np.ix_(mics, srcs)].reshape(-1, n_path)
         q = gm.T @ gm
         for tau in range(n_path):
-            d = np.diagonal(q, tau)                       # (I - tau,)
-            e = np.convolve(d, np.ones(L)) * (1.0 if tau == 0 else 2.0)
-            c = np.cumsum(e)
-            pe[g, tau, bmax:bmax + c.size] = c
-            pe[g, tau, bmax + c.size:] = c[-1]
-    return pe
+            dg[g, :n_path - tau, tau] = np.diagonal(q, tau) * (1.0 if tau == 0 else 2.0)
+    return dg
 
 
 class FdBlockController(FxlmsController):
@@ -139,8 +130,8 @@ class FdBlockController(FxlmsController):
         grp, srcs, mics, pairs = [], [], [], []
         for mg, sg in self.groups:
             grp.append([len(srcs), len(sg), len(mics), len(mg), len(pairs)])
-            for m in mg:
-                for j in sg:
+            for j in sg:
+                for m in mg:
                     pairs.append((m, j))
             srcs.extend(sg)
             mics.extend(mg)
@@ -150,7 +141,7 @@ class FdBlockController(FxlmsController):
         buf = np.zeros((len(pairs), ng))
         for p, (m, j) in enumerate(pairs):
             buf[p, :I] = self._g64[m, j]
-        gf = np.fft.rfft(buf, axis=1).T                  # (nbg, P)
+        gf = np.fft.rfft(buf, axis=1)                    # (P, nbg)
         nw, nc, ne = _lanes(K * J), _lanes(J), _lanes(len(mics))
         z = lambda *shape: np.zeros(shape, ft)           # noqa: E731
         w3 = z(no, 1, nw)
@@ -161,14 +152,16 @@ class FdBlockController(FxlmsController):
             "ob": z(no, nc), "eb": z(ng, ne), "esr": z(nbg, ne), "esi": z(nbg, ne),
             "gsr": z(nbg, nw), "gsi": z(nbg, nw), "gb": z(ng, nw),
             "zr": z(ng // 2, max(nw, nc, ne)), "zi": z(ng // 2, max(nw, nc, ne)),
-            "tr": z(nc), "ti": z(nc),
+            "ere": z(len(mics), nbg), "eim": z(len(mics), nbg),
+            "etr": z(J, nbg), "eti": z(J, nbg),
             "xor": z(nbo, K), "xoi": z(nbo, K), "xgr": z(nbg, K), "xgi": z(nbg, K),
-            "spec": pg.spectrum(), "work": pg.work(), "xr": np.zeros(ng),
+            "spec": pg.spectrum(), "work": pg.work(), "xr": np.zeros(ng + B + L + 2 * I),
             "gre": np.ascontiguousarray(gf.real, dtype=ft),
             "gim": np.ascontiguousarray(gf.imag, dtype=ft),
             "lamv": z(nw), "muv": z(nw),
-            "pe": (power_weights(self._g64, self.groups, L, B) if self.normalized
+            "pe": (power_weights(self._g64, self.groups) if self.normalized
                    else np.zeros((len(self.groups), 1, 1))),
+            "zq": np.zeros((3, I if self.normalized else 1)),
             "psum": np.zeros(len(self.groups)),
         }
         self._a = a
@@ -179,8 +172,8 @@ class FdBlockController(FxlmsController):
         self._par = np.array([self.step, self.leakage, self.eps])
         self._ipar = np.array([L, int(self.normalized), I, B], np.int64)
         names = ("xh", "w", "wl", "wsr", "wsi", "osr", "osi", "ob", "eb", "esr", "esi", "gsr",
-                 "gsi", "gb", "zr", "zi", "tr", "ti", "xor", "xoi", "xgr", "xgi", "spec",
-                 "work", "xr", "gre", "gim", "lamv", "muv", "pe", "psum")
+                 "gsi", "gb", "zr", "zi", "ere", "eim", "etr", "eti", "xor", "xoi", "xgr", "xgi",
+                 "spec", "work", "xr", "gre", "gim", "lamv", "muv", "pe", "zq", "psum")
         self._args = tuple(a[k] for k in names) + (
             po.rev, po.tw, po.split, pg.rev, pg.tw, pg.split, lo.tables, lg.tables,
             self._grp, self._mics, qpos, self._qgrp, self._par, self._ipar)

@@ -88,26 +88,63 @@ def _shift_append(xh, x, nb):
 
 
 @njit(**JIT)
-def _power_sums(xh, xr, pe, nb, ll, bmax, psum):
-    """``psum[g] = sum_b P_g(n0+b)`` from the reference history (see the module doc)."""
+def _add_products(row, xr, u):
+    """``row[tau] += xr[u] * xr[u + tau]`` for every lag ``tau``."""
+    a = xr[u]
+    src = xr[u:u + row.shape[0]]
+    for tau in range(row.shape[0]):
+        row[tau] += a * src[tau]
+
+
+@njit(**JIT)
+def _power_sums(xh, xr, dg, zq, nb, ll, psum):
+    """``psum[g] = sum_b P_g(n0+b)`` from the reference history (see the module doc).
+
+    ``sum_tau sum_i D'_g[i, tau] Z_tau(i)`` with ``Z_tau(i) = sum_{b<B, l<L}
+    p_tau(i+b+l)``, ``p_tau(u) = x(T-u) x(T-u-tau)``: ``Z`` by sliding sums over
+    ``i``, all lags at once (``zq`` rows: ``q(i)``, ``q(i+L)``, ``Z(i)`` with ``q(a) =
+    sum_{b<B} p(a+b)``).
+    """
     kk, n = xh.shape
-    n_groups, ii, _ = pe.shape
+    n_groups, ii, _ = dg.shape
+    qlo, qhi, z = zq[0], zq[1], zq[2]
     for g in range(n_groups):
         psum[g] = 0.0
     for k in range(kk):
         row = xh[k]
         for u in range(n):
             xr[u] = row[n - 1 - u]
-        for g in range(n_groups):
-            acc = 0.0
+        for u in range(n, xr.shape[0]):
+            xr[u] = 0.0
+        for tau in range(ii):
+            qlo[tau] = 0.0
+            z[tau] = 0.0
+        for b in range(nb):
+            _add_products(qlo, xr, b)
+        for tau in range(ii):
+            qhi[tau] = qlo[tau]
+        for l in range(ll):
+            c, d_ = xr[l + nb], xr[l]
+            pc, pd = xr[l + nb:l + nb + ii], xr[l:l + ii]
             for tau in range(ii):
-                f = pe[g, tau]
-                top = ll + ii - 1 - tau + nb - 1
-                s = 0.0
-                for u in range(top):
-                    s += xr[u] * xr[u + tau] * (f[bmax + u] - f[bmax + u - nb])
-                acc += s
-            psum[g] += acc
+                z[tau] += qhi[tau]
+                qhi[tau] += c * pc[tau] - d_ * pd[tau]
+        for i in range(ii):
+            for g in range(n_groups):
+                d = dg[g, i]
+                acc = 0.0
+                for tau in range(ii - i):
+                    acc += d[tau] * z[tau]
+                psum[g] += acc
+            if i + 1 < ii:
+                a, b = xr[i + nb], xr[i]
+                c, d_ = xr[i + ll + nb], xr[i + ll]
+                pa, pb = xr[i + nb:i + nb + ii], xr[i:i + ii]
+                pc, pd = xr[i + ll + nb:i + ll + nb + ii], xr[i + ll:i + ll + ii]
+                for tau in range(ii):
+                    z[tau] += qhi[tau] - qlo[tau]
+                    qlo[tau] += a * pa[tau] - b * pb[tau]
+                    qhi[tau] += c * pc[tau] - d_ * pd[tau]
 
 
 @njit(**JIT)
@@ -153,33 +190,59 @@ def _load_errors(eb, e, mics, nb, bmax):
 
 
 @njit(**JIT)
-def _gradient_spectra(gsr, gsi, tr, ti, gre, gim, esr, esi, xsr, xsi, grp, nj):
-    """Per bin: the filtered errors ``E~[q] = sum_{m in g(q)} conj(G_f[m, q]) E_f[m]``
-    (lanes: sources in group order), then ``Grad[k nj + q] = E~[q] conj(X[k])``."""
+def _transpose(dst, src, n):
+    """``dst[r, f] = src[f, r]`` for rows ``r < n`` of ``dst``."""
+    for f0 in range(0, src.shape[0], 8):
+        f1 = min(f0 + 8, src.shape[0])
+        for r in range(n):
+            d = dst[r]
+            for f in range(f0, f1):
+                d[f] = src[f, r]
+
+
+@njit(**JIT)
+def _filtered_error(etr, eti, gre, gim, p0, ere, eim, m0, nm):
+    """``E~ = sum_{ml < nm} conj(G_f[p0 + ml]) E_f[m0 + ml]``, real and imaginary planes.
+
+    Two mics a pass, so that the accumulators are loaded and stored half as often.
+    """
+    nf = etr.shape[0]
+    for f in range(nf):
+        etr[f] = 0.0
+        eti[f] = 0.0
+    ml = 0
+    while ml + 1 < nm:
+        ga, gb = gre[p0 + ml], gim[p0 + ml]
+        gc, gd = gre[p0 + ml + 1], gim[p0 + ml + 1]
+        ea, eb = ere[m0 + ml], eim[m0 + ml]
+        ec, ed = ere[m0 + ml + 1], eim[m0 + ml + 1]
+        for f in range(nf):
+            etr[f] += ga[f] * ea[f] + gb[f] * eb[f] + gc[f] * ec[f] + gd[f] * ed[f]
+            eti[f] += ga[f] * eb[f] - gb[f] * ea[f] + gc[f] * ed[f] - gd[f] * ec[f]
+        ml += 2
+    if ml < nm:
+        ga, gb = gre[p0 + ml], gim[p0 + ml]
+        ea, eb = ere[m0 + ml], eim[m0 + ml]
+        for f in range(nf):
+            etr[f] += ga[f] * ea[f] + gb[f] * eb[f]
+            eti[f] += ga[f] * eb[f] - gb[f] * ea[f]
+
+
+@njit(**JIT)
+def _gradient_spectra(gsr, gsi, etr, eti, xsr, xsi, nj):
+    """``Grad[f, k nj + q] = E~[q, f] conj(X[f, k])``: the gradients' spectra, lanes."""
     kk = xsr.shape[1]
-    nq = tr.shape[0]
-    for f in range(gsr.shape[0]):
-        for q in range(nq):
-            tr[q] = 0.0
-            ti[q] = 0.0
-        gr, gi, er, ei = gre[f], gim[f], esr[f], esi[f]
-        for g in range(grp.shape[0]):
-            s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
-            m0, nm = grp[g, G_MIC0], grp[g, G_NMIC]
-            p0 = grp[g, G_PAIR0]
-            for ml in range(nm):
-                a, b = er[m0 + ml], ei[m0 + ml]
-                base = p0 + ml * ns
-                for jl in range(ns):
-                    u, v = gr[base + jl], gi[base + jl]
-                    tr[s0 + jl] += u * a + v * b
-                    ti[s0 + jl] += u * b - v * a
-        outr, outi = gsr[f], gsi[f]
+    nf = gsr.shape[0]
+    for f0 in range(0, nf, 8):
+        f1 = min(f0 + 8, nf)
         for k in range(kk):
-            xr, xi = xsr[f, k], xsi[f, k]
             for q in range(nj):
-                outr[k * nj + q] = tr[q] * xr + ti[q] * xi
-                outi[k * nj + q] = ti[q] * xr - tr[q] * xi
+                tr, ti = etr[q], eti[q]
+                c = k * nj + q
+                for f in range(f0, f1):
+                    xr, xi = xsr[f, k], xsi[f, k]
+                    gsr[f, c] = tr[f] * xr + ti[f] * xi
+                    gsi[f, c] = ti[f] * xr - tr[f] * xi
 
 
 @njit(**JIT)
@@ -197,9 +260,9 @@ def _make_fd_block():
 
     @njit(**JIT)
     def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
-                 zi, tr, ti, xor, xoi, xgr, xgi, spec, work, xr, gre, gim, lamv, muv, pe,
-                 psum, rev_o, tw_o, split_o, rev_g, tw_g, split_g, lp_o, lp_g, grp, mics,
-                 qpos, qgrp, par, ipar):
+                 zi, ere, eim, etr, eti, xor, xoi, xgr, xgi, spec, work, xr, gre, gim, lamv,
+                 muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g, split_g, lp_o, lp_g,
+                 grp, mics, qpos, qgrp, par, ipar):
         """One block of the frequency-domain block FXLMS (output, then update).
 
         Parameters
@@ -237,7 +300,7 @@ def _make_fd_block():
                 y[j, b] = ob[no - nb + b, q]
         # the update
         if ipar[I_NORM] != 0:
-            _power_sums(xh, xr, pe, nb, ll, ipar[I_BMAX], psum)
+            _power_sums(xh, xr, pe, zq, nb, ll, psum)
         alpha = par[P_ALPHA]
         for c in range(nw):
             lamv[c] = 1.0
@@ -251,7 +314,16 @@ def _make_fd_block():
         _load_errors(eb, e, mics, nb, ipar[I_BMAX])
         ne = eb.shape[1]
         rfft_lanes(eb, esr, esi, zr, zi, ne, lp_g[0], lp_g[1], lp_g[2], lp_g[3])
-        _gradient_spectra(gsr, gsi, tr, ti, gre, gim, esr, esi, xgr, xgi, grp, nj)
+        nm = mics.shape[0]
+        _transpose(ere, esr, nm)
+        _transpose(eim, esi, nm)
+        for g in range(grp.shape[0]):
+            s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
+            m0, nmg = grp[g, G_MIC0], grp[g, G_NMIC]
+            for jl in range(ns):
+                _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
+                                grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
+        _gradient_spectra(gsr, gsi, etr, eti, xgr, xgi, nj)
         irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3])
         _update(w, gb, lamv, muv, ll)
 
