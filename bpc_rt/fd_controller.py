@@ -154,7 +154,7 @@ class FdBlockController(FxlmsController):
             "zr": z(ng // 2, max(nw, nc, ne)), "zi": z(ng // 2, max(nw, nc, ne)),
             "ere": z(len(mics), nbg), "eim": z(len(mics), nbg),
             "etr": z(J, nbg), "eti": z(J, nbg),
-            "xor": z(nbo, K), "xoi": z(nbo, K), "xgr": z(nbg, K), "xgi": z(nbg, K),
+            "xor": z(nbo, K), "xoi": z(nbo, K), "xgr": z(K, nbg), "xgi": z(K, nbg),
             "spec": pg.spectrum(), "work": pg.work(), "xr": np.zeros(ng + B + L + 2 * I),
             "gre": np.ascontiguousarray(gf.real, dtype=ft),
             "gim": np.ascontiguousarray(gf.imag, dtype=ft),

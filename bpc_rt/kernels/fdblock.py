@@ -148,14 +148,19 @@ def _power_sums(xh, xr, dg, zq, nb, ll, psum):
 
 
 @njit(**JIT)
-def _ref_spectra(xh, n, xsr, xsi, spec, work, rev, tw, split):
-    """The spectra of the last ``n`` reference samples, (nbins, K) planes."""
+def _ref_spectra(xh, n, xsr, xsi, spec, work, rev, tw, split, lanes):
+    """The spectra of the last ``n`` reference samples: (nbins, K) planes if ``lanes``,
+    else (K, nbins)."""
     ng = xh.shape[1]
     for k in range(xh.shape[0]):
         rfft(xh[k, ng - n:], spec, work, rev, tw, split)
-        for f in range(xsr.shape[0]):
-            xsr[f, k] = spec[f].real
-            xsi[f, k] = spec[f].imag
+        for f in range(n // 2 + 1):
+            if lanes:
+                xsr[f, k] = spec[f].real
+                xsi[f, k] = spec[f].imag
+            else:
+                xsr[k, f] = spec[f].real
+                xsi[k, f] = spec[f].imag
 
 
 @njit(**JIT)
@@ -230,19 +235,19 @@ def _filtered_error(etr, eti, gre, gim, p0, ere, eim, m0, nm):
 
 @njit(**JIT)
 def _gradient_spectra(gsr, gsi, etr, eti, xsr, xsi, nj):
-    """``Grad[f, k nj + q] = E~[q, f] conj(X[f, k])``: the gradients' spectra, lanes."""
-    kk = xsr.shape[1]
-    nf = gsr.shape[0]
+    """``Grad[f, k nj + q] = E~[q, f] conj(X[k, f])``: the gradients' spectra on lanes
+    (``E~`` and ``X`` with bins innermost; eight bins a tile)."""
+    kk, nf = xsr.shape
     for f0 in range(0, nf, 8):
         f1 = min(f0 + 8, nf)
         for k in range(kk):
+            xr, xi = xsr[k, f0:f1], xsi[k, f0:f1]
             for q in range(nj):
-                tr, ti = etr[q], eti[q]
+                tr, ti = etr[q, f0:f1], eti[q, f0:f1]
                 c = k * nj + q
-                for f in range(f0, f1):
-                    xr, xi = xsr[f, k], xsi[f, k]
-                    gsr[f, c] = tr[f] * xr + ti[f] * xi
-                    gsi[f, c] = ti[f] * xr - tr[f] * xi
+                for f in range(f1 - f0):
+                    gsr[f0 + f, c] = tr[f] * xr[f] + ti[f] * xi[f]
+                    gsi[f0 + f, c] = ti[f] * xr[f] - tr[f] * xi[f]
 
 
 @njit(**JIT)
@@ -286,8 +291,8 @@ def _make_fd_block():
         ll = ipar[I_L]
         _shift_append(xh, x, nb)
         _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
-                     split_o)
-        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g)
+                     split_o, True)
+        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, False)
         # output with the weights of the block's start
         rfft_lanes(w, wsr, wsi, zr[:no // 2], zi[:no // 2], nw, lp_o[0], lp_o[1], lp_o[2],
                    lp_o[3])
