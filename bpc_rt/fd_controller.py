@@ -144,13 +144,14 @@ class FdBlockController(FxlmsController):
         gf = np.fft.rfft(buf, axis=1)                    # (P, nbg)
         nw, nc, ne = _lanes(K * J), _lanes(J), _lanes(len(mics))
         z = lambda *shape: np.zeros(shape, ft)           # noqa: E731
-        w3 = z(no, 1, nw)
+        w3 = z(L, 1, nw)
         a = {
             "xh": np.zeros((K, ng)),
             "w": w3, "wl": w3[:, 0, :],
             "wsr": z(nbo, nw), "wsi": z(nbo, nw), "osr": z(nbo, nc), "osi": z(nbo, nc),
-            "ob": z(no, nc), "eb": z(ng, ne), "esr": z(nbg, ne), "esi": z(nbg, ne),
-            "gsr": z(nbg, nw), "gsi": z(nbg, nw), "gb": z(ng, nw),
+            "ob": z(B, nc), "eb": z(B, ne), "esr": z(nbg, ne), "esi": z(nbg, ne),
+            "gsr": z(nbg, nw), "gsi": z(nbg, nw), "gb": z(L, nw),
+            "pad": z(2, max(nw, nc, ne)),
             "zr": z(ng // 2, max(nw, nc, ne)), "zi": z(ng // 2, max(nw, nc, ne)),
             "ere": z(len(mics), nbg), "eim": z(len(mics), nbg),
             "etr": z(J, nbg), "eti": z(J, nbg),
@@ -176,7 +177,7 @@ class FdBlockController(FxlmsController):
                  "spec", "work", "xr", "gre", "gim", "lamv", "muv", "pe", "zq", "psum")
         self._args = tuple(a[k] for k in names) + (
             po.rev, po.tw, po.split, pg.rev, pg.tw, pg.split, lo.tables, lg.tables,
-            self._grp, self._mics, qpos, self._qgrp, self._par, self._ipar)
+            a["pad"], self._grp, self._mics, qpos, self._qgrp, self._par, self._ipar)
         dt = self.dtype
         self._stage_x = np.zeros(K * B, dt)
         self._stage_e = np.zeros(M * B, dt)
@@ -218,9 +219,9 @@ class FdBlockController(FxlmsController):
 
     @property
     def weight_state(self):
-        """The kernel's own weight array, (N_o, 1, lanes) in the controller's dtype:
+        """The kernel's own weight array, (L, 1, lanes) in the controller's dtype:
         ``W[j, k, l]`` at ``[l, 0, k J + q(j)]`` (``q`` the source's lane), zero
-        beyond ``L`` rows and ``K J`` lanes."""
+        beyond ``K J`` lanes."""
         return self._a["w"]
 
     def pack_weights(self, weights, out=None):

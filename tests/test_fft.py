@@ -69,23 +69,29 @@ def test_transforms_allocate_nothing():
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-@pytest.mark.parametrize("n", [4, 8, 32, 128, 1024])
+@pytest.mark.parametrize("n", [4, 8, 16, 32, 128, 1024])
 def test_lane_transforms_match_numpy_and_invert(n, dtype):
-    """Every lane < nl transformed (odd lane counts, an unused lane left alone)."""
+    """Every lane < nl transformed (odd lane counts, unused lanes left alone), from and to
+    a part of the rows (the rest of the input zero)."""
     rng = np.random.default_rng(n)
     plan = lane_plan(n, dtype)
     nl, width = 11, 13
-    x = rng.standard_normal((n, width)).astype(dtype)
-    outr, outi = np.full((2, n // 2 + 1, width), 7.0, dtype)
-    zr, zi = np.zeros((2, n // 2, width), dtype)
-    rfft_lanes(x, outr, outi, zr, zi, nl, *plan.tables)
-    ref = np.fft.rfft(x.astype(np.float64), axis=0)[:, :nl]
     tol = (1e-13 if dtype == np.float64 else 1e-5) * np.log2(n)
-    assert np.abs(outr[:, :nl] + 1j * outi[:, :nl] - ref).max() <= tol * np.abs(ref).max()
-    assert (outr[:, nl:] == 7.0).all()
-    outi[0] += 3.0                      # the imaginary parts of DC and Nyquist are ignored
-    outi[-1] -= 2.0
-    back = np.zeros((n, width), dtype)
-    irfft_lanes(outr, outi, back, zr, zi, nl, *plan.tables)
-    assert np.abs(back[:, :nl] - x[:, :nl]).max() <= tol * np.abs(x).max()
-    assert not back[:, nl:].any()
+    zr, zi = np.zeros((2, n // 2, width), dtype)
+    pad = np.zeros((1, width), dtype)
+    for t0, t1 in [(0, n), (0, n // 2), (n - n // 4 - 1, n), (1, 3)]:
+        x = np.zeros((n, width), dtype)
+        x[t0:t1] = rng.standard_normal((t1 - t0, width))
+        outr, outi = np.full((2, n // 2 + 1, width), 7.0, dtype)
+        rfft_lanes(x[t0:t1].copy(), outr, outi, zr, zi, nl, *plan.tables, t0, pad)
+        assert not pad.any()
+        ref = np.fft.rfft(x.astype(np.float64), axis=0)[:, :nl]
+        assert np.abs(outr[:, :nl] + 1j * outi[:, :nl] - ref).max() <= tol * np.abs(ref).max()
+        assert (outr[:, nl:] == 7.0).all()
+        outi[0] += 3.0                  # the imaginary parts of DC and Nyquist are ignored
+        outi[-1] -= 2.0
+        back = np.zeros((t1 - t0, width), dtype)
+        irfft_lanes(outr, outi, back, zr, zi, nl, *plan.tables, t0, pad)
+        assert np.abs(back[:, :nl] - x[t0:t1, :nl]).max() <= tol * np.abs(x).max()
+        assert not back[:, nl:].any()
+        pad[...] = 0

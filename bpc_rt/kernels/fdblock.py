@@ -180,18 +180,12 @@ def _output_spectra(osr, osi, wsr, wsi, xsr, xsi, nj):
 
 
 @njit(**JIT)
-def _load_errors(eb, e, mics, nb, bmax):
-    """The error block at the end of ``eb`` (N_g, lanes), mic lane ``r`` = ``mics[r]``; zero
-    before it (rows before ``N_g - bmax`` are never written)."""
-    n = eb.shape[0]
-    for t in range(max(0, n - bmax), n - nb):
-        row = eb[t]
-        for r in range(row.shape[0]):
-            row[r] = 0.0
+def _load_errors(eb, e, mics, nb):
+    """``eb[b, r] = e[mics[r], b]``: the error block on lanes (mic lane ``r``)."""
     for r in range(mics.shape[0]):
         src = e[mics[r]]
         for b in range(nb):
-            eb[n - nb + b, r] = src[b]
+            eb[b, r] = src[b]
 
 
 @njit(**JIT)
@@ -267,7 +261,7 @@ def _make_fd_block():
     def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
                  zi, ere, eim, etr, eti, xor, xoi, xgr, xgi, spec, work, xr, gre, gim, lamv,
                  muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g, split_g, lp_o, lp_g,
-                 grp, mics, qpos, qgrp, par, ipar):
+                 pad, grp, mics, qpos, qgrp, par, ipar):
         """One block of the frequency-domain block FXLMS (output, then update).
 
         Parameters
@@ -284,8 +278,9 @@ def _make_fd_block():
         if stamp < 0:  # never: keeps fft.py's stamp in the cache key
             return
         nb = x.shape[1]
-        no, nc = ob.shape
-        ng = eb.shape[0]
+        nc = ob.shape[1]
+        no = 2 * (wsr.shape[0] - 1)
+        ng = 2 * (esr.shape[0] - 1)
         nj = qpos.shape[0]
         nw = w.shape[1]
         ll = ipar[I_L]
@@ -294,15 +289,16 @@ def _make_fd_block():
                      split_o, True)
         _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, False)
         # output with the weights of the block's start
-        rfft_lanes(w, wsr, wsi, zr[:no // 2], zi[:no // 2], nw, lp_o[0], lp_o[1], lp_o[2],
-                   lp_o[3])
+        mo = no // 2
+        rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
+                   pad[:1])
         _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
-        irfft_lanes(osr, osi, ob, zr[:no // 2], zi[:no // 2], nc, lp_o[0], lp_o[1], lp_o[2],
-                    lp_o[3])
+        irfft_lanes(osr, osi, ob[:nb], zr[:mo], zi[:mo], nc, lp_o[0], lp_o[1], lp_o[2],
+                    lp_o[3], no - nb, pad[1:])
         for j in range(nj):
             q = qpos[j]
             for b in range(nb):
-                y[j, b] = ob[no - nb + b, q]
+                y[j, b] = ob[b, q]
         # the update
         if ipar[I_NORM] != 0:
             _power_sums(xh, xr, pe, zq, nb, ll, psum)
@@ -316,9 +312,10 @@ def _make_fd_block():
                 mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
                 lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
                 muv[k * nj + q] = mu
-        _load_errors(eb, e, mics, nb, ipar[I_BMAX])
+        _load_errors(eb, e, mics, nb)
         ne = eb.shape[1]
-        rfft_lanes(eb, esr, esi, zr, zi, ne, lp_g[0], lp_g[1], lp_g[2], lp_g[3])
+        rfft_lanes(eb[:nb], esr, esi, zr, zi, ne, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nb,
+                   pad[:1])
         nm = mics.shape[0]
         _transpose(ere, esr, nm)
         _transpose(eim, esi, nm)
@@ -329,7 +326,7 @@ def _make_fd_block():
                 _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
                                 grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
         _gradient_spectra(gsr, gsi, etr, eti, xgr, xgi, nj)
-        irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3])
+        irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
         _update(w, gb, lamv, muv, ll)
 
     return fd_block

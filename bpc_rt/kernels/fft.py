@@ -374,62 +374,107 @@ def lane_plan(n: int, dtype=np.float64) -> LanePlan:
                     np.array(offs, np.int64), np.ascontiguousarray(spl, dtype=dtype))
 
 
+@njit(**_JIT, fastmath=True, inline="always")
+def _dif4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3, t,
+          nl):
+    """One radix-2^2 decimation-in-frequency butterfly on lanes ``< nl``: points ``a``
+    (rows: real parts ``ar*``, imaginary ``ai*``) into ``b`` (may be the same rows);
+    ``t`` the pass's twiddle row ``w^k, w^2k, w^3k``."""
+    w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
+    for c in range(nl):
+        t0r = ar0[c] + ar2[c]
+        t0i = ai0[c] + ai2[c]
+        t1r = ar1[c] + ar3[c]
+        t1i = ai1[c] + ai3[c]
+        t2r = ar0[c] - ar2[c]
+        t2i = ai0[c] - ai2[c]
+        t3r = ai1[c] - ai3[c]                   # -1j (x1 - x3)
+        t3i = ar3[c] - ar1[c]
+        br0[c] = t0r + t1r
+        bi0[c] = t0i + t1i
+        ur = t0r - t1r
+        ui = t0i - t1i
+        br1[c] = ur * w2r - ui * w2i
+        bi1[c] = ur * w2i + ui * w2r
+        ur = t2r + t3r
+        ui = t2i + t3i
+        br2[c] = ur * w1r - ui * w1i
+        bi2[c] = ur * w1i + ui * w1r
+        ur = t2r - t3r
+        ui = t2i - t3i
+        br3[c] = ur * w3r - ui * w3i
+        bi3[c] = ur * w3i + ui * w3r
+
+
+@njit(**_JIT, fastmath=True, inline="always")
+def _dit4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3, t,
+          scale, nl):
+    """The transpose of :func:`_dif4` (conjugate twiddles), outputs times ``scale``."""
+    w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
+    for c in range(nl):
+        u1r = ar1[c] * w2r + ai1[c] * w2i
+        u1i = ai1[c] * w2r - ar1[c] * w2i
+        u2r = ar2[c] * w1r + ai2[c] * w1i
+        u2i = ai2[c] * w1r - ar2[c] * w1i
+        u3r = ar3[c] * w3r + ai3[c] * w3i
+        u3i = ai3[c] * w3r - ar3[c] * w3i
+        t0r = ar0[c] + u1r
+        t0i = ai0[c] + u1i
+        t1r = ar0[c] - u1r
+        t1i = ai0[c] - u1i
+        t2r = u2r + u3r
+        t2i = u2i + u3i
+        t3r = u2r - u3r
+        t3i = u2i - u3i
+        br0[c] = (t0r + t2r) * scale
+        bi0[c] = (t0i + t2i) * scale
+        br2[c] = (t0r - t2r) * scale
+        bi2[c] = (t0i - t2i) * scale
+        br1[c] = (t1r - t3i) * scale           # t1 + 1j t3
+        bi1[c] = (t1i + t3r) * scale
+        br3[c] = (t1r + t3i) * scale           # t1 - 1j t3
+        bi3[c] = (t1i - t3r) * scale
+
+
 @njit(**_JIT, fastmath=True)
-def _dif_lanes(zr, zi, nl, tw4, offs):
-    """Forward complex FFT along axis 0 of ``zr + 1j zi`` ((m, >= nl)), lanes ``< nl``;
-    natural order in, bit-reversed out (no scaling)."""
+def _radix2_lanes(zr, zi, nl):
+    """The last (first) radix-2 stage of span 1, no twiddles."""
+    for s in range(0, zr.shape[0], 2):
+        r0, r1, i0, i1 = zr[s], zr[s + 1], zi[s], zi[s + 1]
+        for c in range(nl):
+            ar = r0[c]
+            ai = i0[c]
+            r0[c] = ar + r1[c]
+            i0[c] = ai + i1[c]
+            r1[c] = ar - r1[c]
+            i1[c] = ai - i1[c]
+
+
+@njit(**_JIT, fastmath=True)
+def _dif_lanes(zr, zi, nl, tw4, offs, p0):
+    """Forward complex FFT along axis 0 of ``zr + 1j zi`` ((m, >= nl)), lanes ``< nl``,
+    from radix-2^2 pass ``p0`` on; natural order in, bit-reversed out (no scaling)."""
     m = zr.shape[0]
-    h = m // 2
-    p = 0
+    h = (m // 2) >> (2 * p0)
+    p = p0
     while h >= 2:
         q = h // 2
         o = offs[p]
         for s in range(0, m, 2 * h):
             for k in range(q):
-                t = tw4[o + k]
-                w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
-                r0, r1, r2, r3 = zr[s + k], zr[s + k + q], zr[s + k + h], zr[s + k + h + q]
-                i0, i1, i2, i3 = zi[s + k], zi[s + k + q], zi[s + k + h], zi[s + k + h + q]
-                for c in range(nl):
-                    t0r = r0[c] + r2[c]
-                    t0i = i0[c] + i2[c]
-                    t1r = r1[c] + r3[c]
-                    t1i = i1[c] + i3[c]
-                    t2r = r0[c] - r2[c]
-                    t2i = i0[c] - i2[c]
-                    t3r = i1[c] - i3[c]             # -1j (x1 - x3)
-                    t3i = r3[c] - r1[c]
-                    r0[c] = t0r + t1r
-                    i0[c] = t0i + t1i
-                    ar = t0r - t1r
-                    ai = t0i - t1i
-                    r1[c] = ar * w2r - ai * w2i
-                    i1[c] = ar * w2i + ai * w2r
-                    ar = t2r + t3r
-                    ai = t2i + t3i
-                    r2[c] = ar * w1r - ai * w1i
-                    i2[c] = ar * w1i + ai * w1r
-                    ar = t2r - t3r
-                    ai = t2i - t3i
-                    r3[c] = ar * w3r - ai * w3i
-                    i3[c] = ar * w3i + ai * w3r
+                a, b, c, d = s + k, s + k + q, s + k + h, s + k + h + q
+                _dif4(zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d],
+                      zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d], tw4[o + k], nl)
         h //= 4
         p += 1
     if h == 1:
-        for s in range(0, m, 2):
-            r0, r1, i0, i1 = zr[s], zr[s + 1], zi[s], zi[s + 1]
-            for c in range(nl):
-                ar = r0[c]
-                ai = i0[c]
-                r0[c] = ar + r1[c]
-                i0[c] = ai + i1[c]
-                r1[c] = ar - r1[c]
-                i1[c] = ai - i1[c]
+        _radix2_lanes(zr, zi, nl)
 
 
 @njit(**_JIT, fastmath=True)
-def _dit_lanes(zr, zi, nl, tw4, offs):
-    """Inverse complex FFT along axis 0 (no scaling), the transpose of :func:`_dif_lanes`:
+def _dit_lanes(zr, zi, nl, tw4, offs, p1):
+    """Inverse complex FFT along axis 0 (no scaling) down to radix-2^2 pass ``p1``
+    (passes ``< p1`` left to the caller), the transpose of :func:`_dif_lanes`:
     bit-reversed order in, natural out."""
     m = zr.shape[0]
     n_pass = 0
@@ -438,74 +483,68 @@ def _dit_lanes(zr, zi, nl, tw4, offs):
         n_pass += 1
         h //= 4
     if h == 1:
-        for s in range(0, m, 2):
-            r0, r1, i0, i1 = zr[s], zr[s + 1], zi[s], zi[s + 1]
-            for c in range(nl):
-                ar = r0[c]
-                ai = i0[c]
-                r0[c] = ar + r1[c]
-                i0[c] = ai + i1[c]
-                r1[c] = ar - r1[c]
-                i1[c] = ai - i1[c]
-    for p in range(n_pass - 1, -1, -1):
+        _radix2_lanes(zr, zi, nl)
+    for p in range(n_pass - 1, p1 - 1, -1):
         h = (m // 2) >> (2 * p)
         q = h // 2
         o = offs[p]
         for s in range(0, m, 2 * h):
             for k in range(q):
-                t = tw4[o + k]
-                w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
-                r0, r1, r2, r3 = zr[s + k], zr[s + k + q], zr[s + k + h], zr[s + k + h + q]
-                i0, i1, i2, i3 = zi[s + k], zi[s + k + q], zi[s + k + h], zi[s + k + h + q]
-                for c in range(nl):
-                    u1r = r1[c] * w2r + i1[c] * w2i         # conj twiddles
-                    u1i = i1[c] * w2r - r1[c] * w2i
-                    u2r = r2[c] * w1r + i2[c] * w1i
-                    u2i = i2[c] * w1r - r2[c] * w1i
-                    u3r = r3[c] * w3r + i3[c] * w3i
-                    u3i = i3[c] * w3r - r3[c] * w3i
-                    t0r = r0[c] + u1r
-                    t0i = i0[c] + u1i
-                    t1r = r0[c] - u1r
-                    t1i = i0[c] - u1i
-                    t2r = u2r + u3r
-                    t2i = u2i + u3i
-                    t3r = u2r - u3r
-                    t3i = u2i - u3i
-                    r0[c] = t0r + t2r
-                    i0[c] = t0i + t2i
-                    r2[c] = t0r - t2r
-                    i2[c] = t0i - t2i
-                    r1[c] = t1r - t3i                   # t1 + 1j t3
-                    i1[c] = t1i + t3r
-                    r3[c] = t1r + t3i                   # t1 - 1j t3
-                    i3[c] = t1i - t3r
+                a, b, c, d = s + k, s + k + q, s + k + h, s + k + h + q
+                _dit4(zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d],
+                      zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d], tw4[o + k],
+                      1.0, nl)
 
 
 @njit(**_JIT, fastmath=True)
-def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl):
-    """Real forward FFT along axis 0 of lanes ``< nl``: ``outr + 1j outi = rfft(x, axis=0)``.
+def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
+    """Real forward FFT along axis 0 of lanes ``< nl``: ``outr + 1j outi = rfft(u, axis=0)``
+    where the length-``n`` input ``u`` is zero but for rows ``t0 .. t0 + len(x)`` (= ``x``).
 
     Parameters
     ----------
-    x : (n, >= nl) float ndarray
-        Input, not modified.
+    x : (nx, >= nl) float ndarray
+        The input's rows ``t0 .. t0 + nx`` (``0 <= t0``, ``t0 + nx <= n``), not modified.
     outr, outi : (n // 2 + 1, >= nl) float ndarray
         Written (lanes ``< nl``).
     zr, zi : (n // 2, >= nl) float ndarray
-        Scratch.
+        Scratch; their length sets ``n``.
     nl : int
         Lanes to transform.
     rev, tw4, offs, spl : ndarray
         ``lane_plan(n).tables``.
+    t0 : int
+        The first row of ``x`` in the input.
+    pad : (1, >= nl) float ndarray
+        Zeros (read for the input's zero rows).
     """
     m = zr.shape[0]
-    for k in range(m):
-        a, b, ur, ui = x[2 * k], x[2 * k + 1], zr[k], zi[k]
-        for c in range(nl):
-            ur[c] = a[c]
-            ui[c] = b[c]
-    _dif_lanes(zr, zi, nl, tw4, offs)
+    t1 = t0 + x.shape[0]
+    zero = pad[0]
+    if m < 4:
+        for k in range(m):
+            ra = x[2 * k - t0] if t0 <= 2 * k < t1 else zero
+            ia = x[2 * k + 1 - t0] if t0 <= 2 * k + 1 < t1 else zero
+            ur, ui = zr[k], zi[k]
+            for c in range(nl):
+                ur[c] = ra[c]
+                ui[c] = ia[c]
+        _dif_lanes(zr, zi, nl, tw4, offs, 0)
+    else:
+        # the first pass reads the input itself (even samples real, odd imaginary)
+        q = m // 4
+        for k in range(q):
+            a, b, c, d = k, k + q, k + 2 * q, k + 3 * q
+            _dif4(x[2 * a - t0] if t0 <= 2 * a < t1 else zero,
+                  x[2 * b - t0] if t0 <= 2 * b < t1 else zero,
+                  x[2 * c - t0] if t0 <= 2 * c < t1 else zero,
+                  x[2 * d - t0] if t0 <= 2 * d < t1 else zero,
+                  x[2 * a + 1 - t0] if t0 <= 2 * a + 1 < t1 else zero,
+                  x[2 * b + 1 - t0] if t0 <= 2 * b + 1 < t1 else zero,
+                  x[2 * c + 1 - t0] if t0 <= 2 * c + 1 < t1 else zero,
+                  x[2 * d + 1 - t0] if t0 <= 2 * d + 1 < t1 else zero,
+                  zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d], tw4[offs[0] + k], nl)
+        _dif_lanes(zr, zi, nl, tw4, offs, 1)
     r0, i0 = zr[0], zi[0]
     for c in range(nl):
         outr[0, c] = r0[c] + i0[c]
@@ -531,23 +570,29 @@ def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl):
 
 
 @njit(**_JIT, fastmath=True)
-def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl):
-    """Real inverse FFT along axis 0 of lanes ``< nl``: ``out = irfft(specr + 1j speci, n,
-    axis=0)`` (the imaginary parts of the first and last bins ignored).
+def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
+    """Real inverse FFT along axis 0 of lanes ``< nl``: rows ``t0 .. t0 + len(out)`` of
+    ``irfft(specr + 1j speci, n, axis=0)`` (the imaginary parts of the first and last
+    bins ignored).
 
     Parameters
     ----------
     specr, speci : (n // 2 + 1, >= nl) float ndarray
         Spectrum, not modified.
-    out : (n, >= nl) float ndarray
-        Written (lanes ``< nl``).
+    out : (no, >= nl) float ndarray
+        Written (lanes ``< nl``): the output's rows ``t0 .. t0 + no``.
     zr, zi : (n // 2, >= nl) float ndarray
-        Scratch.
+        Scratch; their length sets ``n``.
     nl : int
     rev, tw4, offs, spl : ndarray
         ``lane_plan(n).tables``.
+    t0 : int
+    pad : (1, >= nl) float ndarray
+        Scratch (written for the output rows not wanted).
     """
     m = zr.shape[0]
+    t1 = t0 + out.shape[0]
+    junk = pad[0]
     for k in range(m):
         sr = spl[k, 0]
         si = -spl[k, 1]                     # conj(split[k])
@@ -567,10 +612,30 @@ def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl):
             oi = dr * si + di * sr
             ur[c] = er - oi                 # even + 1j odd
             ui[c] = ei + orr
-    _dit_lanes(zr, zi, nl, tw4, offs)
     scale = 1.0 / m
-    for k in range(m):
-        a, b, ur, ui = out[2 * k], out[2 * k + 1], zr[k], zi[k]
-        for c in range(nl):
-            a[c] = ur[c] * scale
-            b[c] = ui[c] * scale
+    if m < 4:
+        _dit_lanes(zr, zi, nl, tw4, offs, 0)
+        for k in range(m):
+            for r, src in ((2 * k, zr[k]), (2 * k + 1, zi[k])):
+                if t0 <= r < t1:
+                    dst = out[r - t0]
+                    for c in range(nl):
+                        dst[c] = src[c] * scale
+    else:
+        _dit_lanes(zr, zi, nl, tw4, offs, 1)
+        # the last pass writes the output itself (even samples real, odd imaginary)
+        q = m // 4
+        for k in range(q):
+            a, b, c, d = k, k + q, k + 2 * q, k + 3 * q
+            if 2 * d + 1 < t0 or 2 * a >= t1:
+                continue
+            _dit4(zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d],
+                  out[2 * a - t0] if t0 <= 2 * a < t1 else junk,
+                  out[2 * b - t0] if t0 <= 2 * b < t1 else junk,
+                  out[2 * c - t0] if t0 <= 2 * c < t1 else junk,
+                  out[2 * d - t0] if t0 <= 2 * d < t1 else junk,
+                  out[2 * a + 1 - t0] if t0 <= 2 * a + 1 < t1 else junk,
+                  out[2 * b + 1 - t0] if t0 <= 2 * b + 1 < t1 else junk,
+                  out[2 * c + 1 - t0] if t0 <= 2 * c + 1 < t1 else junk,
+                  out[2 * d + 1 - t0] if t0 <= 2 * d + 1 < t1 else junk,
+                  tw4[offs[0] + k], scale, nl)
