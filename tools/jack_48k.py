@@ -3,7 +3,8 @@
 
     python tools/jack_48k.py [--seconds 60] [--fs 48000] [--block 256]
         [--path-taps 256] [--filter-taps 256] [--variant fd-block]
-        [--signal tone|noise] [--no-normalized] [--controller-only]
+        [--signal tone|noise] [--no-normalized] [--dtype float64|float32]
+        [--controller-only]
         [--out DIR] [--json FILE]
 
 What it does, all for real: starts ``jackd -d dummy`` (a unique server name,
@@ -86,6 +87,7 @@ def make_config(args) -> tuple[dict, int]:
     ctl = data["control"]
     ctl.update({"path_taps": args.path_taps, "filter_taps": args.filter_taps,
                 "variant": args.variant, "normalized": not args.no_normalized,
+                "dtype": args.dtype,
                 "duration_s": float(args.seconds), "off_s": 3.0, "measure_s": 10.0,
                 "parallel": False})
     if args.step is not None:
@@ -106,6 +108,8 @@ def main(argv=None) -> int:
     ap.add_argument("--signal", default="tone", choices=["tone", "noise"])
     ap.add_argument("--step", type=float, default=None, help="control.step (default: config)")
     ap.add_argument("--no-normalized", action="store_true")
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"],
+                    help="control.dtype (the fd-block kernel computes in it)")
     ap.add_argument("--controller-only", action="store_true",
                     help="stop the plant before control (forced when I cannot hold the loop)")
     ap.add_argument("--identify-s", type=float, default=6.0, help="identification noise, s")
@@ -127,7 +131,8 @@ def main(argv=None) -> int:
     cfg_id.write_text(yaml.safe_dump(ident_data, sort_keys=False))
     print(f"set-up: fs {args.fs} Hz, block {args.block} ({1e3 * args.block / args.fs:.3f} ms), "
           f"30 x 30 in two groups, I = {args.path_taps}, L = {args.filter_taps}, "
-          f"{args.variant}{'' if not args.no_normalized else ' (not normalised)'}, "
+          f"{args.variant}{'' if not args.no_normalized else ' (not normalised)'} "
+          f"{args.dtype}, "
           f"{args.signal}; files in {out}", flush=True)
     if cut:
         print(f"note: the loop's main peaks come up to {peak} samples late (2 blocks through "
@@ -244,7 +249,7 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
     fig = {
         "fs": args.fs, "block": args.block, "path_taps": args.path_taps,
         "filter_taps": args.filter_taps, "variant": args.variant, "signal": args.signal,
-        "normalized": not args.no_normalized, "controller_only": alone,
+        "normalized": not args.no_normalized, "dtype": args.dtype, "controller_only": alone,
         "model_cut_by_samples": 2 * args.block if cut else 0, "loop_peak_samples": peak,
         "seconds": rep["duration_s"], "exit": run.returncode,
         "outcome": None if alone else rep["outcome"],
