@@ -10,8 +10,9 @@ is what a 48 kHz set-up with blocks of hundreds of samples needs.
 Supported: any sizes, groups, ``n_refs``, and block lengths up to
 ``max_block`` (each call may have its own length, as for the other variants).
 Refused with a :class:`ConfigError`: ``parallel=True`` (the kernel runs on the
-calling thread only). The arithmetic is float64 whatever ``dtype`` is (it sets
-the dtype of the blocks the controller takes and gives).
+calling thread only). The arithmetic is in ``dtype`` (float64, or float32 at
+about half the memory traffic), but for the reference's history and the
+normalisation, which are float64.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
 
     A real transform of size N counted as ``1.25 N log2 N`` multiply-adds; the
     filtered error ``2 P (N_g/2 + 1)`` (complex, as real pairs); the
-    normalisation ``G I (B + L + I)``.
+    normalisation ``K (I (B + L + 3 I) + G I^2 / 2)``.
 
     Parameters
     ----------
@@ -67,7 +68,8 @@ def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
     macs = (K + n_mics + J * K) * fft(ng) + (K + J * K + J) * fft(no)
     macs += 2 * pairs * (ng // 2 + 1) + 2 * J * K * (ng // 2 + 1 + no // 2 + 1)
     if normalized:
-        macs += len(groups) * n_path * (max_block + n_taps + n_path)
+        macs += K * (n_path * (max_block + n_taps + 3 * n_path)
+                     + len(groups) * n_path ** 2 / 2)
     return float(macs)
 
 

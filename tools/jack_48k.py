@@ -33,6 +33,11 @@ controller alone in the graph (``--controller-only``: the plant is stopped,
 the error inputs are the server's silent capture ports). The controller's
 work per block does not depend on what its signals hold, so its xruns and
 callback times are the check's; there is no attenuation to report.
+
+Measured (``python tools/jack_48k.py --seconds 60``, this 2-core machine shared
+with two other jobs, load average 2.1-2.5): 0 xruns; callback p50 0.82 ms, p99
+1.23, p99.9 1.85, max 3.02 ms (p99.9 / half period 0.69); with ``--dtype
+float32``: p50 0.64, p99 1.07, p99.9 1.61, max 2.79 ms (0.61).
 """
 
 from __future__ import annotations

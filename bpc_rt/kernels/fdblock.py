@@ -22,20 +22,30 @@ power-of-two sizes (:mod:`bpc_rt.kernels.fft`):
   constraint is exact: the first ``L`` lags of the inverse transform are kept,
   the rest discarded. No filtered reference is formed at all.
 * Normalisation, without the filtered reference either:
-  ``sum_b P_g(n0+b) = sum_tau sum_u x(T-u) x(T-u-tau) F_g,tau(u)`` (``T`` the
-  block's last sample), a banded quadratic form in the reference whose weights
-  ``F`` follow from the group's model alone: with ``D_tau(i) = sum_{(m,j) in g}
-  G[m,j,i] G[m,j,i+tau]`` and ``E_tau = (2 - [tau = 0]) D_tau * box_L``,
-  ``F_tau = E_tau * box_B``, kept as the running sums ``pe`` of ``E_tau`` so that
-  any block length ``B <= Bmax`` reads ``F_tau(u) = pe(u) - pe(u - B)``. Cost
-  per block and reference about ``G I (Bmax + L + I)`` multiply-adds, against
-  ``M_g J_g`` transforms for the filtered reference itself.
+  ``sum_b P_g(n0+b) = sum_tau sum_i D'_g[i, tau] Z_tau(i)`` with ``D'_g[i, tau] =
+  (2 - [tau = 0]) sum_{(m,j) in g} G[m,j,i] G[m,j,i+tau]`` (from the model alone)
+  and ``Z_tau(i) = sum_{b<B} sum_{l<L} x(T-i-b-l) x(T-i-b-l-tau)`` (``T`` the
+  block's last sample), a banded quadratic form in the reference. ``Z`` comes
+  from sliding sums over ``i``, all lags at once (vectors over ``tau``), for any
+  block length ``B <= Bmax``. Cost per block and reference about ``I (B + L + 3 I)
+  + G I^2 / 2`` multiply-adds, reading ``D'`` (G, I, I), against ``M_g J_g``
+  transforms for the filtered reference itself.
 
-Cost per block: ``K + M_g`` forward transforms of size ``N_g`` (reference,
-errors), ``J K`` inverse ones (gradients); ``K + J K`` forward and ``J`` inverse
-of size ``N_o`` (output); ``sum_g M_g J_g (N_g/2 + 1)`` complex multiply-adds
-(the filtered errors). Everything is float64 inside, whatever the dtype of the
-blocks.
+Layout: every stage runs over all its channels at once, the channels ("lanes")
+innermost and contiguous, padded to whole vectors (:func:`fft.rfft_lanes`):
+the weights' and the gradients' lanes are ``c = k J + q``, the outputs' ``q``,
+``q`` a source's position in the groups' order (``qpos``), the errors' ``r``, a
+mic's position (``mics``). The filtered error alone runs with the bins innermost
+(long vector loops over the model spectra, which are the largest array read per
+block), on the error spectra transposed once.
+
+Cost per block: ``K`` forward transforms of size ``N_g`` and ``N_o``
+(reference, one at a time), and, batched over lanes: ``M_g`` forward of size
+``N_g`` (errors), ``J K`` inverse of size ``N_g`` (gradients), ``J K`` forward
+and ``J`` inverse of size ``N_o`` (output); ``sum_g M_g J_g (N_g/2 + 1)``
+complex multiply-adds (the filtered errors). The arithmetic is in the
+controller's dtype (float64 or float32), but for the reference's history and
+spectra and the normalisation, which are float64.
 
 Only :data:`fd_block` calls the FFTs: it is a closure over the source stamp of
 ``fft.py`` (numba's cache checks only a function's own file; see
@@ -44,18 +54,26 @@ file's jitted code. Compiled without numba's runtime: nothing can allocate.
 
 State (set up by :class:`bpc_rt.fd_controller.FdBlockController`; ``nbg =
 N_g/2 + 1``, ``nbo = N_o/2 + 1``, ``P`` the number of (mic, source) pairs in
-groups, ``Mg`` the number of mics in groups)
+groups, ``Mg`` the number of mics in groups, ``C``, ``Jc``, ``Mc`` the lanes
+of ``K J``, ``J``, ``Mg`` rounded up to 8; ``ft`` the controller's dtype)
 ----------------------------------------------------------------------------
-``xh`` (K, N_g) reference history, newest sample last; ``w`` (J, K, L)
-weights; ``gre``, ``gim`` (P, nbg) the model spectra's real and imaginary
-parts, pair ``p = pair0[g] + jl * n_mic + ml``; ``ere``, ``eim`` (Mg, nbg) the
-errors', ``etr``, ``eti`` (nbg,) the filtered error's; ``xg`` (K, nbg), ``xo``
-(K, nbo), ``so`` (nbo,), ``sg`` (nbg,) complex scratch; ``bo`` (N_o,), ``bg``
-(N_g,), ``xr`` (N_g,) float scratch; ``wko`` (N_o/2,), ``wkg`` (N_g/2,)
-complex FFT work; the two plans' tables; ``pe`` (G, I, 2 Bmax + L + I - 2);
-``psum`` (G,) float; ``grp`` (G, 5) int64: ``src_off, n_src, mic_off, n_mic,
-pair0``; ``srcs``, ``mics`` global indices; ``par`` (3,) float64 ``alpha,
-beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
+``xh`` (K, N_g) float64 reference history, newest sample last; ``w3`` (L, 1, C)
+the weights (``w`` its (L, C) view); ``wsr, wsi`` (nbo, C), ``osr, osi`` (nbo,
+Jc), ``esr, esi`` (nbg, Mc), ``gsr, gsi`` (nbg, C) spectra (weights, outputs,
+errors, gradients), real and imaginary planes; ``ob`` (Bmax, Jc), ``eb``
+(Bmax, Mc), ``gb`` (L, C) time rows (output, errors, gradients); ``zr, zi``
+(N_g/2, max lanes) FFT scratch; ``ere, eim`` (Mg, nbg) the error spectra and
+``etr, eti`` (J, nbg) the filtered errors', bins innermost; ``xor, xoi`` (nbo,
+K), ``xgr, xgi`` (K, nbg) the reference's spectra; ``spec``, ``work`` complex
+scratch of the reference's transform, ``xr`` (N_g + Bmax + L + 2 I,) float64
+scratch; ``gre, gim`` (P, nbg) the model spectra, pair ``p = pair0[g] + jl *
+n_mic + ml``; ``lamv, muv`` (C,) per-lane leak and step; ``pe`` = ``D'`` (G, I,
+I) float64, ``zq`` (3, I) float64 scratch; ``psum`` (G,) float64; the two
+plans' tables (scalar ``rfft_plan``, then the ``lane_plan`` tables as tuples);
+``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int64: ``src_off, n_src,
+mic_off, n_mic, pair0``; ``mics`` global mic indices; ``qpos`` (J,), ``qgrp``
+(J,) int64: each source's lane, each lane's group; ``par`` (3,) float64
+``alpha, beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
 """
 
 import hashlib

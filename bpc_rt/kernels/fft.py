@@ -10,7 +10,10 @@ arrays the caller owns. This module gives them:
 * :func:`rfft` / :func:`irfft` (``@njit``): forward and inverse real
   transforms with numpy's conventions (``irfft(rfft(x)) == x``, no scaling on
   the forward transform, ``1/n`` on the inverse), writing into ``out`` and
-  using a caller-owned ``work`` array.
+  using a caller-owned ``work`` array;
+* :func:`lane_plan` / :func:`rfft_lanes` / :func:`irfft_lanes`: the same
+  transforms on many channels at once, the channels innermost (the fd-block
+  kernel), from and to a part of the rows (the rest of the input zero).
 
 Method: a length-``n`` real transform is one complex transform of length
 ``m = n/2`` on the packed sequence ``z[k] = x[2k] + 1j x[2k+1]``, followed by
