@@ -77,6 +77,14 @@ def test_weights_round_trip_and_refusals():
     np.testing.assert_array_equal(ctl.weights, w)
     with pytest.raises(ConfigError, match="expected shape"):
         ctl.set_weights(np.zeros((2, 1, 5)))
+    # sources permuted by the groups, two references: the kernel's lanes map back
+    g = np.random.default_rng(1).standard_normal((3, 5, 4))
+    ctl = FxlmsController(g, n_taps=6, step=0.1, leakage=0.0, variant="fd-block", n_refs=2,
+                          groups=[([2], [3, 0]), ([0, 1], [4, 1, 2])], max_block=8)
+    w = np.arange(60.0).reshape(5, 2, 6)
+    ctl.set_weights(w)
+    np.testing.assert_array_equal(ctl.weights, w)
+    assert ctl.weight_state[:, 0, :10].tolist() != w.reshape(10, 6).T.tolist()
     with pytest.raises(ConfigError, match="fd-block variant runs on one thread"):
         FxlmsController(g, n_taps=4, step=0.1, leakage=0.0, variant="fd-block", parallel=True)
     with pytest.raises(ConfigError, match="variant: expected"):
