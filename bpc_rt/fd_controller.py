@@ -127,8 +127,9 @@ class FdBlockController(FxlmsController):
         no, ng = fd_sizes(I, L, B)
         self.fft_sizes = (no, ng)
         po, pg = rfft_plan(no), rfft_plan(ng)
-        lo, lg = lane_plan(no, ft), lane_plan(ng, ft)
-        nbo, nbg = no // 2 + 1, ng // 2 + 1
+        nf = _pow2(B + I - 1)                            # the filtered errors' FFT
+        lo, lf, lg = lane_plan(no, ft), lane_plan(nf, ft), lane_plan(ng, ft)
+        nbo, nbf, nbg = no // 2 + 1, nf // 2 + 1, ng // 2 + 1
         grp, srcs, mics, pairs = [], [], [], []
         for mg, sg in self.groups:
             grp.append([len(srcs), len(sg), len(mics), len(mg), len(pairs)])
@@ -140,10 +141,10 @@ class FdBlockController(FxlmsController):
         qpos = np.empty(J, np.int64)
         qpos[srcs] = np.arange(J)
         qgrp = np.concatenate([np.full(len(sg), g) for g, (_, sg) in enumerate(self.groups)])
-        buf = np.zeros((len(pairs), ng))
+        buf = np.zeros((len(pairs), nf))
         for p, (m, j) in enumerate(pairs):
             buf[p, :I] = self._g64[m, j]
-        gf = np.fft.rfft(buf, axis=1)                    # (P, nbg)
+        gf = np.fft.rfft(buf, axis=1)                    # (P, nbf)
         nw, nc, ne = _lanes(K * J), _lanes(J), _lanes(len(mics))
         z = lambda *shape: np.zeros(shape, ft)           # noqa: E731
         w3 = z(L, 1, nw)
@@ -151,13 +152,14 @@ class FdBlockController(FxlmsController):
             "xh": np.zeros((K, ng)),
             "w": w3, "wl": w3[:, 0, :],
             "wsr": z(nbo, nw), "wsi": z(nbo, nw), "osr": z(nbo, nc), "osi": z(nbo, nc),
-            "ob": z(B, nc), "eb": z(B, ne), "esr": z(nbg, ne), "esi": z(nbg, ne),
+            "ob": z(B, nc), "eb": z(B, ne), "esr": z(nbf, ne), "esi": z(nbf, ne),
             "gsr": z(nbg, nw), "gsi": z(nbg, nw), "gb": z(L, nw),
             "pad": z(2, max(nw, nc, ne)),
             "zr": z(ng // 2, max(nw, nc, ne)), "zi": z(ng // 2, max(nw, nc, ne)),
-            "ere": z(len(mics), nbg), "eim": z(len(mics), nbg),
-            "etr": z(J, nbg), "eti": z(J, nbg),
-            "xor": z(nbo, K), "xoi": z(nbo, K), "xgr": z(K, nbg), "xgi": z(K, nbg),
+            "ere": z(len(mics), nbf), "eim": z(len(mics), nbf),
+            "etr": z(J, nbf), "eti": z(J, nbf), "tsr": z(nbf, nc), "tsi": z(nbf, nc),
+            "et": z(B + I - 1, nc), "ftr": z(nbg, nc), "fti": z(nbg, nc),
+            "xor": z(nbo, K), "xoi": z(nbo, K), "xgr": z(nbg, K), "xgi": z(nbg, K),
             "spec": pg.spectrum(), "work": pg.work(), "xr": np.zeros(ng + B + L + 2 * I),
             "gre": np.ascontiguousarray(gf.real, dtype=ft),
             "gim": np.ascontiguousarray(gf.imag, dtype=ft),
@@ -175,10 +177,11 @@ class FdBlockController(FxlmsController):
         self._par = np.array([self.step, self.leakage, self.eps])
         self._ipar = np.array([L, int(self.normalized), I, B], np.int64)
         names = ("xh", "w", "wl", "wsr", "wsi", "osr", "osi", "ob", "eb", "esr", "esi", "gsr",
-                 "gsi", "gb", "zr", "zi", "ere", "eim", "etr", "eti", "xor", "xoi", "xgr", "xgi",
-                 "spec", "work", "xr", "gre", "gim", "lamv", "muv", "pe", "zq", "psum")
+                 "gsi", "gb", "zr", "zi", "ere", "eim", "etr", "eti", "tsr", "tsi", "et", "ftr",
+                 "fti", "xor", "xoi", "xgr", "xgi", "spec", "work", "xr", "gre", "gim", "lamv",
+                 "muv", "pe", "zq", "psum")
         self._args = tuple(a[k] for k in names) + (
-            po.rev, po.tw, po.split, pg.rev, pg.tw, pg.split, lo.tables, lg.tables,
+            po.rev, po.tw, po.split, pg.rev, pg.tw, pg.split, lo.tables, lf.tables, lg.tables,
             a["pad"], self._grp, self._mics, qpos, self._qgrp, self._par, self._ipar)
         dt = self.dtype
         self._stage_x = np.zeros(K * B, dt)

@@ -246,20 +246,28 @@ def _filtered_error(etr, eti, gre, gim, p0, ere, eim, m0, nm):
 
 
 @njit(**JIT)
-def _gradient_spectra(gsr, gsi, etr, eti, xsr, xsi, nj):
-    """``Grad[f, k nj + q] = E~[q, f] conj(X[k, f])``: the gradients' spectra on lanes
-    (``E~`` and ``X`` with bins innermost; eight bins a tile)."""
-    kk, nf = xsr.shape
+def _to_lanes(dst, src, n):
+    """``dst[f, r] = src[r, f]`` for rows ``r < n`` of ``src`` (eight bins a tile)."""
+    nf = dst.shape[0]
     for f0 in range(0, nf, 8):
         f1 = min(f0 + 8, nf)
+        for r in range(n):
+            row = src[r]
+            for f in range(f0, f1):
+                dst[f, r] = row[f]
+
+
+@njit(**JIT)
+def _gradient_spectra(gsr, gsi, ftr, fti, xsr, xsi, nj):
+    """``Grad[f, k nj + q] = E~[f, q] conj(X[f, k])``: the gradients' spectra, lanes."""
+    kk = xsr.shape[1]
+    for f in range(gsr.shape[0]):
+        ar, ai, outr, outi = ftr[f], fti[f], gsr[f], gsi[f]
         for k in range(kk):
-            xr, xi = xsr[k, f0:f1], xsi[k, f0:f1]
+            xr, xi = xsr[f, k], xsi[f, k]
             for q in range(nj):
-                tr, ti = etr[q, f0:f1], eti[q, f0:f1]
-                c = k * nj + q
-                for f in range(f1 - f0):
-                    gsr[f0 + f, c] = tr[f] * xr[f] + ti[f] * xi[f]
-                    gsi[f0 + f, c] = ti[f] * xr[f] - tr[f] * xi[f]
+                outr[k * nj + q] = ar[q] * xr + ai[q] * xi
+                outi[k * nj + q] = ai[q] * xr - ar[q] * xi
 
 
 @njit(**JIT)
@@ -277,9 +285,9 @@ def _make_fd_block():
 
     @njit(**JIT)
     def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
-                 zi, ere, eim, etr, eti, xor, xoi, xgr, xgi, spec, work, xr, gre, gim, lamv,
-                 muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g, split_g, lp_o, lp_g,
-                 pad, grp, mics, qpos, qgrp, par, ipar):
+                 zi, ere, eim, etr, eti, tsr, tsi, et, ftr, fti, xor, xoi, xgr, xgi, spec, work,
+                 xr, gre, gim, lamv, muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g,
+                 split_g, lp_o, lp_f, lp_g, pad, grp, mics, qpos, qgrp, par, ipar):
         """One block of the frequency-domain block FXLMS (output, then update).
 
         Parameters
@@ -298,14 +306,14 @@ def _make_fd_block():
         nb = x.shape[1]
         nc = ob.shape[1]
         no = 2 * (wsr.shape[0] - 1)
-        ng = 2 * (esr.shape[0] - 1)
+        ng = 2 * (gsr.shape[0] - 1)
         nj = qpos.shape[0]
         nw = w.shape[1]
         ll = ipar[I_L]
         _shift_append(xh, x, nb)
         _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
                      split_o, True)
-        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, False)
+        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, True)
         # output with the weights of the block's start
         mo = no // 2
         rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
@@ -331,9 +339,13 @@ def _make_fd_block():
                 lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
                 muv[k * nj + q] = mu
         _load_errors(eb, e, mics, nb)
+        # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
         ne = eb.shape[1]
-        rfft_lanes(eb[:nb], esr, esi, zr, zi, ne, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nb,
-                   pad[:1])
+        nf = 2 * (esr.shape[0] - 1)
+        mf = nf // 2
+        ni = ipar[I_I]
+        rfft_lanes(eb[:nb], esr, esi, zr[:mf], zi[:mf], ne, lp_f[0], lp_f[1], lp_f[2],
+                   lp_f[3], nf - nb, pad[:1])
         nm = mics.shape[0]
         _transpose(ere, esr, nm)
         _transpose(eim, esi, nm)
@@ -343,7 +355,15 @@ def _make_fd_block():
             for jl in range(ns):
                 _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
                                 grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
-        _gradient_spectra(gsr, gsi, etr, eti, xgr, xgi, nj)
+        _to_lanes(tsr, etr, nj)
+        _to_lanes(tsi, eti, nj)
+        # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
+        nt = nb + ni - 1
+        irfft_lanes(tsr, tsi, et[:nt], zr[:mf], zi[:mf], nc, lp_f[0], lp_f[1], lp_f[2],
+                    lp_f[3], nf - nt, pad[1:])
+        rfft_lanes(et[:nt], ftr, fti, zr, zi, nc, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nt,
+                   pad[:1])
+        _gradient_spectra(gsr, gsi, ftr, fti, xgr, xgi, nj)
         irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
         _update(w, gb, lamv, muv, ll)
 
