@@ -51,7 +51,7 @@ def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
     """Rough multiply-adds of one fd-block block (for the pre-run real-time estimate).
 
     A real transform of size N counted as ``1.25 N log2 N`` multiply-adds; the
-    filtered error ``2 P (N_g/2 + 1)`` (complex, as real pairs); the
+    filtered error ``2 P (N_f/2 + 1)`` (complex, as real pairs); the
     normalisation ``K (I (B + L + 3 I) + G I^2 / 2)``.
 
     Parameters
@@ -65,8 +65,9 @@ def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
     n_mics = sum(len(m) for m, _ in groups)
     pairs = sum(len(m) * len(s) for m, s in groups)
     fft = lambda n: 1.25 * n * np.log2(n)       # noqa: E731
-    macs = (K + n_mics + J * K) * fft(ng) + (K + J * K + J) * fft(no)
-    macs += 2 * pairs * (ng // 2 + 1) + 2 * J * K * (ng // 2 + 1 + no // 2 + 1)
+    nf = _pow2(max_block + n_path - 1)
+    macs = (K + J + J * K) * fft(ng) + (n_mics + J) * fft(nf) + (K + J * K + J) * fft(no)
+    macs += 2 * pairs * (nf // 2 + 1) + 2 * J * K * (ng // 2 + 1 + no // 2 + 1)
     if normalized:
         macs += K * (n_path * (max_block + n_taps + 3 * n_path)
                      + len(groups) * n_path ** 2 / 2)

@@ -8,7 +8,7 @@ The algorithm is the time-domain ``block`` variant of :mod:`bpc_rt.kernels.fxlms
     W          <- (1 - mu B beta') W - mu grad
     mu          = alpha, or alpha / (eps + mean_b P_g(n0+b))
 
-computed to float rounding (not approximated) with real FFTs of two
+computed to float rounding (not approximated) with real FFTs of three
 power-of-two sizes (:mod:`bpc_rt.kernels.fft`):
 
 * Output, overlap-save: ``N_o >= Bmax + L - 1``; the spectrum of the last
@@ -16,11 +16,13 @@ power-of-two sizes (:mod:`bpc_rt.kernels.fft`):
   over ``k``; the last ``B`` samples of the inverse transform are the block.
 * Gradient, filtered error: swapping the sums over ``i`` (the model's taps) and
   ``b``, ``grad[j,k,l] = sum_t e~_j(t) x_k(t-l)`` with the filtered error
-  ``e~_j(t) = sum_{m in g} sum_i G[m,j,i] e_m(t+i)``. In the frequency domain
-  ``E~_j = sum_m conj(G_f[m,j]) E_m`` and ``grad = irfft(E~_j conj(X_k))``; with
-  ``N_g >= Bmax + I + L - 2`` neither correlation wraps, and the gradient
-  constraint is exact: the first ``L`` lags of the inverse transform are kept,
-  the rest discarded. No filtered reference is formed at all.
+  ``e~_j(t) = sum_{m in g} sum_i G[m,j,i] e_m(t+i)`` (``B + I - 1`` samples). In
+  the frequency domain ``E~_j = sum_m conj(G_f[m,j]) E_m`` at ``N_f >= Bmax + I
+  - 1``, where that correlation does not wrap; back to time, and to the spectrum
+  at ``N_g >= Bmax + I + L - 2``, where ``grad = irfft(E~_j conj(X_k))`` does not
+  wrap either, so that the gradient constraint is exact: the first ``L`` lags of
+  the inverse transform are kept, the rest discarded. No filtered reference is
+  formed at all.
 * Normalisation, without the filtered reference either:
   ``sum_b P_g(n0+b) = sum_tau sum_i D'_g[i, tau] Z_tau(i)`` with ``D'_g[i, tau] =
   (2 - [tau = 0]) sum_{(m,j) in g} G[m,j,i] G[m,j,i+tau]`` (from the model alone)
@@ -40,12 +42,15 @@ mic's position (``mics``). The filtered error alone runs with the bins innermost
 block), on the error spectra transposed once.
 
 Cost per block: ``K`` forward transforms of size ``N_g`` and ``N_o``
-(reference, one at a time), and, batched over lanes: ``M_g`` forward of size
-``N_g`` (errors), ``J K`` inverse of size ``N_g`` (gradients), ``J K`` forward
-and ``J`` inverse of size ``N_o`` (output); ``sum_g M_g J_g (N_g/2 + 1)``
-complex multiply-adds (the filtered errors). The arithmetic is in the
-controller's dtype (float64 or float32), but for the reference's history and
-spectra and the normalisation, which are float64.
+(reference, one at a time), and, batched over lanes: ``M_g`` forward and ``J``
+inverse of size ``N_f`` (errors, filtered errors), ``J`` forward and ``J K``
+inverse of size ``N_g`` (filtered errors, gradients), ``J K`` forward and ``J``
+inverse of size ``N_o`` (output); ``sum_g M_g J_g (N_f/2 + 1)`` complex
+multiply-adds (the filtered errors). The model spectra at ``N_f`` rather than
+``N_g`` halve the largest array read per block (at 30 x 30, I = L = B = 256:
+1.9 MB in float64 instead of 3.7) for two more batched transforms. The
+arithmetic is in the controller's dtype (float64 or float32), but for the
+reference's history and spectra and the normalisation, which are float64.
 
 Only :data:`fd_block` calls the FFTs: it is a closure over the source stamp of
 ``fft.py`` (numba's cache checks only a function's own file; see
@@ -59,18 +64,18 @@ of ``K J``, ``J``, ``Mg`` rounded up to 8; ``ft`` the controller's dtype)
 ----------------------------------------------------------------------------
 ``xh`` (K, N_g) float64 reference history, newest sample last; ``w3`` (L, 1, C)
 the weights (``w`` its (L, C) view); ``wsr, wsi`` (nbo, C), ``osr, osi`` (nbo,
-Jc), ``esr, esi`` (nbg, Mc), ``gsr, gsi`` (nbg, C) spectra (weights, outputs,
+Jc), ``esr, esi`` (nbf, Mc), ``gsr, gsi`` (nbg, C) spectra (weights, outputs,
 errors, gradients), real and imaginary planes; ``ob`` (Bmax, Jc), ``eb``
 (Bmax, Mc), ``gb`` (L, C) time rows (output, errors, gradients); ``zr, zi``
 (N_g/2, max lanes) FFT scratch; ``ere, eim`` (Mg, nbg) the error spectra and
 ``etr, eti`` (J, nbg) the filtered errors', bins innermost; ``xor, xoi`` (nbo,
 K), ``xgr, xgi`` (K, nbg) the reference's spectra; ``spec``, ``work`` complex
 scratch of the reference's transform, ``xr`` (N_g + Bmax + L + 2 I,) float64
-scratch; ``gre, gim`` (P, nbg) the model spectra, pair ``p = pair0[g] + jl *
+scratch; ``gre, gim`` (P, nbf) the model spectra, pair ``p = pair0[g] + jl *
 n_mic + ml``; ``lamv, muv`` (C,) per-lane leak and step; ``pe`` = ``D'`` (G, I,
-I) float64, ``zq`` (3, I) float64 scratch; ``psum`` (G,) float64; the two
-plans' tables (scalar ``rfft_plan``, then the ``lane_plan`` tables as tuples);
-``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int64: ``src_off, n_src,
+I) float64, ``zq`` (3, I) float64 scratch; ``psum`` (G,) float64; the plans'
+tables (scalar ``rfft_plan`` for N_o and N_g, then the ``lane_plan`` tables of
+N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int64: ``src_off, n_src,
 mic_off, n_mic, pair0``; ``mics`` global mic indices; ``qpos`` (J,), ``qgrp``
 (J,) int64: each source's lane, each lane's group; ``par`` (3,) float64
 ``alpha, beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
