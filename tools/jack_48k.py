@@ -35,13 +35,16 @@ work per block does not depend on what its signals hold, so its xruns and
 callback times are the check's; there is no attenuation to report.
 
 Measured (``python tools/jack_48k.py --seconds 60 [--dtype float32]``, this
-2-core machine shared with two other jobs, load average 1.4-1.9, no CPU steal
+2-core machine shared with two other jobs, load average 1.0-1.9, no CPU steal
 in /proc/stat), two 60 s runs each: float64 0 xruns, callback p50 1.00 / 1.13
 ms, p99 1.63 / 1.72, p99.9 2.50 / 2.87, max 4.23 / 4.59 (p99.9 / half period
-0.94 / 1.08); float32 0 xruns, p50 0.63, p99 1.14, p99.9 1.81, max 3.11
-(0.68). The kernel alone (``tools/bench_kernel.py --only 48k-fd-nlms``, paced at
-the period) takes about 1.0 ms a block: the callback's median is the kernel's
-with a cold cache; its tail is the machine's.
+0.94 / 1.08); float32 0 / 1 xruns, p50 0.63 / 0.91, p99 1.14 / 1.38, p99.9
+1.81 / 2.24, max 3.11 / 3.74 (0.68 / 0.84). The one xrun came with no callback
+longer than 3.74 ms: jackd logged the client "not finished, state =
+Triggered", woken too late to run. The kernel alone
+(``tools/bench_kernel.py --only 48k-fd-nlms``, paced at the period) takes about
+1.0 ms a block: the callback's median is the kernel's with a cold cache; its
+tail is the machine's.
 """
 
 from __future__ import annotations
