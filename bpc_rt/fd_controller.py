@@ -10,8 +10,9 @@ is what a 48 kHz set-up with blocks of hundreds of samples needs.
 Supported: any sizes, groups, ``n_refs``, and block lengths up to
 ``max_block`` (each call may have its own length, as for the other variants).
 Refused with a :class:`ConfigError`: ``parallel=True`` (the kernel runs on the
-calling thread only). The arithmetic is float64 whatever ``dtype`` is (it sets
-the dtype of the blocks the controller takes and gives).
+calling thread only). The arithmetic is in ``dtype`` (float64, or float32 at
+about half the memory traffic), but for the reference's history and the
+normalisation, which are float64.
 """
 
 from __future__ import annotations
@@ -21,9 +22,14 @@ import numpy as np
 from .controller import FxlmsController, _check_groups
 from .errors import ConfigError
 from .kernels.fdblock import fd_block
-from .kernels.fft import rfft_plan
+from .kernels.fft import lane_plan, rfft_plan
 
 __all__ = ["FdBlockController", "fd_macs_per_block", "fd_sizes"]
+
+
+def _lanes(n):
+    """``n`` rounded up to whole 512-bit vectors of float64 (8 lanes)."""
+    return -(-n // 8) * 8
 
 
 def _pow2(n):
@@ -45,8 +51,8 @@ def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
     """Rough multiply-adds of one fd-block block (for the pre-run real-time estimate).
 
     A real transform of size N counted as ``1.25 N log2 N`` multiply-adds; the
-    filtered error ``2 P (N_g/2 + 1)`` (complex, as real pairs); the
-    normalisation ``G I (B + L + I)``.
+    filtered error ``2 P (N_f/2 + 1)`` (complex, as real pairs); the
+    normalisation ``K (I (B + L + 3 I) + G I^2 / 2)``.
 
     Parameters
     ----------
@@ -59,36 +65,29 @@ def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
     n_mics = sum(len(m) for m, _ in groups)
     pairs = sum(len(m) * len(s) for m, s in groups)
     fft = lambda n: 1.25 * n * np.log2(n)       # noqa: E731
-    macs = (K + n_mics + J * K) * fft(ng) + (K + J * K + J) * fft(no)
-    macs += 2 * pairs * (ng // 2 + 1) + 2 * J * K * (ng // 2 + 1 + no // 2 + 1)
+    nf = _pow2(max_block + n_path - 1)
+    macs = (K + J + J * K) * fft(ng) + (n_mics + J) * fft(nf) + (K + J * K + J) * fft(no)
+    macs += 2 * pairs * (nf // 2 + 1) + 2 * J * K * (ng // 2 + 1 + no // 2 + 1)
     if normalized:
-        macs += len(groups) * n_path * (max_block + n_taps + n_path)
+        macs += K * (n_path * (max_block + n_taps + 3 * n_path)
+                     + len(groups) * n_path ** 2 / 2)
     return float(macs)
 
 
-def power_weights(g_hat, groups, n_taps, max_block):
-    """``pe`` (G, I, 2 Bmax + L + I - 2): running sums of the normalisation's weights.
-
-    For group ``g`` and lag ``tau``: ``D(i) = sum_{(m,j) in g} G[m,j,i]
-    G[m,j,i+tau]``, ``E(a) = (2 - [tau = 0]) sum_{l<L, l+i=a} D(i)`` and
-    ``pe[g, tau, Bmax + u] = sum_{a<=u} E(a)`` (0 for ``u < 0``), so that the
-    block's summed power is ``sum_tau sum_u x(T-u) x(T-u-tau) (pe(u) -
-    pe(u-B))`` (see :mod:`bpc_rt.kernels.fdblock`).
+def power_weights(g_hat, groups):
+    """``D'`` (G, I, I): the normalisation's weights, ``D'[g, i, tau] = (2 - [tau = 0])
+    sum_{(m,j) in g} G[m,j,i] G[m,j,i+tau]`` (0 for ``i + tau >= I``), so that the
+    block's summed power is ``sum_tau sum_i D'[g, i, tau] Z_tau(i)`` (see
+    :mod:`bpc_rt.kernels.fdblock`).
     """
     _, _, n_path = g_hat.shape
-    L, bmax = n_taps, max_block
-    width = 2 * bmax + L + n_path - 2
-    pe = np.zeros((len(groups), n_path, width))
+    dg = np.zeros((len(groups), n_path, n_path))
     for g, (mics, srcs) in enumerate(groups):
         gm = g_hat[np.ix_(mics, srcs)].reshape(-1, n_path)
         q = gm.T @ gm
         for tau in range(n_path):
-            d = np.diagonal(q, tau)                       # (I - tau,)
-            e = np.convolve(d, np.ones(L)) * (1.0 if tau == 0 else 2.0)
-            c = np.cumsum(e)
-            pe[g, tau, bmax:bmax + c.size] = c
-            pe[g, tau, bmax + c.size:] = c[-1]
-    return pe
+            dg[g, :n_path - tau, tau] = np.diagonal(q, tau) * (1.0 if tau == 0 else 2.0)
+    return dg
 
 
 class FdBlockController(FxlmsController):
@@ -125,12 +124,14 @@ class FdBlockController(FxlmsController):
     def _build_fd(self):
         M, J, K, I, L = self.n_mics, self.n_sources, self.n_refs, self.n_path, self.n_taps
         B = self.max_block
+        ft = self.dtype
         no, ng = fd_sizes(I, L, B)
         self.fft_sizes = (no, ng)
         po, pg = rfft_plan(no), rfft_plan(ng)
-        nbo, nbg = no // 2 + 1, ng // 2 + 1
-        grp, srcs, mics = [], [], []
-        pairs = []
+        nf = _pow2(B + I - 1)                            # the filtered errors' FFT
+        lo, lf, lg = lane_plan(no, ft), lane_plan(nf, ft), lane_plan(ng, ft)
+        nbo, nbf, nbg = no // 2 + 1, nf // 2 + 1, ng // 2 + 1
+        grp, srcs, mics, pairs = [], [], [], []
         for mg, sg in self.groups:
             grp.append([len(srcs), len(sg), len(mics), len(mg), len(pairs)])
             for j in sg:
@@ -138,45 +139,51 @@ class FdBlockController(FxlmsController):
                     pairs.append((m, j))
             srcs.extend(sg)
             mics.extend(mg)
-        buf = np.zeros(ng)
-        gf = np.zeros((len(pairs), nbg), np.complex128)
+        qpos = np.empty(J, np.int64)
+        qpos[srcs] = np.arange(J)
+        qgrp = np.concatenate([np.full(len(sg), g) for g, (_, sg) in enumerate(self.groups)])
+        buf = np.zeros((len(pairs), nf))
         for p, (m, j) in enumerate(pairs):
-            buf[:] = 0.0
-            buf[:I] = self._g64[m, j]
-            gf[p] = np.fft.rfft(buf)
+            buf[p, :I] = self._g64[m, j]
+        gf = np.fft.rfft(buf, axis=1)                    # (P, nbf)
+        nw, nc, ne = _lanes(K * J), _lanes(J), _lanes(len(mics))
+        z = lambda *shape: np.zeros(shape, ft)           # noqa: E731
+        w3 = z(L, 1, nw)
         a = {
             "xh": np.zeros((K, ng)),
-            "w": np.zeros((J, K, L)),
-            "gre": np.ascontiguousarray(gf.real),
-            "gim": np.ascontiguousarray(gf.imag),
-            "ere": np.zeros((len(mics), nbg)),
-            "eim": np.zeros((len(mics), nbg)),
-            "xg": np.zeros((K, nbg), np.complex128),
-            "xo": np.zeros((K, nbo), np.complex128),
-            "etr": np.zeros(nbg),
-            "eti": np.zeros(nbg),
-            "so": np.zeros(nbo, np.complex128),
-            "sg": np.zeros(nbg, np.complex128),
-            "bo": np.zeros(no),
-            "bg": np.zeros(ng),
-            "xr": np.zeros(ng),
-            "wko": po.work(),
-            "wkg": pg.work(),
-            "pe": (power_weights(self._g64, self.groups, L, B) if self.normalized
+            "w": w3, "wl": w3[:, 0, :],
+            "wsr": z(nbo, nw), "wsi": z(nbo, nw), "osr": z(nbo, nc), "osi": z(nbo, nc),
+            "ob": z(B, nc), "eb": z(B, ne), "esr": z(nbf, ne), "esi": z(nbf, ne),
+            "gsr": z(nbg, nw), "gsi": z(nbg, nw), "gb": z(L, nw),
+            "pad": z(2, max(nw, nc, ne)),
+            "zr": z(ng // 2, max(nw, nc, ne)), "zi": z(ng // 2, max(nw, nc, ne)),
+            "ere": z(len(mics), nbf), "eim": z(len(mics), nbf),
+            "etr": z(J, nbf), "eti": z(J, nbf), "tsr": z(nbf, nc), "tsi": z(nbf, nc),
+            "et": z(B + I - 1, nc), "ftr": z(nbg, nc), "fti": z(nbg, nc),
+            "xor": z(nbo, K), "xoi": z(nbo, K), "xgr": z(nbg, K), "xgi": z(nbg, K),
+            "spec": pg.spectrum(), "work": pg.work(), "xr": np.zeros(ng + B + L + 2 * I),
+            "gre": np.ascontiguousarray(gf.real, dtype=ft),
+            "gim": np.ascontiguousarray(gf.imag, dtype=ft),
+            "lamv": z(nw), "muv": z(nw),
+            "pe": (power_weights(self._g64, self.groups) if self.normalized
                    else np.zeros((len(self.groups), 1, 1))),
+            "zq": np.zeros((3, I if self.normalized else 1)),
             "psum": np.zeros(len(self.groups)),
         }
         self._a = a
+        self._qpos = qpos
         self._grp = np.array(grp, np.int64).reshape(len(self.groups), 5)
-        self._srcs = np.array(srcs, np.int64)
         self._mics = np.array(mics, np.int64)
+        self._qgrp = qgrp.astype(np.int64)
         self._par = np.array([self.step, self.leakage, self.eps])
         self._ipar = np.array([L, int(self.normalized), I, B], np.int64)
-        self._args = (a["xh"], a["w"], a["gre"], a["gim"], a["ere"], a["eim"], a["xg"], a["xo"],
-                      a["etr"], a["eti"], a["so"], a["sg"], a["bo"], a["bg"], a["xr"], a["wko"],
-                      a["wkg"], po.rev, po.tw,
-                      po.split, pg.rev, pg.tw, pg.split, a["pe"], a["psum"], self._grp,
-                      self._srcs, self._mics, self._par, self._ipar)
+        names = ("xh", "w", "wl", "wsr", "wsi", "osr", "osi", "ob", "eb", "esr", "esi", "gsr",
+                 "gsi", "gb", "zr", "zi", "ere", "eim", "etr", "eti", "tsr", "tsi", "et", "ftr",
+                 "fti", "xor", "xoi", "xgr", "xgi", "spec", "work", "xr", "gre", "gim", "lamv",
+                 "muv", "pe", "zq", "psum")
+        self._args = tuple(a[k] for k in names) + (
+            po.rev, po.tw, po.split, pg.rev, pg.tw, pg.split, lo.tables, lf.tables, lg.tables,
+            a["pad"], self._grp, self._mics, qpos, self._qgrp, self._par, self._ipar)
         dt = self.dtype
         self._stage_x = np.zeros(K * B, dt)
         self._stage_e = np.zeros(M * B, dt)
@@ -190,7 +197,7 @@ class FdBlockController(FxlmsController):
         a = self._a
         state = a["xh"].nbytes + a["w"].nbytes
         model = a["gre"].nbytes + a["gim"].nbytes + a["pe"].nbytes
-        total = sum(v.nbytes for v in a.values())
+        total = sum(v.nbytes for k, v in a.items() if k != "wl")     # wl: a view of w
         return {"state": state, "model": model, "scratch": total - state - model}
 
     @property
@@ -212,11 +219,15 @@ class FdBlockController(FxlmsController):
     @property
     def weights(self):
         """(J, K, L) ndarray: a copy of the control filters ``W[j, k, l]``."""
-        return self._a["w"].copy()
+        J, K, L = self.n_sources, self.n_refs, self.n_taps
+        w = self._a["wl"][:L, :K * J].reshape(L, K, J)[:, :, self._qpos]
+        return np.ascontiguousarray(w.transpose(2, 1, 0))
 
     @property
     def weight_state(self):
-        """The kernel's own weight array, (J, K, L) float64."""
+        """The kernel's own weight array, (L, 1, lanes) in the controller's dtype:
+        ``W[j, k, l]`` at ``[l, 0, k J + q(j)]`` (``q`` the source's lane), zero
+        beyond ``K J`` lanes."""
         return self._a["w"]
 
     def pack_weights(self, weights, out=None):
@@ -228,14 +239,17 @@ class FdBlockController(FxlmsController):
         if not np.all(np.isfinite(w)):
             raise ConfigError("set_weights: weights contain NaN or infinity")
         out = np.zeros_like(self._a["w"]) if out is None else out
-        out[:] = w
+        J, K, L = want
+        out[...] = 0
+        out[:L, 0, :K * J] = w.transpose(2, 1, 0)[:, :, np.argsort(self._qpos)] \
+            .reshape(L, K * J)
         return out
 
     def reset(self):
         """Zero the weights and the history (the model is kept)."""
-        for k in ("xh", "w", "ere", "eim", "xg", "xo", "etr", "eti", "so", "sg", "bo", "bg",
-                  "xr", "psum"):
-            self._a[k][...] = 0
+        for k, v in self._a.items():
+            if k not in ("gre", "gim", "pe"):
+                v[...] = 0
 
     def warm_up(self):
         """Compile (or load) the kernel for this controller's dtype; no effect on its state."""

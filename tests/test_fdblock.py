@@ -77,6 +77,14 @@ def test_weights_round_trip_and_refusals():
     np.testing.assert_array_equal(ctl.weights, w)
     with pytest.raises(ConfigError, match="expected shape"):
         ctl.set_weights(np.zeros((2, 1, 5)))
+    # sources permuted by the groups, two references: the kernel's lanes map back
+    g = np.random.default_rng(1).standard_normal((3, 5, 4))
+    ctl = FxlmsController(g, n_taps=6, step=0.1, leakage=0.0, variant="fd-block", n_refs=2,
+                          groups=[([2], [3, 0]), ([0, 1], [4, 1, 2])], max_block=8)
+    w = np.arange(60.0).reshape(5, 2, 6)
+    ctl.set_weights(w)
+    np.testing.assert_array_equal(ctl.weights, w)
+    assert ctl.weight_state[:, 0, :10].tolist() != w.reshape(10, 6).T.tolist()
     with pytest.raises(ConfigError, match="fd-block variant runs on one thread"):
         FxlmsController(g, n_taps=4, step=0.1, leakage=0.0, variant="fd-block", parallel=True)
     with pytest.raises(ConfigError, match="variant: expected"):
@@ -162,3 +170,15 @@ def test_closed_loop_ends_where_the_block_variant_does():
     assert b["outcome"] == "converged" and b["xruns"] == 0 and b["variant"] == "fd-block"
     assert a["mean_attenuation_mics_db"] >= 15.0
     assert abs(b["mean_attenuation_mics_db"] - a["mean_attenuation_mics_db"]) < 0.5
+
+
+@settings(**dict(SETTINGS, max_examples=10))
+@given(p=problems(max_blocks=4, max_block=12), normalized=st.booleans())
+def test_float32_fd_block_tracks_float64(p, normalized):
+    """The float32 controller computes in float32 (its state, spectra and transforms)."""
+    g, x, e = data(p)
+    a = make(p, g, variant="fd-block", normalized=normalized)
+    b = make(p, g, variant="fd-block", normalized=normalized, dtype="float32")
+    assert b.weights.dtype == np.float32 and b.weight_state.dtype == np.float32
+    assert rel(run(b, x, e, p["blocks"]), run(a, x, e, p["blocks"])) < 1e-4
+    assert rel(b.weights, a.weights) < 1e-4

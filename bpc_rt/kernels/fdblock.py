@@ -8,7 +8,7 @@ The algorithm is the time-domain ``block`` variant of :mod:`bpc_rt.kernels.fxlms
     W          <- (1 - mu B beta') W - mu grad
     mu          = alpha, or alpha / (eps + mean_b P_g(n0+b))
 
-computed to float rounding (not approximated) with real FFTs of two
+computed to float rounding (not approximated) with real FFTs of three
 power-of-two sizes (:mod:`bpc_rt.kernels.fft`):
 
 * Output, overlap-save: ``N_o >= Bmax + L - 1``; the spectrum of the last
@@ -16,26 +16,41 @@ power-of-two sizes (:mod:`bpc_rt.kernels.fft`):
   over ``k``; the last ``B`` samples of the inverse transform are the block.
 * Gradient, filtered error: swapping the sums over ``i`` (the model's taps) and
   ``b``, ``grad[j,k,l] = sum_t e~_j(t) x_k(t-l)`` with the filtered error
-  ``e~_j(t) = sum_{m in g} sum_i G[m,j,i] e_m(t+i)``. In the frequency domain
-  ``E~_j = sum_m conj(G_f[m,j]) E_m`` and ``grad = irfft(E~_j conj(X_k))``; with
-  ``N_g >= Bmax + I + L - 2`` neither correlation wraps, and the gradient
-  constraint is exact: the first ``L`` lags of the inverse transform are kept,
-  the rest discarded. No filtered reference is formed at all.
+  ``e~_j(t) = sum_{m in g} sum_i G[m,j,i] e_m(t+i)`` (``B + I - 1`` samples). In
+  the frequency domain ``E~_j = sum_m conj(G_f[m,j]) E_m`` at ``N_f >= Bmax + I
+  - 1``, where that correlation does not wrap; back to time, and to the spectrum
+  at ``N_g >= Bmax + I + L - 2``, where ``grad = irfft(E~_j conj(X_k))`` does not
+  wrap either, so that the gradient constraint is exact: the first ``L`` lags of
+  the inverse transform are kept, the rest discarded. No filtered reference is
+  formed at all.
 * Normalisation, without the filtered reference either:
-  ``sum_b P_g(n0+b) = sum_tau sum_u x(T-u) x(T-u-tau) F_g,tau(u)`` (``T`` the
-  block's last sample), a banded quadratic form in the reference whose weights
-  ``F`` follow from the group's model alone: with ``D_tau(i) = sum_{(m,j) in g}
-  G[m,j,i] G[m,j,i+tau]`` and ``E_tau = (2 - [tau = 0]) D_tau * box_L``,
-  ``F_tau = E_tau * box_B``, kept as the running sums ``pe`` of ``E_tau`` so that
-  any block length ``B <= Bmax`` reads ``F_tau(u) = pe(u) - pe(u - B)``. Cost
-  per block and reference about ``G I (Bmax + L + I)`` multiply-adds, against
-  ``M_g J_g`` transforms for the filtered reference itself.
+  ``sum_b P_g(n0+b) = sum_tau sum_i D'_g[i, tau] Z_tau(i)`` with ``D'_g[i, tau] =
+  (2 - [tau = 0]) sum_{(m,j) in g} G[m,j,i] G[m,j,i+tau]`` (from the model alone)
+  and ``Z_tau(i) = sum_{b<B} sum_{l<L} x(T-i-b-l) x(T-i-b-l-tau)`` (``T`` the
+  block's last sample), a banded quadratic form in the reference. ``Z`` comes
+  from sliding sums over ``i``, all lags at once (vectors over ``tau``), for any
+  block length ``B <= Bmax``. Cost per block and reference about ``I (B + L + 3 I)
+  + G I^2 / 2`` multiply-adds, reading ``D'`` (G, I, I), against ``M_g J_g``
+  transforms for the filtered reference itself.
 
-Cost per block: ``K + M_g`` forward transforms of size ``N_g`` (reference,
-errors), ``J K`` inverse ones (gradients); ``K + J K`` forward and ``J`` inverse
-of size ``N_o`` (output); ``sum_g M_g J_g (N_g/2 + 1)`` complex multiply-adds
-(the filtered errors). Everything is float64 inside, whatever the dtype of the
-blocks.
+Layout: every stage runs over all its channels at once, the channels ("lanes")
+innermost and contiguous, padded to whole vectors (:func:`fft.rfft_lanes`):
+the weights' and the gradients' lanes are ``c = k J + q``, the outputs' ``q``,
+``q`` a source's position in the groups' order (``qpos``), the errors' ``r``, a
+mic's position (``mics``). The filtered error alone runs with the bins innermost
+(long vector loops over the model spectra, which are the largest array read per
+block), on the error spectra transposed once.
+
+Cost per block: ``K`` forward transforms of size ``N_g`` and ``N_o``
+(reference, one at a time), and, batched over lanes: ``M_g`` forward and ``J``
+inverse of size ``N_f`` (errors, filtered errors), ``J`` forward and ``J K``
+inverse of size ``N_g`` (filtered errors, gradients), ``J K`` forward and ``J``
+inverse of size ``N_o`` (output); ``sum_g M_g J_g (N_f/2 + 1)`` complex
+multiply-adds (the filtered errors). The model spectra at ``N_f`` rather than
+``N_g`` halve the largest array read per block (at 30 x 30, I = L = B = 256:
+1.9 MB in float64 instead of 3.7) for two more batched transforms. The
+arithmetic is in the controller's dtype (float64 or float32), but for the
+reference's history and spectra and the normalisation, which are float64.
 
 Only :data:`fd_block` calls the FFTs: it is a closure over the source stamp of
 ``fft.py`` (numba's cache checks only a function's own file; see
@@ -44,18 +59,26 @@ file's jitted code. Compiled without numba's runtime: nothing can allocate.
 
 State (set up by :class:`bpc_rt.fd_controller.FdBlockController`; ``nbg =
 N_g/2 + 1``, ``nbo = N_o/2 + 1``, ``P`` the number of (mic, source) pairs in
-groups, ``Mg`` the number of mics in groups)
+groups, ``Mg`` the number of mics in groups, ``C``, ``Jc``, ``Mc`` the lanes
+of ``K J``, ``J``, ``Mg`` rounded up to 8; ``ft`` the controller's dtype)
 ----------------------------------------------------------------------------
-``xh`` (K, N_g) reference history, newest sample last; ``w`` (J, K, L)
-weights; ``gre``, ``gim`` (P, nbg) the model spectra's real and imaginary
-parts, pair ``p = pair0[g] + jl * n_mic + ml``; ``ere``, ``eim`` (Mg, nbg) the
-errors', ``etr``, ``eti`` (nbg,) the filtered error's; ``xg`` (K, nbg), ``xo``
-(K, nbo), ``so`` (nbo,), ``sg`` (nbg,) complex scratch; ``bo`` (N_o,), ``bg``
-(N_g,), ``xr`` (N_g,) float scratch; ``wko`` (N_o/2,), ``wkg`` (N_g/2,)
-complex FFT work; the two plans' tables; ``pe`` (G, I, 2 Bmax + L + I - 2);
-``psum`` (G,) float; ``grp`` (G, 5) int64: ``src_off, n_src, mic_off, n_mic,
-pair0``; ``srcs``, ``mics`` global indices; ``par`` (3,) float64 ``alpha,
-beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
+``xh`` (K, N_g) float64 reference history, newest sample last; ``w3`` (L, 1, C)
+the weights (``w`` its (L, C) view); ``wsr, wsi`` (nbo, C), ``osr, osi`` (nbo,
+Jc), ``esr, esi`` (nbf, Mc), ``gsr, gsi`` (nbg, C) spectra (weights, outputs,
+errors, gradients), real and imaginary planes; ``ob`` (Bmax, Jc), ``eb``
+(Bmax, Mc), ``gb`` (L, C) time rows (output, errors, gradients); ``zr, zi``
+(N_g/2, max lanes) FFT scratch; ``ere, eim`` (Mg, nbg) the error spectra and
+``etr, eti`` (J, nbg) the filtered errors', bins innermost; ``xor, xoi`` (nbo,
+K), ``xgr, xgi`` (K, nbg) the reference's spectra; ``spec``, ``work`` complex
+scratch of the reference's transform, ``xr`` (N_g + Bmax + L + 2 I,) float64
+scratch; ``gre, gim`` (P, nbf) the model spectra, pair ``p = pair0[g] + jl *
+n_mic + ml``; ``lamv, muv`` (C,) per-lane leak and step; ``pe`` = ``D'`` (G, I,
+I) float64, ``zq`` (3, I) float64 scratch; ``psum`` (G,) float64; the plans'
+tables (scalar ``rfft_plan`` for N_o and N_g, then the ``lane_plan`` tables of
+N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int64: ``src_off, n_src,
+mic_off, n_mic, pair0``; ``mics`` global mic indices; ``qpos`` (J,), ``qgrp``
+(J,) int64: each source's lane, each lane's group; ``par`` (3,) float64
+``alpha, beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
 """
 
 import hashlib
@@ -63,7 +86,7 @@ from pathlib import Path
 
 from numba import njit
 
-from .fft import irfft, rfft
+from .fft import irfft_lanes, rfft, rfft_lanes
 
 FASTMATH = {"reassoc", "contract", "nsz"}
 JIT = dict(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy", _nrt=False)
@@ -88,42 +111,115 @@ def _shift_append(xh, x, nb):
 
 
 @njit(**JIT)
-def _power_sums(xh, xr, pe, nb, ll, bmax, psum):
-    """``psum[g] = sum_b P_g(n0+b)`` from the reference history (see the module doc)."""
+def _add_products(row, xr, u):
+    """``row[tau] += xr[u] * xr[u + tau]`` for every lag ``tau``."""
+    a = xr[u]
+    src = xr[u:u + row.shape[0]]
+    for tau in range(row.shape[0]):
+        row[tau] += a * src[tau]
+
+
+@njit(**JIT)
+def _power_sums(xh, xr, dg, zq, nb, ll, psum):
+    """``psum[g] = sum_b P_g(n0+b)`` from the reference history (see the module doc).
+
+    ``sum_tau sum_i D'_g[i, tau] Z_tau(i)`` with ``Z_tau(i) = sum_{b<B, l<L}
+    p_tau(i+b+l)``, ``p_tau(u) = x(T-u) x(T-u-tau)``: ``Z`` by sliding sums over
+    ``i``, all lags at once (``zq`` rows: ``q(i)``, ``q(i+L)``, ``Z(i)`` with ``q(a) =
+    sum_{b<B} p(a+b)``).
+    """
     kk, n = xh.shape
-    n_groups, ii, _ = pe.shape
+    n_groups, ii, _ = dg.shape
+    qlo, qhi, z = zq[0], zq[1], zq[2]
     for g in range(n_groups):
         psum[g] = 0.0
     for k in range(kk):
         row = xh[k]
         for u in range(n):
             xr[u] = row[n - 1 - u]
-        for g in range(n_groups):
-            acc = 0.0
+        for u in range(n, xr.shape[0]):
+            xr[u] = 0.0
+        for tau in range(ii):
+            qlo[tau] = 0.0
+            z[tau] = 0.0
+        for b in range(nb):
+            _add_products(qlo, xr, b)
+        for tau in range(ii):
+            qhi[tau] = qlo[tau]
+        for l in range(ll):
+            c, d_ = xr[l + nb], xr[l]
+            pc, pd = xr[l + nb:l + nb + ii], xr[l:l + ii]
             for tau in range(ii):
-                f = pe[g, tau]
-                top = ll + ii - 1 - tau + nb - 1
-                s = 0.0
-                for u in range(top):
-                    s += xr[u] * xr[u + tau] * (f[bmax + u] - f[bmax + u - nb])
-                acc += s
-            psum[g] += acc
+                z[tau] += qhi[tau]
+                qhi[tau] += c * pc[tau] - d_ * pd[tau]
+        for i in range(ii):
+            for g in range(n_groups):
+                d = dg[g, i]
+                acc = 0.0
+                for tau in range(ii - i):
+                    acc += d[tau] * z[tau]
+                psum[g] += acc
+            if i + 1 < ii:
+                a, b = xr[i + nb], xr[i]
+                c, d_ = xr[i + ll + nb], xr[i + ll]
+                pa, pb = xr[i + nb:i + nb + ii], xr[i:i + ii]
+                pc, pd = xr[i + ll + nb:i + ll + nb + ii], xr[i + ll:i + ll + ii]
+                for tau in range(ii):
+                    z[tau] += qhi[tau] - qlo[tau]
+                    qlo[tau] += a * pa[tau] - b * pb[tau]
+                    qhi[tau] += c * pc[tau] - d_ * pd[tau]
 
 
 @njit(**JIT)
-def _spectrum_mac(acc, a, b):
-    """``acc += a * b`` elementwise over bins (complex)."""
-    for f in range(acc.shape[0]):
-        acc[f] += a[f] * b[f]
+def _ref_spectra(xh, n, xsr, xsi, spec, work, rev, tw, split, lanes):
+    """The spectra of the last ``n`` reference samples: (nbins, K) planes if ``lanes``,
+    else (K, nbins)."""
+    ng = xh.shape[1]
+    for k in range(xh.shape[0]):
+        rfft(xh[k, ng - n:], spec, work, rev, tw, split)
+        for f in range(n // 2 + 1):
+            if lanes:
+                xsr[f, k] = spec[f].real
+                xsi[f, k] = spec[f].imag
+            else:
+                xsr[k, f] = spec[f].real
+                xsi[k, f] = spec[f].imag
 
 
 @njit(**JIT)
-def _split(re, im, z):
-    """``re, im = z.real, z.imag`` (the filtered error's loop wants separate planes)."""
-    for f in range(z.shape[0]):
-        v = z[f]
-        re[f] = v.real
-        im[f] = v.imag
+def _output_spectra(osr, osi, wsr, wsi, xsr, xsi, nj):
+    """``O[f, q] = sum_k W[f, k nj + q] X[f, k]`` (lanes ``q < nj``)."""
+    kk = xsr.shape[1]
+    for f in range(osr.shape[0]):
+        ar, ai, wr, wi = osr[f], osi[f], wsr[f], wsi[f]
+        for q in range(nj):
+            ar[q] = 0.0
+            ai[q] = 0.0
+        for k in range(kk):
+            xr, xi = xsr[f, k], xsi[f, k]
+            for q in range(nj):
+                ar[q] += wr[k * nj + q] * xr - wi[k * nj + q] * xi
+                ai[q] += wr[k * nj + q] * xi + wi[k * nj + q] * xr
+
+
+@njit(**JIT)
+def _load_errors(eb, e, mics, nb):
+    """``eb[b, r] = e[mics[r], b]``: the error block on lanes (mic lane ``r``)."""
+    for r in range(mics.shape[0]):
+        src = e[mics[r]]
+        for b in range(nb):
+            eb[b, r] = src[b]
+
+
+@njit(**JIT)
+def _transpose(dst, src, n):
+    """``dst[r, f] = src[f, r]`` for rows ``r < n`` of ``dst``."""
+    for f0 in range(0, src.shape[0], 8):
+        f1 = min(f0 + 8, src.shape[0])
+        for r in range(n):
+            d = dst[r]
+            for f in range(f0, f1):
+                d[f] = src[f, r]
 
 
 @njit(**JIT)
@@ -155,51 +251,48 @@ def _filtered_error(etr, eti, gre, gim, p0, ere, eim, m0, nm):
 
 
 @njit(**JIT)
-def _mul_conj(out, ar, ai, b):
-    """``out = (ar + 1j ai) * conj(b)`` elementwise."""
-    for f in range(out.shape[0]):
-        out[f] = complex(ar[f], ai[f]) * b[f].conjugate()
+def _to_lanes(dst, src, n):
+    """``dst[f, r] = src[r, f]`` for rows ``r < n`` of ``src`` (eight bins a tile)."""
+    nf = dst.shape[0]
+    for f0 in range(0, nf, 8):
+        f1 = min(f0 + 8, nf)
+        for r in range(n):
+            row = src[r]
+            for f in range(f0, f1):
+                dst[f, r] = row[f]
 
 
 @njit(**JIT)
-def _zero_c(a):
-    for f in range(a.shape[0]):
-        a[f] = 0.0
+def _gradient_spectra(gsr, gsi, ftr, fti, xsr, xsi, nj):
+    """``Grad[f, k nj + q] = E~[f, q] conj(X[f, k])``: the gradients' spectra, lanes."""
+    kk = xsr.shape[1]
+    for f in range(gsr.shape[0]):
+        ar, ai, outr, outi = ftr[f], fti[f], gsr[f], gsi[f]
+        for k in range(kk):
+            xr, xi = xsr[f, k], xsi[f, k]
+            for q in range(nj):
+                outr[k * nj + q] = ar[q] * xr + ai[q] * xi
+                outi[k * nj + q] = ai[q] * xr - ar[q] * xi
 
 
 @njit(**JIT)
-def _load_taps(buf, w, ll):
-    """``buf[:L] = w``, zero beyond (the zero-padded filter)."""
+def _update(w, gb, lamv, muv, ll):
+    """``w = lam * w - mu * grad`` on the first ``L`` rows (the gradient constraint)."""
+    nc = w.shape[1]
     for t in range(ll):
-        buf[t] = w[t]
-    for t in range(ll, buf.shape[0]):
-        buf[t] = 0.0
-
-
-@njit(**JIT)
-def _load_error(buf, e, nb):
-    """The error block at the end of ``buf``, zero before it."""
-    n = buf.shape[0]
-    for t in range(n - nb):
-        buf[t] = 0.0
-    for b in range(nb):
-        buf[n - nb + b] = e[b]
-
-
-@njit(**JIT)
-def _update(w, grad, lam, mu, ll):
-    """``w = lam * w - mu * grad[:L]`` (the gradient constraint: lags ``< L`` only)."""
-    for t in range(ll):
-        w[t] = lam * w[t] - mu * grad[t]
+        wr, gr = w[t], gb[t]
+        for c in range(nc):
+            wr[c] = lamv[c] * wr[c] - muv[c] * gr[c]
 
 
 def _make_fd_block():
     stamp = _fft_stamp()
 
     @njit(**JIT)
-    def fd_block(x, e, y, xh, w, gre, gim, ere, eim, xg, xo, etr, eti, so, sg, bo, bg, xr,
-                 wko, wkg, rev_o, tw_o, split_o, rev_g, tw_g, split_g, pe, psum, grp, srcs, mics,
-                 par, ipar):
+    def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
+                 zi, ere, eim, etr, eti, tsr, tsi, et, ftr, fti, xor, xoi, xgr, xgi, spec, work,
+                 xr, gre, gim, lamv, muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g,
+                 split_g, lp_o, lp_f, lp_g, pad, grp, mics, qpos, qgrp, par, ipar):
         """One block of the frequency-domain block FXLMS (output, then update).
 
         Parameters
@@ -210,50 +303,74 @@ def _make_fd_block():
             Measured error block.
         y : (J, B) ndarray
             Output, overwritten.
-        xh, w, ... ipar
+        xh, w3, ... ipar
             State, model, scratch and tables (see the module docstring).
         """
         if stamp < 0:  # never: keeps fft.py's stamp in the cache key
             return
         nb = x.shape[1]
-        kk = xh.shape[0]
-        ng = xh.shape[1]
-        no = bo.shape[0]
+        nc = ob.shape[1]
+        no = 2 * (wsr.shape[0] - 1)
+        ng = 2 * (gsr.shape[0] - 1)
+        nj = qpos.shape[0]
+        nw = w.shape[1]
         ll = ipar[I_L]
         _shift_append(xh, x, nb)
-        for k in range(kk):
-            rfft(xh[k, ng - no:], xo[k], wko, rev_o, tw_o, split_o)
-            rfft(xh[k], xg[k], wkg, rev_g, tw_g, split_g)
+        _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
+                     split_o, True)
+        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, True)
         # output with the weights of the block's start
-        for j in range(w.shape[0]):
-            _zero_c(so)
-            for k in range(kk):
-                _load_taps(bo, w[j, k], ll)
-                rfft(bo, sg[:so.shape[0]], wko, rev_o, tw_o, split_o)
-                _spectrum_mac(so, sg[:so.shape[0]], xo[k])
-            irfft(so, bo, wko, rev_o, tw_o, split_o)
+        mo = no // 2
+        rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
+                   pad[:1])
+        _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
+        irfft_lanes(osr, osi, ob[:nb], zr[:mo], zi[:mo], nc, lp_o[0], lp_o[1], lp_o[2],
+                    lp_o[3], no - nb, pad[1:])
+        for j in range(nj):
+            q = qpos[j]
             for b in range(nb):
-                y[j, b] = bo[no - nb + b]
+                y[j, b] = ob[b, q]
+        # the update
         if ipar[I_NORM] != 0:
-            _power_sums(xh, xr, pe, nb, ll, ipar[I_BMAX], psum)
+            _power_sums(xh, xr, pe, zq, nb, ll, psum)
         alpha = par[P_ALPHA]
+        for c in range(nw):
+            lamv[c] = 1.0
+            muv[c] = 0.0
+        for k in range(xh.shape[0]):
+            for q in range(nj):
+                g = qgrp[q]
+                mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
+                lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
+                muv[k * nj + q] = mu
+        _load_errors(eb, e, mics, nb)
+        # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
+        ne = eb.shape[1]
+        nf = 2 * (esr.shape[0] - 1)
+        mf = nf // 2
+        ni = ipar[I_I]
+        rfft_lanes(eb[:nb], esr, esi, zr[:mf], zi[:mf], ne, lp_f[0], lp_f[1], lp_f[2],
+                   lp_f[3], nf - nb, pad[:1])
+        nm = mics.shape[0]
+        _transpose(ere, esr, nm)
+        _transpose(eim, esi, nm)
         for g in range(grp.shape[0]):
             s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
-            m0, nm = grp[g, G_MIC0], grp[g, G_NMIC]
-            p0 = grp[g, G_PAIR0]
-            mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
-            lam = 1.0 - mu * nb * par[P_BETA]
-            for ml in range(nm):
-                _load_error(bg, e[mics[m0 + ml]], nb)
-                rfft(bg, sg, wkg, rev_g, tw_g, split_g)
-                _split(ere[m0 + ml], eim[m0 + ml], sg)
+            m0, nmg = grp[g, G_MIC0], grp[g, G_NMIC]
             for jl in range(ns):
-                j = srcs[s0 + jl]
-                _filtered_error(etr, eti, gre, gim, p0 + jl * nm, ere, eim, m0, nm)
-                for k in range(kk):
-                    _mul_conj(sg, etr, eti, xg[k])
-                    irfft(sg, bg, wkg, rev_g, tw_g, split_g)
-                    _update(w[j, k], bg, lam, mu, ll)
+                _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
+                                grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
+        _to_lanes(tsr, etr, nj)
+        _to_lanes(tsi, eti, nj)
+        # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
+        nt = nb + ni - 1
+        irfft_lanes(tsr, tsi, et[:nt], zr[:mf], zi[:mf], nc, lp_f[0], lp_f[1], lp_f[2],
+                    lp_f[3], nf - nt, pad[1:])
+        rfft_lanes(et[:nt], ftr, fti, zr, zi, nc, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nt,
+                   pad[:1])
+        _gradient_spectra(gsr, gsi, ftr, fti, xgr, xgi, nj)
+        irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
+        _update(w, gb, lamv, muv, ll)
 
     return fd_block
 
