@@ -32,8 +32,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-__all__ = ["RfftPlan", "rfft_plan", "rfft", "irfft", "cfft_inplace", "cfft_planes", "rfft_planes",
-           "irfft_planes", "LanePlan", "lane_plan", "rfft_lanes", "irfft_lanes"]
+__all__ = ["RfftPlan", "rfft_plan", "rfft", "irfft", "cfft_inplace", "LanePlan", "lane_plan",
+           "rfft_lanes", "irfft_lanes"]
 
 # ``_nrt=False``: numba refuses to compile anything here that would allocate.
 _JIT = dict(cache=True, nogil=True, _nrt=False)
@@ -187,129 +187,12 @@ def irfft(spec, out, work, rev, tw, split):
         out[2 * k + 1] = work[k].imag * scale
 
 
-# --- Batched transforms on split real/imaginary planes (added for the loopback plant,
-# ``bpc_rt/audio/mimo_fir.py``): many channels at once, the channel axis innermost, so
-# every butterfly is one vectorised loop over the channels. Same tables, same
-# conventions as :func:`rfft`/:func:`irfft` above.
-
-
-@njit(**_JIT, fastmath=True)
-def cfft_planes(zr, zi, rev, tw, inverse):
-    """In-place complex radix-2 FFT along axis 0 of ``zr + 1j zi`` (both (m, batch)).
-
-    ``rev`` and ``tw`` are an :class:`RfftPlan`'s tables for ``n = 2 m``;
-    ``inverse`` conjugates the twiddles (no scaling).
-    """
-    m, nb = zr.shape
-    for i in range(m):
-        j = rev[i]
-        if j > i:
-            for c in range(nb):
-                t = zr[i, c]
-                zr[i, c] = zr[j, c]
-                zr[j, c] = t
-                t = zi[i, c]
-                zi[i, c] = zi[j, c]
-                zi[j, c] = t
-    sign = -1.0 if inverse else 1.0
-    half = 1
-    stride = m // 2
-    while half < m:
-        for start in range(0, m, 2 * half):
-            for k in range(half):
-                w = tw[k * stride]
-                wr = w.real
-                wi = sign * w.imag
-                a = start + k
-                b = a + half
-                for c in range(nb):
-                    br = zr[b, c] * wr - zi[b, c] * wi
-                    bi = zr[b, c] * wi + zi[b, c] * wr
-                    ar = zr[a, c]
-                    ai = zi[a, c]
-                    zr[a, c] = ar + br
-                    zi[a, c] = ai + bi
-                    zr[b, c] = ar - br
-                    zi[b, c] = ai - bi
-        half *= 2
-        stride //= 2
-
-
-@njit(**_JIT, fastmath=True)
-def rfft_planes(x, outr, outi, zr, zi, rev, tw, split):
-    """Real forward FFT along axis 0 of ``x`` (n, batch): ``outr + 1j outi = rfft(x, axis=0)``.
-
-    ``outr``/``outi`` are (n // 2 + 1, batch), ``zr``/``zi`` (n // 2, batch)
-    scratch; ``rev, tw, split`` the tables of ``rfft_plan(n)``.
-    """
-    m, nb = zr.shape
-    for k in range(m):
-        for c in range(nb):
-            zr[k, c] = x[2 * k, c]
-            zi[k, c] = x[2 * k + 1, c]
-    cfft_planes(zr, zi, rev, tw, False)
-    for c in range(nb):
-        outr[0, c] = zr[0, c] + zi[0, c]
-        outi[0, c] = 0.0
-        outr[m, c] = zr[0, c] - zi[0, c]
-        outi[m, c] = 0.0
-    for k in range(1, m):
-        sr = split[k].real
-        si = split[k].imag
-        for c in range(nb):
-            ar = zr[k, c]
-            ai = zi[k, c]
-            br = zr[m - k, c]
-            bi = -zi[m - k, c]
-            er = 0.5 * (ar + br)
-            ei = 0.5 * (ai + bi)
-            orr = 0.5 * (ai - bi)       # odd = -0.5j (a - b)
-            oi = -0.5 * (ar - br)
-            outr[k, c] = er + sr * orr - si * oi
-            outi[k, c] = ei + sr * oi + si * orr
-
-
-@njit(**_JIT, fastmath=True)
-def irfft_planes(specr, speci, out, zr, zi, rev, tw, split):
-    """Real inverse FFT along axis 0: ``out = irfft(specr + 1j speci, n, axis=0)``.
-
-    ``specr``/``speci`` are (n // 2 + 1, batch) (the imaginary parts of the
-    first and last bins ignored), ``out`` (n, batch), ``zr``/``zi``
-    (n // 2, batch) scratch; ``rev, tw, split`` the tables of ``rfft_plan(n)``.
-    """
-    m, nb = zr.shape
-    for k in range(m):
-        sr = split[k].real
-        si = -split[k].imag                 # conj(split[k])
-        for c in range(nb):
-            ar = specr[k, c]
-            ai = speci[k, c]
-            br = specr[m - k, c]
-            bi = -speci[m - k, c]
-            if k == 0:
-                ai = 0.0
-                bi = 0.0
-            er = 0.5 * (ar + br)
-            ei = 0.5 * (ai + bi)
-            dr = 0.5 * (ar - br)
-            di = 0.5 * (ai - bi)
-            orr = dr * sr - di * si
-            oi = dr * si + di * sr
-            zr[k, c] = er - oi              # even + 1j odd
-            zi[k, c] = ei + orr
-    cfft_planes(zr, zi, rev, tw, True)
-    scale = 1.0 / m
-    for k in range(m):
-        for c in range(nb):
-            out[2 * k, c] = zr[k, c] * scale
-            out[2 * k + 1, c] = zi[k, c] * scale
-
-
 # --- Lane-batched transforms (the fd-block kernel, ``bpc_rt/kernels/fdblock.py``): many
 # channels ("lanes") at once, the lane axis innermost and contiguous, so that every
 # butterfly is one vector loop over the lanes. Radix-2^2 passes (two radix-2 stages a pass,
 # three twiddles per butterfly read from one row of a per-pass table, no strided look-up):
-# half the passes over the data of :func:`cfft_planes`. No bit-reversal pass either: the
+# half the passes over the data of a radix-2 batch (the split-plane radix-2 batch these
+# replaced ran 1.6x the one-channel FFT per transform, these 2.5x). No bit-reversal pass: the
 # forward transform is decimation-in-frequency (natural order in, bit-reversed out) and
 # the real split reads its bins through the permutation; the inverse is the transpose
 # (the unsplit writes bit-reversed, decimation-in-time brings natural order back).
