@@ -873,11 +873,11 @@ def warm_up(dtypes=("float64", "float32"), variants=("sample", "block"),
                 if var == "fd-block" and par:
                     continue                      # serial only
                 for norm in normalized:
+                    threads = dict(n_threads=2, min_parallel_macs=0.0) if par else {}
                     ctl = FxlmsController(g, n_taps=3, step=1e-3, leakage=1e-3,
                                           groups=[([0], [0]), ([1], [1])], dtype=dt,
                                           normalized=norm, variant=var, parallel=bool(par),
-                                          max_block=4, n_threads=2 if par else None,
-                                          min_parallel_macs=0.0)
+                                          max_block=4, **threads)
                     x = np.ones((1, 4), ctl.dtype)
                     e = np.ones((2, 4), ctl.dtype)
                     ctl.process(x, e, out=np.empty((2, 4), ctl.dtype))

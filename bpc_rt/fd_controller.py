@@ -256,7 +256,8 @@ class FdBlockController(FxlmsController):
         from .progress import SlowNotice
         with SlowNotice("compiling the fd-block FXLMS kernel (first run after an install or "
                         "an edit; cached for the next runs)", after_s=2.0):
-            warm_up_fd(dtypes=(self.dtype.name,))
+            from .controller import warm_up
+            warm_up(dtypes=(self.dtype.name,), variants=("fd-block",), parallel=(False,))
 
     def process(self, x, e, out=None):
         """Run one block: output with the current weights, then adapt.
@@ -282,23 +283,3 @@ class FdBlockController(FxlmsController):
 
     def close(self):
         """Nothing to stop (no threads)."""
-
-
-def warm_up_fd(dtypes=("float64", "float32")):
-    """Compile (or load from numba's disk cache) the fd-block kernel for each dtype.
-
-    Returns
-    -------
-    n : int
-        Number of combinations run.
-    """
-    n = 0
-    g = np.full((2, 2, 3), 0.1)
-    for dt in dtypes:
-        for norm in (False, True):
-            ctl = FdBlockController(g, n_taps=3, step=1e-3, leakage=1e-3, normalized=norm,
-                                    groups=[([0], [0]), ([1], [1])], dtype=dt, max_block=4)
-            ctl.process(np.ones((1, 4), ctl.dtype), np.ones((2, 4), ctl.dtype),
-                        out=np.empty((2, 4), ctl.dtype))
-            n += 1
-    return n

@@ -211,6 +211,8 @@ def test_parallel_partition_balances_and_keeps_groups_whole_when_normalised():
 def test_warm_up_function_and_method():
     assert warm_up(dtypes=("float64",), variants=("sample",), parallel=(False,),
                    normalized=(False,)) == 1
+    # fd-block too (its controller takes no thread arguments); parallel is skipped for it
+    assert warm_up(dtypes=("float32",), variants=("fd-block",), parallel=(False, True)) == 2
     c = ctl(dtype="float32", variant="block")
     w = np.random.default_rng(5).standard_normal((3, 1, 6)).astype(np.float32)
     c.set_weights(w)
