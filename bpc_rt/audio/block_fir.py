@@ -53,7 +53,7 @@ import numpy as np
 from numba import njit
 from scipy.fft import next_fast_len
 
-from .mimo_fir import check_fir
+from .mimo_fir import check_block, check_fir
 
 __all__ = ["BlockFir"]
 
@@ -178,13 +178,7 @@ class BlockFir:
         ``out`` may be any float dtype and any strides (e.g. the transpose of
         a (B, channels) audio buffer).  Returns ``out``.
         """
-        if x.ndim != 2 or x.shape[0] != self.n_in:
-            raise ValueError(f"x must have shape ({self.n_in}, B), got {x.shape}")
-        nb = x.shape[1]
-        if out.shape != (self.n_out, nb):
-            raise ValueError(f"out must have shape ({self.n_out}, {nb}), got {out.shape}")
-        if nb > self.max_block:
-            raise ValueError(f"block of {nb} samples exceeds max_block={self.max_block}")
+        nb = check_block(x, out, self.n_in, self.n_out, self.max_block)
         if nb == 0:
             return out
         _push(self._win, x, nb)

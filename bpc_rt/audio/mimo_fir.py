@@ -67,7 +67,7 @@ from numba import njit
 
 from .lane_fft import forward, inverse_add, tables
 
-__all__ = ["MimoFir", "default_partition", "check_fir"]
+__all__ = ["MimoFir", "default_partition", "check_fir", "check_block"]
 
 
 def default_partition(n_taps: int) -> int:
@@ -126,6 +126,19 @@ def check_fir(h, max_block):
     if max_block < 1:
         raise ValueError(f"max_block must be >= 1, got {max_block}")
     return h, max_block
+
+
+def check_block(x, out, n_in, n_out, max_block) -> int:
+    """One ``process`` call's arrays checked against the filter (ValueError): ``x`` (n_in,
+    B), ``out`` (n_out, B), ``B <= max_block``; returns ``B``."""
+    if x.ndim != 2 or x.shape[0] != n_in:
+        raise ValueError(f"x must have shape ({n_in}, B), got {x.shape}")
+    nb = x.shape[1]
+    if out.shape != (n_out, nb):
+        raise ValueError(f"out must have shape ({n_out}, {nb}), got {out.shape}")
+    if nb > max_block:
+        raise ValueError(f"block of {nb} samples exceeds max_block={max_block}")
+    return nb
 
 
 # --- the jitted kernels -------------------------------------------------------------------
@@ -456,12 +469,6 @@ class MimoFir:
         may be any float dtype and any strides (e.g. the transpose of a
         (B, channels) audio buffer). Returns ``out``.
         """
-        if x.ndim != 2 or x.shape[0] != self.n_in:
-            raise ValueError(f"x must have shape ({self.n_in}, B), got {x.shape}")
-        nb = x.shape[1]
-        if out.shape != (self.n_out, nb):
-            raise ValueError(f"out must have shape ({self.n_out}, {nb}), got {out.shape}")
-        if nb > self.max_block:
-            raise ValueError(f"block of {nb} samples exceeds max_block={self.max_block}")
+        check_block(x, out, self.n_in, self.n_out, self.max_block)
         _run(x, out, *self._args)
         return out
