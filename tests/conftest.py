@@ -21,3 +21,22 @@ def write_yaml(tmp_path):
         p.write_text(text)
         return p
     return _write
+
+
+@pytest.fixture
+def run_counting_allocations():
+    """Run a Python script in a fresh interpreter with numba's allocation counters on
+    (``NUMBA_NRT_STATS=1``); returns the JSON its last stdout line prints."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    def run(script):
+        env = dict(os.environ, NUMBA_NRT_STATS="1")
+        res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                             text=True, timeout=600)
+        assert res.returncode == 0, res.stderr
+        return json.loads(res.stdout.strip().splitlines()[-1])
+
+    return run

@@ -7,10 +7,6 @@ block, and that a closed loop on the loopback card ends where the block
 variant's does.
 """
 
-import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
@@ -130,12 +126,8 @@ _ALLOC_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_per_block_path_allocates_nothing():
-    env = dict(os.environ, NUMBA_NRT_STATS="1")
-    res = subprocess.run([sys.executable, "-c", _ALLOC_SCRIPT], env=env, capture_output=True,
-                         text=True, timeout=600)
-    assert res.returncode == 0, res.stderr
-    rows = json.loads(res.stdout.strip().splitlines()[-1])
+def test_per_block_path_allocates_nothing(run_counting_allocations):
+    rows = run_counting_allocations(_ALLOC_SCRIPT)
     assert len(rows) == 4
     for r in rows:
         assert r["many"] <= r["one"] == 0, r

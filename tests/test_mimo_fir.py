@@ -1,10 +1,6 @@
 """MimoFir: exact streaming MIMO FIR, bit-for-bit the same for any block split, zero
 pairs skipped, nothing allocated per block; BlockFir (the JACK plant's) exact too."""
 
-import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -190,12 +186,8 @@ print(json.dumps(rows))
 """
 
 
-def test_process_allocates_nothing():
-    env = dict(os.environ, NUMBA_NRT_STATS="1")
-    res = subprocess.run([sys.executable, "-c", _ALLOC_SCRIPT], env=env, capture_output=True,
-                         text=True, timeout=600)
-    assert res.returncode == 0, res.stderr
-    rows = json.loads(res.stdout.strip().splitlines()[-1])
+def test_process_allocates_nothing(run_counting_allocations):
+    rows = run_counting_allocations(_ALLOC_SCRIPT)
     assert len(rows) == 2
     for r in rows:
         assert r == {"alloc": 0, "free": 0, "mi_alloc": 0}, r
