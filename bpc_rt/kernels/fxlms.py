@@ -435,6 +435,13 @@ def _lane_bits(itemsize):
 
 
 @njit(**JIT_INLINE)
+def _entry(ro, n, lb, cs):
+    """Flat offset of history entry ``n`` of mic 0 in the chunked block at ``ro`` (chunks
+    of ``cs`` elements, ``2**lb`` lanes; mic ``ml`` is ``ml * 2**lb`` further)."""
+    return ro + (n >> lb) * cs + (n & ((1 << lb) - 1))
+
+
+@njit(**JIT_INLINE)
 def _padded_mics(nm):
     """Rows per source in the sample variant's chunked history: ``nm`` up to a multiple of 8."""
     return (nm + 7) // 8 * 8
@@ -474,7 +481,7 @@ def _append_history(t, nb, lp, rt, rh, tasks, ipar):
             rk = rt[k]
             for b in range(nb):
                 n = org + lp - 1 + b
-                o = ro + (n >> lb) * cs + (n & (lanes - 1))
+                o = _entry(ro, n, lb, cs)
                 rb = rk[b]
                 for ml in range(nm):
                     rf[o + ml * lanes] = rb[jl * nm + ml]
@@ -557,9 +564,9 @@ def _ring_move(t, lp, rh, tasks, ipar):
             shift_left(rf, ro, ((lp - 1 + lanes - 1) >> lb) * cs, (old >> lb) * cs)
         else:
             for n in range(lp - 1):
-                a = ro + (n >> lb) * cs + (n & (lanes - 1))
+                a = _entry(ro, n, lb, cs)
                 m = old + n
-                f = ro + (m >> lb) * cs + (m & (lanes - 1))
+                f = _entry(ro, m, lb, cs)
                 for ml in range(nm):
                     rf[a + ml * lanes] = rf[f + ml * lanes]
 
