@@ -32,6 +32,7 @@ import numpy as np
 
 from .errors import BpcError, ConfigError, PathModelError
 from .kernels import fxlms_block, par_block, par_end, par_wait, pause_loop, worker_loop
+from .kernels.fxlms import I_ORG
 
 __all__ = ["FxlmsController", "BlockError", "PARALLEL_MIN_MACS", "warm_up", "work_per_block",
            "working_set_bytes"]
@@ -626,7 +627,7 @@ class FxlmsController:
             self._order[th, :len(o)] = o
         self._par = np.array([self.step, self.leakage, self.eps, 0.0, 1.0], dt)
         self._ipar = np.array([self.n_taps, int(self.normalized), int(self.variant == "block"),
-                               self._h0, self._ip, lay["tr"], 0, -1], np.int64)
+                               self._h0, self._ip, 0, -1], np.int64)
         self._a = a
         self._stage_x = np.zeros(self.n_refs * self.max_block, dt)
         self._stage_e = np.zeros(self.n_mics * self.max_block, dt)
@@ -740,7 +741,7 @@ class FxlmsController:
         """Zero the weights and every history (the model is kept)."""
         for k in ("xh", "rh", "w", "sh", "rout", "cbuf", "lamb"):
             self._a[k][:] = 0
-        self._ipar[6] = 0                       # the sample variant's history ring origin
+        self._ipar[I_ORG] = 0                   # the sample variant's history ring origin
 
     def warm_up(self):
         """Compile the kernel this controller uses (no effect on its state).

@@ -142,12 +142,12 @@ def parts(sc, reps: int, rounds: int, peak: float) -> list[tuple]:
     lanes = 64 // dt.itemsize
     lp = w.shape[2] - 2 * lanes
     wrap_at = 0                                    # the origin at which the ring wraps
-    while wrap_at + 2 * B + lp + lanes <= ipar[F.I_TR]:
+    while wrap_at + 2 * B + lp + lanes <= rh.shape[2]:
         wrap_at += B
 
     def ready(name):
         """A valid ring origin for the stages called without the block's own start."""
-        F._ring_begin(B, w, ipar)
+        F._ring_begin(B, w, rh, ipar)
         if name == "history shift":
             ipar[F.I_MOVE] = wrap_at               # force the ring's move each repetition
         elif name != "whole block":

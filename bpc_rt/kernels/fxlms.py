@@ -77,8 +77,8 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
 * ``tasks`` (T, 10) int64: ``group, src_off, n_src, mic_off, n_mic, c0, nc,
   gt0, rout0, rc0``; ``srcs``/``mics`` list global source/mic indices.
 * ``order`` (n_threads, n_slots) int64: tasks per thread, ``-1`` = none.
-* ``par`` (5,): ``alpha, beta', eps, 0, 1`` (in the state dtype); ``ipar`` (8,)
-  int64: ``L, normalised, block_variant, H0, Ip, TR``, and the sample
+* ``par`` (5,): ``alpha, beta', eps, 0, 1`` (in the state dtype); ``ipar`` (7,)
+  int64: ``L, normalised, block_variant, H0, Ip``, and the sample
   variant's history ring: ``org`` (the origin, advanced by the kernel each
   block) and ``move`` (set for one block when the ring wraps).
 """
@@ -397,7 +397,7 @@ def _coefs8(cf, c):
 
 
 # ipar slots
-I_L, I_NORM, I_BLOCK, I_H0, I_IP, I_TR, I_ORG, I_MOVE = 0, 1, 2, 3, 4, 5, 6, 7
+I_L, I_NORM, I_BLOCK, I_H0, I_IP, I_ORG, I_MOVE = 0, 1, 2, 3, 4, 5, 6
 # tasks columns
 T_GROUP, T_SRC0, T_NSRC, T_MIC0, T_NMIC, T_COL0, T_NCOL, T_GT0, T_ROUT0, T_RC0 = range(10)
 # par slots
@@ -472,7 +472,7 @@ def _append_history(t, nb, lp, rt, rh, tasks, ipar):
     lb = _lane_bits(rh.itemsize)
     mp = _padded_mics(nm)
     cs = mp * lanes
-    tr = ipar[I_TR]
+    tr = rh.shape[2]
     r0 = tasks[t, T_RC0]
     org = ipar[I_ORG]
     for jl in range(nj):
@@ -509,7 +509,7 @@ def _shift_history(t, nb, lp, rh, sh, tasks, ipar):
 
 
 @njit(**JIT)
-def _ring_begin(nb, w, ipar):
+def _ring_begin(nb, w, rh, ipar):
     """Start a block on the sample variant's history ring (the calling thread, before
     any task runs).
 
@@ -530,7 +530,7 @@ def _ring_begin(nb, w, ipar):
     lanes = 64 // w.itemsize
     lp = w.shape[2] - 2 * lanes
     org = ipar[I_ORG]
-    if (org & (lanes - 1)) != 0 or org + nb + lp + lanes > ipar[I_TR]:
+    if (org & (lanes - 1)) != 0 or org + nb + lp + lanes > rh.shape[2]:
         ipar[I_MOVE] = org
         ipar[I_ORG] = 0
 
@@ -555,7 +555,7 @@ def _ring_move(t, lp, rh, tasks, ipar):
     nm = tasks[t, T_NMIC]
     mp = _padded_mics(nm)
     cs = mp * lanes
-    tr = ipar[I_TR]
+    tr = rh.shape[2]
     rf = rh.reshape(rh.size)
     r0 = tasks[t, T_RC0]
     for q in range(tasks[t, T_NSRC] * rh.shape[1]):
@@ -657,7 +657,7 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     one = par[P_ONE]
     ll = ipar[I_L]
     h0 = ipar[I_H0]
-    tr = ipar[I_TR]
+    tr = rh.shape[2]
     kk = xh.shape[0]
     hx = xh.shape[1]
     wl = w.shape[2]
@@ -806,14 +806,14 @@ def fxlms_block(x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
         Work description.
     par : (5,) ndarray
         ``alpha, beta', eps, 0, 1`` in the state dtype.
-    ipar : (8,) ndarray of int64
-        ``L, normalised, block_variant, H0, Ip, TR, org, move`` (the last two
+    ipar : (7,) ndarray of int64
+        ``L, normalised, block_variant, H0, Ip, org, move`` (the last two
         written here).
     """
     nb = x.shape[1]
     h0 = ipar[I_H0]
     _x_append(nb, x, xh, h0)
-    _ring_begin(nb, w, ipar)
+    _ring_begin(nb, w, rh, ipar)
     for t in range(tasks.shape[0]):
         run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, par,
                  ipar)
@@ -930,7 +930,7 @@ def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, s
         for b in range(nb):
             se[m, b] = e[m, b]
     _x_append(nb, sx, xh, ipar[I_H0])
-    _ring_begin(nb, w, ipar)
+    _ring_begin(nb, w, rh, ipar)
     ctrl[C_NB] = nb
     _store_release(ctrl, C_SEQ, ctrl[C_SEQ] + 1)
     _run_row(0, nb, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
