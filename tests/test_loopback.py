@@ -127,19 +127,38 @@ def _record(card, n_in, n_out, n_samples, drive):
     return rec
 
 
-def test_card_inputs_bit_for_bit_the_same_for_any_block_size():
-    """Same output samples, same latency in samples: the same input bits, block 16 or 64."""
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_card_inputs_bit_for_bit_the_same_for_any_block_size(dtype):
+    """Same output samples, same latency in samples: the same input bits, block 16 or 64,
+    whichever the plant's arithmetic."""
     cfg, geo, plan = _setup(4)
     plant = build_plant(cfg, geo, plan)
     rng = np.random.default_rng(3)
     n = 64 * 24
     drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
-    a = _record(LoopbackBackend(plant, fs=plan.fs, block=16, latency_blocks=4),
+    a = _record(LoopbackBackend(plant, fs=plan.fs, block=16, latency_blocks=4, dtype=dtype),
                 plan.n_in, plan.n_out, n, drive)
-    b = _record(LoopbackBackend(plant, fs=plan.fs, block=64, latency_blocks=1),
+    b = _record(LoopbackBackend(plant, fs=plan.fs, block=64, latency_blocks=1, dtype=dtype),
                 plan.n_in, plan.n_out, n, drive)
     assert np.abs(a).max() > 0.01
     assert np.array_equal(a, b)
+
+
+def test_float32_plant_within_the_cards_own_rounding():
+    """The float32 plant (the default) against the float64 one: they differ, by a few
+    units of the float32 samples' rounding (below 1e-6 of the signal), not more."""
+    cfg, geo, plan = _setup(1)
+    assert cfg.loopback.plant_dtype == "float32"
+    plant = build_plant(cfg, geo, plan)
+    rng = np.random.default_rng(5)
+    n = plan.block * 64
+    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
+    a = _record(LoopbackBackend(plant, fs=plan.fs, block=plan.block, dtype="float32"),
+                plan.n_in, plan.n_out, n, drive).astype(np.float64)
+    b = _record(LoopbackBackend(plant, fs=plan.fs, block=plan.block, dtype="float64"),
+                plan.n_in, plan.n_out, n, drive).astype(np.float64)
+    err = np.abs(a - b).max() / np.abs(b).max()
+    assert 0 < err < 1e-6, err
 
 
 def test_jitted_card_block_equals_the_python_path():

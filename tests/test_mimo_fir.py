@@ -60,21 +60,27 @@ def test_matches_lfilter_random_shapes_and_splits(seed):
                   reference(h, x)) < 1e-10
 
 
-@pytest.mark.parametrize("n_taps, partition, parts", [(300, None, 1), (1024, None, 1),
-                                                      (77, 4, 3), (16, None, 1), (5, 8, 1)])
-def test_bit_for_bit_for_any_block_sizes(n_taps, partition, parts):
-    """np.array_equal, not close: random sizes (0 and 1 included), other max_block."""
+@pytest.mark.parametrize("n_taps, partition, parts, dtype", [
+    (300, None, 1, "float64"), (1024, None, 1, "float64"), (77, 4, 3, "float64"),
+    (16, None, 1, "float64"), (5, 8, 1, "float64"), (300, None, 1, "float32"),
+    (1024, None, 1, "float32"), (77, 4, 3, "float32")])
+def test_bit_for_bit_for_any_block_sizes(n_taps, partition, parts, dtype):
+    """np.array_equal, not close: random sizes (0 and 1 included), other max_block; in
+    float32 arithmetic too (the loopback card's), within its rounding of direct convolution."""
     rng = np.random.default_rng(n_taps)
     h = rng.standard_normal((4, 3, n_taps)) * np.exp(-np.arange(n_taps) / (n_taps / 4))
     h[1, 2] = 0.0                                            # a zero path
     x = rng.standard_normal((3, 3000))
-    kw = dict(partition=partition, parts=parts)
+    kw = dict(partition=partition, parts=parts, dtype=dtype)
     y_one = run_blocks(MimoFir(h, 3000, **kw), x, [3000])
     for max_block, low in ((1, 1), (7, 0), (64, 1), (256, 0), (1000, 1)):
         sizes = random_splits(rng, 3000, max_block, low)
         y = run_blocks(MimoFir(h, max_block, **kw), x, sizes)
         assert np.array_equal(y, y_one), (max_block, np.abs(y - y_one).max())
-    assert relerr(y_one, reference(h, x)) < 1e-12
+    err = relerr(y_one, reference(h, x))
+    assert err < (1e-12 if dtype == "float64" else 2e-6), err
+    if dtype == "float32":      # but not exact in float64: the arithmetic is float32's
+        assert err > 1e-9, err
 
 
 def test_block_split_changes_nothing():
@@ -191,6 +197,11 @@ def test_process_allocates_nothing(run_counting_allocations):
     assert len(rows) == 2
     for r in rows:
         assert r == {"alloc": 0, "free": 0, "mi_alloc": 0}, r
+
+
+def test_dtype_other_than_float32_or_64_refused():
+    with pytest.raises(ValueError, match="float32 or float64"):
+        MimoFir(np.ones((2, 3, 4)), 8, dtype=np.float16)
 
 
 def test_bad_shapes_raise():

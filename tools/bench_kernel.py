@@ -59,6 +59,8 @@ SCENARIOS = [
          dtype="float64", variant="sample", parallel=False),
     dict(name="paper-broadband-par", fs=2048, block=32, M=30, J=30, K=1, I=90, L=90,
          groups=TWO, dtype="float64", variant="sample", parallel=True),
+    dict(name="full-broadband", fs=2048, block=32, M=30, J=30, K=1, I=90, L=90, groups=None,
+         dtype="float64", variant="sample", parallel=False),       # bench_loop's "full"
     dict(name="paper-broadband-nlms", fs=2048, block=32, M=30, J=30, K=1, I=90, L=90,
          groups=TWO, dtype="float64", variant="sample", parallel=False, normalized=True),
     dict(name="full-8k", fs=8192, block=64, M=30, J=30, K=1, I=256, L=90, groups=None,

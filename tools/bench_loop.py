@@ -5,8 +5,12 @@ Usage: ``python tools/bench_loop.py [--runs N] [--seconds S] [--json FILE]
 [--aspsim-examples DIR [--aspsim-seconds S]]``
 
 Scenarios from configs/loopback-broadband.yaml (30 x 30, I = L = 90, fs 2048,
-block 32, broadband primary): ``full`` (one group, full coupling) and
-``grouped`` (the paper's two groups).  For each run, in one process:
+block 32, broadband primary): ``full`` (one group, full coupling),
+``grouped`` (the paper's two groups) and ``full-f64plant`` (``full`` with the
+loopback plant in float64 arithmetic instead of its default float32; the
+controller is float64 in all). The scenarios run interleaved, round by round
+(the host's speed drifts), and aspsim's run sits amid them. For each run, in
+one process:
 ``loop_s_per_s`` the wall time of ``run_control`` on the unpaced loopback
 card per simulated second (the loop only: warm-up and the report excluded,
 from the report's ``wall_s``), ``kernel_s_per_s`` the same controller's
@@ -50,6 +54,8 @@ QUOTED_ASPSIM_S_PER_S = 2.07     # issue 14's text, an earlier session's figure
 SCENARIOS = {
     "full": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]}},
     "grouped": {},
+    "full-f64plant": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]},
+                      "loopback": {"plant_dtype": "float64"}},
 }
 
 
@@ -176,22 +182,31 @@ def main(argv=None) -> int:
     ap.add_argument("--aspsim-seconds", type=float, default=2.0)
     a = ap.parse_args(argv)
     res = {}
-    print(f"{'scenario':9s} {'loop s/s':>9s} {'card s/s':>9s} {'kernel s/s':>10s} "
-          f"{'(median)':>9s} {'callback s/s':>12s} {'loop/kernel':>11s}")
+    runs = {name: [] for name in SCENARIOS}
+    asp = None
+    for r in range(a.runs):                 # interleaved: the host's speed drifts
+        for name in SCENARIOS:
+            runs[name].append(run_one(name, a.seconds))
+        if a.aspsim_examples is not None and r == (a.runs - 1) // 2:
+            asp = run_aspsim(a.aspsim_examples, a.aspsim_seconds)   # amid our runs
+    print(f"{'scenario':13s} {'loop s/s':>9s} {'card s/s':>9s} {'kernel s/s':>10s} "
+          f"{'(median)':>9s} {'callback s/s':>12s} {'loop/kernel':>11s}   (median of {a.runs})")
     for name in SCENARIOS:
-        runs = [run_one(name, a.seconds) for _ in range(a.runs)]
-        med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
-        res[name] = {"runs": runs, "median": med}
-        print(f"{name:9s} {med['loop_s_per_s']:9.4f} {med['card_s_per_s']:9.4f} "
+        med = {k: float(np.median([r[k] for r in runs[name]])) for k in runs[name][0]}
+        res[name] = {"runs": runs[name], "median": med}
+        print(f"{name:13s} {med['loop_s_per_s']:9.4f} {med['card_s_per_s']:9.4f} "
               f"{med['kernel_s_per_s']:10.4f} "
               f"{med['kernel_median_s_per_s']:9.4f} "
               f"{med['callback_s_per_s']:12.4f} {med['loop/kernel']:11.2f}", flush=True)
     loop = res["full"]["median"]["loop_s_per_s"]
-    if a.aspsim_examples is not None:
-        asp = run_aspsim(a.aspsim_examples, a.aspsim_seconds)
+    if asp is not None:
         res["aspsim"] = {"s_per_s": asp, "aspsim/loop": asp / loop}
-        print(f"aspsim FxLMS (full, same run): {asp:.3f} s/s; loop is {asp / loop:.1f}x "
-              f"faster (criterion: >= 80x)")
+        print(f"aspsim FxLMS (full, same run, amid ours): {asp:.3f} s/s; the full loop is "
+              f"{asp / loop:.1f}x faster (criterion: >= 80x)")
+        for name in SCENARIOS:
+            if name != "full" and name.startswith("full"):
+                lp = res[name]["median"]["loop_s_per_s"]
+                print(f"  {name}: {asp / lp:.1f}x")
     else:
         res["quoted_aspsim"] = {"s_per_s": QUOTED_ASPSIM_S_PER_S,
                                 "quoted/loop": QUOTED_ASPSIM_S_PER_S / loop}

@@ -5,9 +5,10 @@ Usage: ``python tools/bench_plant.py [--blocks N] [--partitions 4,8,16] [--json 
 
 For each config (configs/loopback.yaml, loopback-broadband.yaml at 2048 Hz,
 loopback-48k.yaml at 48 kHz) the true plant of the loopback card is built and
-filtered block by block on random input, in one process, side by side:
-``new`` (the partitioned, block-size independent filter, at its default
-partition and at each of ``--partitions``) and ``old``
+filtered block by block on random input, in one process, side by side in five
+interleaved rounds: ``new`` (the partitioned, block-size independent filter
+in float32, the card's default, at its default partition and at each of
+``--partitions``), ``new f64`` (the same in float64) and ``old``
 (``bpc_rt.audio.block_fir.BlockFir``, the single-partition overlap-save over
 the card's block with numpy's FFT that it replaced in the loopback card;
 still the JACK plant's). Figures: median, mean and p99 time per block (the
@@ -146,15 +147,20 @@ def main(argv=None) -> int:
         period_ms = 1e3 * B / fs
         n_out, n_in = h.shape[:2]
         row = {"shape": list(h.shape), "block": B, "fs": fs}
-        cands = [("new", MimoFir(h, B))]
+        cands = [("new", MimoFir(h, B, dtype=np.float32)),      # the card's default
+                 ("new f64", MimoFir(h, B))]
         for p in [int(s) for s in a.partitions.split(",") if s]:
-            cands.append((f"new P={p}", MimoFir(h, B, partition=p)))
+            cands.append((f"new P={p}", MimoFir(h, B, partition=p, dtype=np.float32)))
         cands.append(("old", BlockFir(h, B)))
         print(f"{name}: plant {n_out} x {n_in} x {h.shape[2]}, block {B}, fs {fs:g} "
               f"(period {period_ms:.3f} ms), {cands[0][1].n_pairs} non-zero paths, "
               f"default partition {cands[0][1].partition}", flush=True)
-        for label, fir in cands:
-            t = time_blocks(fir, n_in, n_out, B, a.blocks) * 1e3
+        times = {label: [] for label, _ in cands}
+        for _ in range(5):                # interleaved rounds: the host's speed drifts
+            for label, fir in cands:
+                times[label].append(time_blocks(fir, n_in, n_out, B, max(a.blocks // 5, 1)))
+        for label, _ in cands:
+            t = np.concatenate(times[label]) * 1e3
             row[label] = {"median_ms": float(np.median(t)), "mean_ms": float(np.mean(t)),
                           "p99_ms": float(np.percentile(t, 99))}
         old = row["old"]["median_ms"]

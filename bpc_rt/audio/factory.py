@@ -16,7 +16,8 @@ def make_backend(cfg, geo, plan, primary):
         return LoopbackBackend(plant, fs=plan.fs, block=plan.block,
                                latency_blocks=cfg.loopback.latency_blocks,
                                paced=cfg.loopback.paced, seed=cfg.loopback.seed,
-                               faults=FaultInjector(events, plant.n_out))
+                               faults=FaultInjector(events, plant.n_out),
+                               dtype=cfg.loopback.plant_dtype)
     from .device import DeviceBackend
     a = cfg.audio
     return DeviceBackend(fs=plan.fs, block=plan.block, n_in=plan.n_in, n_out=plan.n_out,

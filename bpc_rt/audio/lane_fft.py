@@ -158,18 +158,21 @@ def forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0):
     """The spectrum (``b + 1`` bins x ``ci`` lanes) of the window ``buf[start:start + 2b]``
     into the rows ``x0 .. x0 + b`` of ``xr/xi``: a length-``b`` complex FFT of the
     packed pairs ``x[2k] + 1j x[2k + 1]`` (read in bit-reversed order, the first
-    two stages done on the way), then the even/odd split."""
+    two stages done on the way), then the even/odd split. In the arrays' own
+    float type (its constants too: float32 arrays are computed in float32)."""
+    one = zr.dtype.type(1.0)
+    half = zr.dtype.type(0.5)
     if b >= 4:
         for st in range(0, b, 4):
-            _first4(buf, buf, start, start + 1, rev, t0 + st, 2, zr, zi, st, ci, 1.0)
-        _cfft_from(zr, zi, b, ci, twr, twi, t0, 1.0, 4)
+            _first4(buf, buf, start, start + 1, rev, t0 + st, 2, zr, zi, st, ci, one)
+        _cfft_from(zr, zi, b, ci, twr, twi, t0, one, 4)
     else:
         for k in range(b):
             r = rev[t0 + k]
             for c in range(ci):
                 zr[r, c] = buf[start + 2 * k, c]
                 zi[r, c] = buf[start + 2 * k + 1, c]
-        _cfft_from(zr, zi, b, ci, twr, twi, t0, 1.0, 1)
+        _cfft_from(zr, zi, b, ci, twr, twi, t0, one, 1)
     for c in range(ci):
         xr[x0, c] = zr[0, c] + zi[0, c]
         xi[x0, c] = 0.0
@@ -184,26 +187,27 @@ def forward(buf, start, b, ci, zr, zi, rev, twr, twi, spr, spi, t0, xr, xi, x0):
             ai = zi[k, c]
             br = zr[b - k, c]
             bi = -zi[b - k, c]
-            er = 0.5 * (ar + br)
-            ei = 0.5 * (ai + bi)
-            orr = 0.5 * (ai - bi)           # odd = -0.5j (a - conj(z[b - k]))
-            oi = -0.5 * (ar - br)
+            er = half * (ar + br)
+            ei = half * (ai + bi)
+            orr = half * (ai - bi)          # odd = -0.5j (a - conj(z[b - k]))
+            oi = -half * (ar - br)
             xr[o, c] = er + sr * orr - si * oi
             xi[o, c] = ei + sr * oi + si * orr
 
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
-def _packed(yr, yi, y0, b, k, sr, si, c):
+def _packed(yr, yi, y0, b, k, sr, si, c, half):
     """The inverse's packed value ``z[k] = even + 1j odd`` of the bins ``k`` and ``b - k``
     (rows ``y0 + k``, ``y0 + b - k`` of ``yr/yi``, lane ``c``; ``sr + 1j si`` the
-    conjugated split twiddle of ``k``), as ``(real, imag)``."""
+    conjugated split twiddle of ``k``; ``half`` 0.5 in the arrays' type), as
+    ``(real, imag)``."""
     ar = yr[y0 + k, c]
     ai = yi[y0 + k, c]
     br = yr[y0 + b - k, c]
     bi = -yi[y0 + b - k, c]
-    dr = 0.5 * (ar - br)
-    di = 0.5 * (ai - bi)
-    return 0.5 * (ar + br) - (dr * si + di * sr), 0.5 * (ai + bi) + (dr * sr - di * si)
+    dr = half * (ar - br)
+    di = half * (ai - bi)
+    return half * (ar + br) - (dr * si + di * sr), half * (ai + bi) + (dr * sr - di * si)
 
 
 @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
@@ -214,6 +218,8 @@ def inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n, 
     sequence of the even/odd split, gathered in bit-reversed order with the
     first two stages done on the way, then the rest of the length-``b``
     inverse FFT."""
+    one = zr.dtype.type(1.0)
+    half = zr.dtype.type(0.5)
     if b >= 4:
         for st in range(0, b, 4):
             k0 = rev[t0 + st]
@@ -225,10 +231,10 @@ def inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n, 
             c2r, c2i = spr[t0 + k2], -spi[t0 + k2]
             c3r, c3i = spr[t0 + k3], -spi[t0 + k3]
             for c in range(co):
-                x0r, x0i = _packed(yr, yi, y0, b, k0, c0r, c0i, c)
-                x1r, x1i = _packed(yr, yi, y0, b, k1, c1r, c1i, c)
-                x2r, x2i = _packed(yr, yi, y0, b, k2, c2r, c2i, c)
-                x3r, x3i = _packed(yr, yi, y0, b, k3, c3r, c3i, c)
+                x0r, x0i = _packed(yr, yi, y0, b, k0, c0r, c0i, c, half)
+                x1r, x1i = _packed(yr, yi, y0, b, k1, c1r, c1i, c, half)
+                x2r, x2i = _packed(yr, yi, y0, b, k2, c2r, c2i, c, half)
+                x3r, x3i = _packed(yr, yi, y0, b, k3, c3r, c3i, c, half)
                 q0r = x0r + x1r
                 q0i = x0i + x1i
                 q1r = x0r - x1r
@@ -245,13 +251,14 @@ def inverse_add(yr, yi, y0, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc, n, 
                 zi[st + 1, c] = q1i + q3r
                 zr[st + 3, c] = q1r + q3i
                 zi[st + 3, c] = q1i - q3r
-        _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 4)
+        _cfft_from(zr, zi, b, co, twr, twi, t0, -one, 4)
     else:
         for k in range(b):
             r = rev[t0 + k]
             for c in range(co):
-                zr[r, c], zi[r, c] = _packed(yr, yi, y0, b, k, spr[t0 + k], -spi[t0 + k], c)
-        _cfft_from(zr, zi, b, co, twr, twi, t0, -1.0, 1)
+                zr[r, c], zi[r, c] = _packed(yr, yi, y0, b, k, spr[t0 + k], -spi[t0 + k], c,
+                                             half)
+        _cfft_from(zr, zi, b, co, twr, twi, t0, -one, 1)
     h = b // 2
     for k in range(h, b):
         q0 = (n + 2 * k - b) & lmask

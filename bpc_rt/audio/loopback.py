@@ -5,6 +5,11 @@ duplex card: float32 ``(frames, channels)`` buffers, every ``block`` frames.
 What the engine writes at callback k first reaches the inputs at callback
 k + ``latency_blocks`` (so an identified path includes the I/O latency, as on
 real hardware); the inputs are the plant's response plus white sensor noise.
+The plant computes in float32 by default (``loopback.plant_dtype``), the
+card's own sample format: its rounding stays below 1e-6 of the signal
+(``tests/test_loopback.py``), and it streams half the transfer-function bytes
+of float64, which bounds the plant's speed (``tools/bench_plant.py``);
+float64 is there for studies that want the plant exact to 1e-15.
 Unpaced it runs as fast as the CPU allows (CI), in the caller's thread, inside
 :meth:`advance`; paced, it is a card of its own: a thread calls the callback
 at the block rate in real time, as PortAudio's audio thread would, and
@@ -78,7 +83,7 @@ class LoopbackBackend:
     name = "loopback"
 
     def __init__(self, plant: PlantModel, *, fs: float, block: int, latency_blocks: int = 1,
-                 paced: bool = False, seed: int = 1, faults=None):
+                 paced: bool = False, seed: int = 1, faults=None, dtype=np.float32):
         if latency_blocks < 1:
             raise ValueError("latency_blocks must be >= 1: an output cannot reach the "
                              "input of the same callback")
@@ -89,11 +94,12 @@ class LoopbackBackend:
         self.latency_blocks = int(latency_blocks)
         self.paced = bool(paced)
         # plant.h is [card input, card output, t]: the plant maps outputs to inputs
-        self._fir = MimoFir(plant.h, max_block=self.block)
+        self._fir = MimoFir(plant.h, max_block=self.block, dtype=dtype)
+        self.dtype = self._fir.dtype
         self._indata = np.zeros((self.block, self.n_in), np.float32)
         self._outdata = np.zeros((self.block, self.n_out), np.float32)
-        self._fifo = np.zeros((self.latency_blocks, self.n_out, self.block))
-        self._field = np.zeros((self.n_in, self.block))
+        self._fifo = np.zeros((self.latency_blocks, self.n_out, self.block), self.dtype)
+        self._field = np.zeros((self.n_in, self.block), self.dtype)
         rng = np.random.default_rng(seed)
         noisy = np.asarray(plant.noise_rms) > 0
         self._noise = None
@@ -199,5 +205,5 @@ class LoopbackBackend:
     def describe(self) -> dict:
         return {"backend": "loopback", "latency_blocks": self.latency_blocks,
                 "paced": self.paced, "plant_speed_of_sound_m_s": self.plant.speed_of_sound,
-                "plant_taps": int(self.plant.h.shape[-1]),
+                "plant_taps": int(self.plant.h.shape[-1]), "plant_dtype": self.dtype.name,
                 "sensor_noise_rms": float(np.max(self.plant.noise_rms, initial=0.0))}

@@ -54,7 +54,10 @@ refuses to compile anything that would allocate) on arrays allocated here.
 The kernels' numba cache key holds a hash of ``lane_fft.py`` (numba's disk
 cache checks a function's own file only). Accuracy: float64 results agree
 with direct convolution to about 1e-15 relative to the signals' size
-(``tests/test_mimo_fir.py`` holds 1e-12).
+(``tests/test_mimo_fir.py`` holds 1e-12); ``dtype=float32`` computes
+everything in float32 (its constants too) to about 1e-7 (the test holds
+2e-6), still bit-for-bit the same for any block split. Lanes are padded to
+``LANE_BYTES`` (one AVX-512 vector: 8 float64 or 16 float32).
 """
 
 from __future__ import annotations
@@ -68,6 +71,8 @@ from numba import njit
 from .lane_fft import forward, inverse_add, tables
 
 __all__ = ["MimoFir", "default_partition", "check_fir", "check_block"]
+
+LANE_BYTES = 64     # channel axes padded to a multiple of this many bytes (one AVX-512 vector)
 
 
 def default_partition(n_taps: int) -> int:
@@ -186,6 +191,7 @@ def _make_kernels():
         t0 = lt[lv]
         if stamp < 0:                            # never: keeps lane_fft's stamp in the cache key
             return
+        zero = hri.dtype.type(0.0)               # sums in the filter's own float type
         for g in range(g_n):
             m = m1 + g
             start = (m * b - 2 * b) & (cap - 1)
@@ -203,8 +209,8 @@ def _make_kernels():
                 o = lin[o0 + oo]
                 hrow = lh[lv] + (k * no + oo) * n_part
                 for g in range(g_n):
-                    sr = 0.0
-                    si = 0.0
+                    sr = zero
+                    si = zero
                     for j in range(n_part):
                         sl = s0 + g - j
                         if sl >= ring:
@@ -328,10 +334,13 @@ class MimoFir:
         Skip the (o, i) pairs whose taps are all zero, and in every
         partition the inputs whose taps there are all zero (default). False
         computes every pair everywhere (for tests).
+    dtype : float32 or float64
+        The arithmetic and the state (default float64); inputs and outputs
+        may be either.
 
     Attributes
     ----------
-    n_out, n_in, n_taps, max_block, partition, parts
+    n_out, n_in, n_taps, max_block, partition, parts, dtype
     levels : list of (b, s, K)
         The FFT levels: block ``b``, first tap ``s``, ``K`` partitions (FFT
         length ``2b``).
@@ -340,9 +349,12 @@ class MimoFir:
     """
 
     def __init__(self, h, max_block: int, *, partition: int | None = None,
-                 parts: int | None = None, skip_zero_pairs: bool = True):
+                 parts: int | None = None, skip_zero_pairs: bool = True, dtype=np.float64):
         h, max_block = check_fir(h, max_block)
         h = np.asarray(h, dtype=np.float64)
+        self.dtype = dt = np.dtype(dtype)
+        if dt not in (np.float32, np.float64):
+            raise ValueError(f"dtype must be float32 or float64, got {dt}")
         self.n_out, self.n_in, self.n_taps = h.shape
         self.max_block = max_block
         p_len = default_partition(self.n_taps) if partition is None else int(partition)
@@ -361,13 +373,14 @@ class MimoFir:
         self._pi = pi.astype(np.int64)
         self.pairs = np.stack([self._po, self._pi], axis=1)
         i64 = np.int64
-        ci = -(-self.n_in // 8) * 8                     # lanes: channels padded to 8
-        co = -(-self.n_out // 8) * 8
+        ln = LANE_BYTES // dt.itemsize                  # lanes: channels padded to a vector
+        ci = -(-self.n_in // ln) * ln
+        co = -(-self.n_out // ln) * ln
 
         # direct part: taps [0, P) of the inputs with any there, (P, n_active, co)
         w = min(p_len, self.n_taps)
         self._hin = np.flatnonzero(nz[:, :, :w].any(axis=(0, 2))).astype(i64)
-        hd = np.zeros((-(-p_len // 4) * 4, self._hin.size, co))
+        hd = np.zeros((-(-p_len // 4) * 4, self._hin.size, co), dt)
         hd[:w, :, :self.n_out] = h[:, self._hin, :w].transpose(2, 1, 0)
         self._hd = hd
 
@@ -418,23 +431,23 @@ class MimoFir:
 
         self._lin = cat(lin, i64)
         # one row of 2 ci lanes per (bin, output, partition): real parts, then imaginary
-        self._hri = np.ascontiguousarray(np.concatenate([cat(hr, np.float64, ci),
-                                                         cat(hi, np.float64, ci)], axis=1))
+        self._hri = np.ascontiguousarray(np.concatenate([cat(hr, dt, ci),
+                                                         cat(hi, dt, ci)], axis=1))
         self._rev = cat(rev, i64)
-        self._twr, self._twi = cat(twr, np.float64), cat(twi, np.float64)
-        self._spr, self._spi = cat(spr, np.float64), cat(spi, np.float64)
+        self._twr, self._twi = cat(twr, dt), cat(twi, dt)
+        self._spr, self._spi = cat(spr, dt), cat(spi, dt)
 
         bmax = max([lv[0] for lv in self.levels], default=2)
         cap = 1 << (max(2 * bmax, p_len) + max_block + 4).bit_length()
-        self._buf = np.zeros((2 * cap, ci))             # mirrored: windows contiguous
-        self._acc = np.zeros((1 << (bmax + max_block).bit_length(), co))   # output ring
-        self._hz = np.zeros((4, co))             # the head's sums
-        self._xr = np.zeros((max(xoff, 1), ci))          # the levels' delay lines
-        self._xi = np.zeros((max(xoff, 1), ci))
-        self._yr = np.zeros((gmax * (bmax + 1), co))
-        self._yi = np.zeros((gmax * (bmax + 1), co))
-        self._zr = np.zeros((bmax, max(ci, co)))
-        self._zi = np.zeros((bmax, max(ci, co)))
+        self._buf = np.zeros((2 * cap, ci), dt)             # mirrored: windows contiguous
+        self._acc = np.zeros((1 << (bmax + max_block).bit_length(), co), dt)   # output ring
+        self._hz = np.zeros((4, co), dt)             # the head's sums
+        self._xr = np.zeros((max(xoff, 1), ci), dt)          # the levels' delay lines
+        self._xi = np.zeros((max(xoff, 1), ci), dt)
+        self._yr = np.zeros((gmax * (bmax + 1), co), dt)
+        self._yi = np.zeros((gmax * (bmax + 1), co), dt)
+        self._zr = np.zeros((bmax, max(ci, co)), dt)
+        self._zi = np.zeros((bmax, max(ci, co)), dt)
         self._state = np.zeros(1, np.int64)
         self._args = (self._state, self._buf, self._acc, self._hz, self._hd, self._hin,
                       self._lb, self._ld, self._lk, self._lr, self._lt, self._lh, self._lx,

@@ -307,6 +307,9 @@ class LoopbackConfig:
         None, range=(100.0, 2000.0), doc="true plant's c (model mismatch); null: same as model")
     paced: bool = spec(False, doc="pace blocks to real time (else as fast as the CPU allows)")
     seed: int = spec(1, range=(0, None))
+    plant_dtype: Literal["float32", "float64"] = spec(
+        "float32", doc="the simulated plant's arithmetic: float32, as the card's samples "
+                       "(rounding below 1e-6 of the signal, 1.3x faster), or float64")
     faults: FaultsConfig = spec(FaultsConfig())
     room: RoomConfig | None = spec(None, doc="a shoebox room; null: free field")
 
