@@ -11,7 +11,12 @@ One row per scenario: ``macs_per_sample`` counts the algorithm's work
 ``gmacs`` the MAC rate that median implies, ``peak_gflops`` a single-thread
 BLAS matrix product (float64 or float32, as the row) measured in the same run,
 ``efficiency = 2 gmacs / peak_gflops`` (for parallel rows still against the
-one-thread peak), and ``numpy_rtf`` the real-time factor of a straightforward
+one-thread peak); for serial rows also ``efficiency_paired`` (``eff_pr``): the
+blocks are timed in ``ROUNDS`` rounds, each right after its own peak (best of
+two products), and it is the median over the rounds of each round's median
+rate over its own peak (the host's speed drifts by tens of per cent within
+seconds: a single peak taken before pairs the kernel's slow seconds with the
+machine's fast ones), and ``numpy_rtf`` the real-time factor of a straightforward
 vectorised numpy per-sample implementation, timed on a shorter signal.
 Blocks are timed back to back (``rtf_median``, ``rtf_p99``) and then paced at
 the block period with the CPU idle in between, as a stream would deliver them
@@ -129,6 +134,9 @@ def numpy_per_sample(g_hat, x, e, n_taps, step, leakage, groups=None):
     return y, W
 
 
+ROUNDS = 8      # kernel timing rounds, each paired with a peak taken just before it
+
+
 def peak_gflops(dtype, n=1536, repeat=5):
     """Single-thread BLAS matrix-product rate (best of ``repeat``), GFLOP/s."""
     rng = np.random.default_rng(0)
@@ -173,10 +181,19 @@ def bench(sc, n_blocks, n_paced, serial_median=None):
         ctl.process(xs[i % pool], es[i % pool], out=y)
     times = np.empty(n_blocks)
     clock = time.perf_counter
-    for i in range(n_blocks):
-        t0 = clock()
-        ctl.process(xs[i % pool], es[i % pool], out=y)
-        times[i] = clock() - t0
+    # in ROUNDS rounds, each after its own BLAS peak: the host's speed drifts by tens of
+    # per cent within seconds, and a peak taken once, before, pairs the kernel's slow
+    # minutes with the machine's fast ones
+    edges = np.linspace(0, n_blocks, ROUNDS + 1).astype(int)
+    peaks, round_med = [], []
+    for r in range(ROUNDS):
+        if not sc["parallel"]:
+            peaks.append(peak_gflops(dt, repeat=2))
+        for i in range(edges[r], edges[r + 1]):
+            t0 = clock()
+            ctl.process(xs[i % pool], es[i % pool], out=y)
+            times[i] = clock() - t0
+        round_med.append(float(np.median(times[edges[r]:edges[r + 1]])))
     med = float(np.median(times))
     period = B / fs
     # paced: one block per block period, as a stream delivers them (the CPU idles between)
@@ -221,6 +238,11 @@ def bench(sc, n_blocks, n_paced, serial_median=None):
     row["threads"] = ctl.n_threads
     if serial_median is not None:
         row["speedup_vs_serial"] = serial_median / med
+    if peaks:
+        eff = [2 * macs * B / m / 1e9 / p for m, p in zip(round_med, peaks, strict=True)]
+        row["efficiency_rounds"] = eff
+        row["efficiency_paired"] = float(np.median(eff))
+        row["round_peaks_gflops"] = peaks
     return row, med
 
 
@@ -347,6 +369,7 @@ _COLS = [("name", "name", 21, "{}"), ("fs", "fs", 6, "{}"), ("block", "B", 4, "{
          ("rtf_median", "rtf_med", 7, "{:.4f}"), ("rtf_paced_median", "rtf_pace", 8, "{:.4f}"),
          ("gmacs", "GMAC/s", 6, "{:.2f}"),
          ("peak_gflops", "peak", 5, "{:.1f}"), ("efficiency", "eff", 5, "{:.3f}"),
+         ("efficiency_paired", "eff_pr", 6, "{:.3f}"),
          ("numpy_rtf", "np_rtf", 7, "{:.2f}"), ("speedup_vs_numpy", "x_numpy", 7, "{:.0f}"),
          ("state_bytes", "state_B", 8, "{}"), ("speedup_vs_serial", "x_ser", 5, "{:.2f}")]
 
