@@ -144,6 +144,49 @@ def test_card_inputs_bit_for_bit_the_same_for_any_block_size(dtype):
     assert np.array_equal(a, b)
 
 
+@pytest.mark.parametrize("block, lat", [(16, 1), (64, 2)])
+def test_plant_thread_gives_the_same_bits(block, lat):
+    """The plant's run-ahead part in the worker thread, beside the callback: the card's
+    inputs are bit-for-bit the serial card's (and the thread ends with the card)."""
+    import threading
+    cfg, geo, plan = _setup(lat)
+    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    rng = np.random.default_rng(7)
+    n = 64 * 30
+    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
+    serial = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat)
+    threaded = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat,
+                               plant_thread=True)
+    assert not serial.plant_thread and threaded.plant_thread
+    a = _record(serial, plan.n_in, plan.n_out, n, drive)
+    b = _record(threaded, plan.n_in, plan.n_out, n, drive)
+    assert np.abs(a).max() > 0.01
+    assert np.array_equal(a, b)
+    assert not any(t.name == "bpc-loopback-plant" for t in threading.enumerate())
+
+
+def test_plant_thread_config_and_faults():
+    """auto follows the CPUs the process may use; a card with faults stays serial."""
+    import os
+
+    from bpc_rt.audio.factory import make_backend
+    cfg, geo, plan = _setup(1, "loopback: {plant_thread: 'on', snr_db: null}")
+    card = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    assert card.plant_thread and card.describe()["plant_thread"] is True
+    cfg, geo, plan = _setup(1, "loopback: {plant_thread: 'off', snr_db: null}")
+    assert not make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
+    cfg, geo, plan = _setup(1)
+    assert cfg.loopback.plant_thread == "auto"
+    auto = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
+    assert auto == (len(os.sched_getaffinity(0)) >= 2)
+    cfg, geo, plan = _setup(1, """
+loopback:
+  plant_thread: 'on'
+  faults: {events: [{kind: dead_mic, at_s: 0.1, channel: 1}]}
+""")
+    assert not make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
+
+
 def test_float32_plant_within_the_cards_own_rounding():
     """The float32 plant (the default) against the float64 one: they differ, by a few
     units of the float32 samples' rounding (below 1e-6 of the signal), not more."""

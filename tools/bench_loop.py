@@ -5,10 +5,13 @@ Usage: ``python tools/bench_loop.py [--runs N] [--seconds S] [--json FILE]
 [--aspsim-examples DIR [--aspsim-seconds S]]``
 
 Scenarios from configs/loopback-broadband.yaml (30 x 30, I = L = 90, fs 2048,
-block 32, broadband primary): ``full`` (one group, full coupling),
-``grouped`` (the paper's two groups) and ``full-f64plant`` (``full`` with the
-loopback plant in float64 arithmetic instead of its default float32; the
-controller is float64 in all). The scenarios run interleaved, round by round
+block 32, broadband primary), the card as configured by default (plant in
+float32, its run-ahead part in a thread beside the callback when the process
+has 2 CPUs): ``full`` (one group, full coupling), ``grouped`` (the paper's
+two groups); and ``full-serial`` (``full`` with ``loopback.plant_thread:
+off``: one thread, as aspsim) and ``full-f64-serial`` (that with the plant in
+float64 too: the card as it was before both). The controller is float64 in
+all. The scenarios run interleaved, round by round
 (the host's speed drifts), and aspsim's run sits amid them. For each run, in
 one process:
 ``loop_s_per_s`` the wall time of ``run_control`` on the unpaced loopback
@@ -54,8 +57,10 @@ QUOTED_ASPSIM_S_PER_S = 2.07     # issue 14's text, an earlier session's figure
 SCENARIOS = {
     "full": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]}},
     "grouped": {},
-    "full-f64plant": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]},
-                      "loopback": {"plant_dtype": "float64"}},
+    "full-serial": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]},
+                    "loopback": {"plant_thread": "off"}},
+    "full-f64-serial": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]},
+                        "loopback": {"plant_dtype": "float64", "plant_thread": "off"}},
 }
 
 

@@ -5,6 +5,15 @@ from __future__ import annotations
 __all__ = ["make_backend"]
 
 
+def _plant_thread(choice: str) -> bool:
+    """``loopback.plant_thread``: on, off, or auto (on when the process may use 2 CPUs)."""
+    if choice != "auto":
+        return choice == "on"
+    import os
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (n or 1) >= 2
+
+
 def make_backend(cfg, geo, plan, primary):
     """A started-nowhere backend for ``cfg.audio.backend`` (sounddevice imported only here)."""
     if cfg.audio.backend == "loopback":
@@ -17,7 +26,8 @@ def make_backend(cfg, geo, plan, primary):
                                latency_blocks=cfg.loopback.latency_blocks,
                                paced=cfg.loopback.paced, seed=cfg.loopback.seed,
                                faults=FaultInjector(events, plant.n_out),
-                               dtype=cfg.loopback.plant_dtype)
+                               dtype=cfg.loopback.plant_dtype,
+                               plant_thread=_plant_thread(cfg.loopback.plant_thread))
     from .device import DeviceBackend
     a = cfg.audio
     return DeviceBackend(fs=plan.fs, block=plan.block, n_in=plan.n_in, n_out=plan.n_out,

@@ -11,7 +11,9 @@ card's own sample format: its rounding stays below 1e-6 of the signal
 of float64, which bounds the plant's speed (``tools/bench_plant.py``);
 float64 is there for studies that want the plant exact to 1e-15.
 Unpaced it runs as fast as the CPU allows (CI), in the caller's thread, inside
-:meth:`advance`; paced, it is a card of its own: a thread calls the callback
+:meth:`advance` (with ``plant_thread``, the plant's run-ahead part, about
+three quarters of its work, runs in a worker thread beside each callback:
+``_PlantWorker``); paced, it is a card of its own: a thread calls the callback
 at the block rate in real time, as PortAudio's audio thread would, and
 :meth:`advance` only waits.
 """
@@ -36,23 +38,27 @@ _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
 
 
 def _make_card_block():
-    global _fir_run
-    # the plant's kernel a global (a dispatcher in a closure cell misses numba's cache);
-    # the stamp of the files it is compiled from, a cell: recompiles when they change
+    global _fir_run, _fir_now
+    # the plant's kernels globals (a dispatcher in a closure cell misses numba's cache);
+    # the stamp of the files they are compiled from, a cell: recompiles when they change
     _fir_run = mimo_fir._run
+    _fir_now = mimo_fir.run_now
     h = hashlib.sha256()
     for f in (Path(mimo_fir.__file__), Path(mimo_fir.__file__).with_name("lane_fft.py")):
         h.update(f.read_bytes())                          # all the plant's jitted code
     stamp = int(h.hexdigest()[:15], 16)
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def card_block(fifo, slot_out, outdata, slot_in, field, indata, noise, k_noise, fir_args):
+    def card_block(fifo, slot_out, outdata, slot_in, field, indata, noise, k_noise, fir_args,
+                   whole):
         """The card's block around the engine's callback, in one call.
 
         Stores the engine's last output block (``outdata``, (B, n_out) float32)
         in the latency FIFO at ``slot_out`` (if >= 0), runs the plant on the
-        FIFO's ``slot_in`` into ``field`` (n_in, B), and writes ``indata`` (B,
-        n_in) float32 = the field plus the sensor noise block ``k_noise`` (if
+        FIFO's ``slot_in`` into ``field`` (n_in, B): the whole block if
+        ``whole``, else all but its run-ahead part (``mimo_fir.run_now``: the
+        plant worker runs the rest beside the callback), and writes ``indata``
+        (B, n_in) float32 = the field plus the sensor noise block ``k_noise`` (if
         ``noise`` has blocks), rounded as numpy's ``copyto`` and ``+=`` would.
         """
         n_blk, n_o = outdata.shape
@@ -60,7 +66,10 @@ def _make_card_block():
             for j in range(n_blk):
                 for o in range(n_o):
                     fifo[slot_out, o, j] = outdata[j, o]
-        _fir_run(fifo[slot_in], field, *fir_args)
+        if whole:
+            _fir_run(fifo[slot_in], field, *fir_args)
+        else:
+            _fir_now(fifo[slot_in], field, *fir_args)
         n_i = field.shape[0]
         for j in range(n_blk):
             for i in range(n_i):
@@ -73,8 +82,55 @@ def _make_card_block():
     return card_block
 
 
-_fir_run = None
+_fir_run = _fir_now = None
 card_block = _make_card_block()
+
+
+class _PlantWorker:
+    """A thread that runs the plant's run-ahead part (``mimo_fir.run_ahead``, nogil)
+    while the engine's callback runs: the work of a block's last boundary only adds
+    to later blocks' outputs, so it overlaps the callback that computes the next
+    outputs, as a real card's acoustics run beside the CPU. Two locks hand the
+    block over (no spinning); the results are bit-for-bit the serial card's."""
+
+    def __init__(self, fir_args):
+        self._args = fir_args
+        self._go = threading.Lock()
+        self._go.acquire()
+        self._done = threading.Lock()
+        self._done.acquire()
+        self._stop = False
+        self._error = None
+        self._thread = threading.Thread(target=self._loop, name="bpc-loopback-plant",
+                                        daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            self._go.acquire()
+            if self._stop:
+                self._done.release()
+                return
+            try:
+                mimo_fir.run_ahead(*self._args)
+            except BaseException as exc:   # handed to the card's thread, not lost
+                self._error = exc
+            self._done.release()
+
+    def start_block(self) -> None:
+        self._go.release()
+
+    def wait(self) -> None:
+        self._done.acquire()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def close(self) -> None:
+        self._stop = True
+        self._go.release()
+        self._done.acquire()
+        self._thread.join(timeout=5.0)
 
 
 class LoopbackBackend:
@@ -83,7 +139,8 @@ class LoopbackBackend:
     name = "loopback"
 
     def __init__(self, plant: PlantModel, *, fs: float, block: int, latency_blocks: int = 1,
-                 paced: bool = False, seed: int = 1, faults=None, dtype=np.float32):
+                 paced: bool = False, seed: int = 1, faults=None, dtype=np.float32,
+                 plant_thread: bool = False):
         if latency_blocks < 1:
             raise ValueError("latency_blocks must be >= 1: an output cannot reach the "
                              "input of the same callback")
@@ -115,6 +172,10 @@ class LoopbackBackend:
         self._running = False
         self.faults = faults if faults is not None and faults.any else None
         self._status = 0
+        # the run-ahead part of the plant beside the callback (not with faults, whose
+        # hooks act on the plant's input between blocks: there the card stays serial)
+        self.plant_thread = bool(plant_thread) and self.faults is None
+        self._worker = None
 
     @property
     def realtime(self) -> bool:
@@ -124,6 +185,8 @@ class LoopbackBackend:
     def start(self, callback) -> None:
         self._callback = callback
         self._t0 = time.perf_counter()
+        if self.plant_thread and self._worker is None:
+            self._worker = _PlantWorker(self._fir.args)
         if self.paced:
             self._running = True
             self._thread = threading.Thread(target=self._card, name="bpc-loopback-card",
@@ -147,9 +210,18 @@ class LoopbackBackend:
         fl = self.faults
         if fl is None:          # one jitted call around the callback (issue 14)
             noise = self._noise if self._noise is not None else self._no_noise
+            w = self._worker
             card_block(self._fifo, self._pending, self._outdata, slot, self._field,
-                       self._indata, noise, self._k % _NOISE_BLOCKS, self._fir.args)
-            self._callback(self._indata, self._outdata, self.block, None, 0)
+                       self._indata, noise, self._k % _NOISE_BLOCKS, self._fir.args,
+                       w is None)
+            if w is None:
+                self._callback(self._indata, self._outdata, self.block, None, 0)
+            else:
+                w.start_block()             # the plant's run-ahead part, beside:
+                try:
+                    self._callback(self._indata, self._outdata, self.block, None, 0)
+                finally:
+                    w.wait()
             self._pending = slot
             self._k += 1
             return
@@ -201,9 +273,13 @@ class LoopbackBackend:
             self._thread.join(timeout=5.0)
         self._thread = None
         self._callback = None
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     def describe(self) -> dict:
         return {"backend": "loopback", "latency_blocks": self.latency_blocks,
                 "paced": self.paced, "plant_speed_of_sound_m_s": self.plant.speed_of_sound,
                 "plant_taps": int(self.plant.h.shape[-1]), "plant_dtype": self.dtype.name,
+                "plant_thread": self.plant_thread,
                 "sensor_noise_rms": float(np.max(self.plant.noise_rms, initial=0.0))}

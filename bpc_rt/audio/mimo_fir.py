@@ -30,6 +30,11 @@ buffers):
   in), reading each transfer function once for all of them, and added into
   one output ring.
 
+A block's work splits in two (:func:`run_now`, :func:`run_ahead`; ``_run``
+and ``process`` do both): the levels' boundaries inside the block and the
+head, which its outputs need, and the levels' work at its last boundary,
+which only adds to later outputs and may run at any time before the next
+block (the loopback card runs it in a thread beside the engine's callback).
 Every sample receives its terms in one order whatever the blocks: the
 levels' parts from the largest level down (a sample's boundary in a larger
 level is never later than in a smaller one, and a card block runs its levels
@@ -158,7 +163,7 @@ def _lane_fft_stamp() -> int:
 
 
 def _make_kernels():
-    global _level
+    global _level, _boundaries, _run_now, _run_ahead
     # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
     # key and a dispatcher pickles differently in every process; the int stamp is a
     # cell in both functions, so both recompile when lane_fft.py changes
@@ -235,18 +240,56 @@ def _make_kernels():
     _level = level
 
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
-    def run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
-             hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
-        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on.
+    def boundaries(n0, n1, last, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """The levels' work, largest level first, for their boundaries in ``(n0, n1)``, and
+        ``n1`` itself if ``last``, into the output ring ``acc``."""
+        n_lev = lb.shape[0] if stamp >= 0 else 0    # (always: the stamp's use)
+        for lv in range(n_lev - 1, -1, -1):
+            b = lb[lv]
+            m1 = n0 // b + 1
+            n_b = (n1 if last else n1 - 1) // b - m1 + 1
+            while n_b > 0:
+                g = min(n_b, gmax)
+                _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
+                       xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
+                m1 += g
+                n_b -= g
 
-        The block enters the input ring; the levels, largest first, add their
-        outputs for the boundaries in ``(n0, n0 + B]`` (their inputs are all in)
-        into the output ring ``acc``; then each output sample is its ``acc`` plus
-        the direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P`` in fours, then
-        ``i``; four samples share each row of ``hd``). Every sample
-        thus gets its terms in one order (levels from the largest, then the head)
-        whatever the blocks. ``fastmath`` only to contract multiply-adds (no
-        reassociation), the same in every call.
+    _boundaries = boundaries
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                  hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """The levels' work at the boundary ``n = state[0]`` (the end of the last block),
+        if not done yet (``state[1]``): it only adds to outputs from ``n`` on, so it may
+        run any time before the next block (the loopback card runs it beside the
+        engine's callback)."""
+        n = state[0]
+        if state[1] != n:
+            _boundaries(n - 1, n, True, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                        hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+            state[1] = n
+
+    _run_ahead = run_ahead
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def run_now(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni,
+                lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on,
+        leaving the work at the block's last boundary to :func:`run_ahead`.
+
+        The last block's :func:`run_ahead` first, if it is pending; the block
+        enters the input ring; the levels, largest first, add their outputs for
+        the boundaries in ``(n0, n0 + B)`` (their inputs are all in) into the
+        output ring ``acc``; then each output sample is its ``acc`` plus the
+        direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P`` in fours, then
+        ``i``; four samples share each row of ``hd``). A level's part for a sample
+        comes from its last boundary at or before the sample, and a larger level's
+        boundary is never the later one, so every sample gets its terms in one
+        order (levels from the largest, then the head) whatever the blocks and
+        whenever the run-ahead part runs. ``fastmath`` only to contract
+        multiply-adds (no reassociation), the same in every call.
         """
         n_in, nb = x.shape
         n_out = out.shape[0]
@@ -256,6 +299,8 @@ def _make_kernels():
         lmask = acc.shape[0] - 1
         p_len = hd.shape[0]                          # P, rounded up to 4
         nh = hin.shape[0]
+        _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                   hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         n0 = state[0]
         for j in range(nb):
             q = (n0 + j) & mask
@@ -263,17 +308,8 @@ def _make_kernels():
                 v = x[i, j]
                 buf[q, i] = v
                 buf[q + cap, i] = v
-        n_lev = lb.shape[0] if stamp >= 0 else 0    # (always: the stamp's use)
-        for lv in range(n_lev - 1, -1, -1):
-            b = lb[lv]
-            m1 = n0 // b + 1
-            n_b = (n0 + nb) // b - m1 + 1
-            while n_b > 0:
-                g = min(n_b, gmax)
-                _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
-                       xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc)
-                m1 += g
-                n_b -= g
+        _boundaries(n0, n0 + nb, False, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         for j0 in range(0, nb, 4):                   # four samples at a time, always: the
             for jj in range(4):                      # sums of samples past the block unused
                 for o in range(co):
@@ -306,11 +342,22 @@ def _make_kernels():
                     acc[q, o] = 0.0
         state[0] = n0 + nb
 
-    return run
+    _run_now = run_now
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def run(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+            hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """One whole block: :func:`run_now`, then :func:`run_ahead`."""
+        _run_now(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni,
+                 lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+        _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                   hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+
+    return run, run_now, run_ahead
 
 
-_level = None
-_run = _make_kernels()
+_level = _boundaries = _run_now = _run_ahead = None
+_run, run_now, run_ahead = _make_kernels()
 
 
 class MimoFir:
@@ -448,7 +495,7 @@ class MimoFir:
         self._yi = np.zeros((gmax * (bmax + 1), co), dt)
         self._zr = np.zeros((bmax, max(ci, co)), dt)
         self._zi = np.zeros((bmax, max(ci, co)), dt)
-        self._state = np.zeros(1, np.int64)
+        self._state = np.zeros(2, np.int64)    # next sample; boundary done by run_ahead
         self._args = (self._state, self._buf, self._acc, self._hz, self._hd, self._hin,
                       self._lb, self._ld, self._lk, self._lr, self._lt, self._lh, self._lx,
                       self._lio, self._lni, self._lin, self._hri, self._xr,
@@ -473,7 +520,7 @@ class MimoFir:
         """Forget the input history (as if all past input were zero)."""
         for a in (self._buf, self._acc, self._xr, self._xi):
             a[:] = 0.0
-        self._state[0] = 0
+        self._state[:] = 0
 
     def process(self, x, out):
         """Filter one block: ``x`` (n_in, B) -> ``out`` (n_out, B), in place.
