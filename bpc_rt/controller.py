@@ -240,7 +240,9 @@ def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_blo
         "rh": (ncol if variant == "block" else rows, n_refs, tr),
         "w": (n_src, n_refs, lp + 2 * lanes),
         "sh": (len(groups), tr),
-        "cbuf": (len(tasks), max_block * mmax),
+        # the sample variant's update coefficients, then its tile of sums (4 samples)
+        "cbuf": (len(tasks), _ceil(max_block * mmax, lanes)
+                 + (4 * (lp + lanes) if variant != "block" else 0)),
         "lamb": (len(tasks), max_block),
     }
     nbytes = {k: int(np.prod(v)) * it for k, v in shapes.items()}

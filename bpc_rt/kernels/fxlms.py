@@ -31,8 +31,9 @@ unsigned index, so that numba emits no negative-index wrap-around code and
 LLVM vectorises it; ``fastmath`` allows re-association and fused
 multiply-adds but keeps NaN/infinity semantics (a diverging filter still
 shows as NaN). Helpers take element offsets into flat views of the arrays.
-The sample update's pass (:func:`pass_rows`) is written in LLVM IR, as
-vectors: numba's loops cannot give it one base address for 16 history rows.
+The sample update's pieces (:func:`gradient_tile`, :func:`pass_rows`) are
+written in LLVM IR, as vectors: numba's loops cannot give them one base
+address for many history rows, nor keep a tile of sums in registers.
 
 Everything jitted for the FXLMS lives in this one module on purpose: numba's
 on-disk cache is invalidated per source file, so a helper kept in another
@@ -71,9 +72,11 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
   taps ``q < Lp - L`` are kept at zero.
 * ``sh`` (G, TS): per-group power history (normalised variant),
   ``sh[g, Lp - 1 + b] = sum_{p in g, k} R_p,k(n0+b)**2``.
-* ``cbuf`` (T, Bmax * Mmax), ``lamb`` (T, Bmax): per-task scratch (``Mmax``
-  the largest group's mics up to a multiple of 8; the entries beyond a
-  task's mics stay zero, the sample update reads them as zero coefficients).
+* ``cbuf`` (T, Bmax * Mmax rounded up to ``U``, plus ``4 (Lp + U)`` in the
+  sample variant), ``lamb`` (T, Bmax): per-task scratch (``Mmax`` the largest
+  group's mics up to a multiple of 8): the update's coefficients (sample
+  variant: sample ``b``'s at ``b mp``; the entries beyond a task's mics stay
+  zero, read as zero coefficients), then the sample variant's tile of sums.
 * ``tasks`` (T, 10) int64: ``group, src_off, n_src, mic_off, n_mic, c0, nc,
   gt0, rout0, rc0``; ``srcs``/``mics`` list global source/mic indices.
 * ``order`` (n_threads, n_slots) int64: tasks per thread, ``-1`` = none.
@@ -384,6 +387,91 @@ def pass_rows(typingctx, wf, wo, nch, xf, xo, rf, p0, cstride, lam, coefs):
     return wf.dtype(wf, wo, nch, xf, xo, rf, p0, cstride, lam, coefs), codegen
 
 
+@intrinsic
+def gradient_tile(typingctx, rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf, q0):
+    """The update's sums for up to four consecutive samples at once, in vectors.
+
+    For sample ``q < 4`` (coefficients from ``cf[c0 + min(q, nq - 1) cstep]``:
+    past ``nq`` the last sample's again, their sums unused), chunk ``c < nch``
+    and lane ``l``: ``pf[q0 + (q nch + c) U + l] = sum_r cf[.. + r] * rf[p0 + c
+    cstride + r U + l]`` over the ``nrows`` rows, ``r`` in order, one fused
+    multiply-add each from zero: every sum is the same chain whatever the
+    tiling, so the results do not depend on how a block is split.
+
+    The samples of a tile share their chunks (their chunk boundary is the
+    same), so each history vector loaded serves four samples: four
+    coefficient broadcasts and three row loads feed twelve multiply-adds
+    (the one-sample pass needs a load per multiply-add, and was bound by them).
+    """
+    def codegen(context, builder, sig, args):
+        rfa = context.make_array(sig.args[0])(context, builder, args[0])
+        cfa = context.make_array(sig.args[4])(context, builder, args[4])
+        pfa = context.make_array(sig.args[9])(context, builder, args[9])
+        i64 = ir.IntType(64)
+        i32 = ir.IntType(32)
+        (p0_, cs_, nch_, c0_, cst_, nq_, nr_, q0_) = (
+            context.cast(builder, args[k], sig.args[k], types.int64)
+            for k in (1, 2, 3, 5, 6, 7, 8, 10))
+        dt = sig.args[0].dtype
+        elt = context.get_value_type(dt)
+        width = 512 // dt.bitwidth
+        vec = ir.VectorType(elt, width)
+        vptr = vec.as_pointer()
+        al = dt.bitwidth // 8
+        fma = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(vec, [vec, vec, vec]),
+            f"llvm.fma.v{width}f{dt.bitwidth}")
+        zeros = ir.Constant(ir.VectorType(i32, width), [0] * width)
+        undef = ir.Constant(vec, ir.Undefined)
+        zvec = ir.Constant(vec, [0.0] * width)
+        W = ir.Constant(i64, width)
+
+        def at(ary, off):
+            return builder.bitcast(builder.gep(ary.data, [off]), vptr)
+
+        def bcast(v):
+            v = builder.insert_element(undef, v, ir.Constant(i32, 0))
+            return builder.shuffle_vector(v, undef, zeros)
+
+        last = builder.sub(nq_, ir.Constant(i64, 1))
+        cq = []
+        for q in range(4):
+            qq = ir.Constant(i64, q)
+            qc = builder.select(builder.icmp_signed("<", qq, last), qq, last)
+            cq.append(builder.add(c0_, builder.mul(qc, cst_)))
+
+        def tile(c_first, ncols):
+            accs = [[cgutils.alloca_once_value(builder, zvec) for _ in range(ncols)]
+                    for _ in range(4)]
+            bases = [builder.add(p0_, builder.mul(builder.add(c_first, ir.Constant(i64, cc)),
+                                                  cs_)) for cc in range(ncols)]
+            with cgutils.for_range(builder, nr_) as loop:
+                roff = builder.mul(loop.index, W)
+                rows = [builder.load(at(rfa, builder.add(bs, roff)), align=al) for bs in bases]
+                for q in range(4):
+                    a = bcast(builder.load(builder.gep(cfa.data, [builder.add(cq[q],
+                                                                             loop.index)])))
+                    for cc in range(ncols):
+                        p = accs[q][cc]
+                        builder.store(builder.call(fma, [a, rows[cc], builder.load(p)]), p)
+            for q in range(4):
+                for cc in range(ncols):
+                    col = builder.add(c_first, ir.Constant(i64, cc))
+                    off = builder.add(q0_, builder.mul(
+                        builder.add(builder.mul(ir.Constant(i64, q), nch_), col), W))
+                    builder.store(builder.load(accs[q][cc]), at(pfa, off), align=al)
+
+        n3 = builder.sdiv(nch_, ir.Constant(i64, 3))
+        with cgutils.for_range(builder, n3) as loop:
+            tile(builder.mul(loop.index, ir.Constant(i64, 3)), 3)
+        rest0 = builder.mul(n3, ir.Constant(i64, 3))
+        with cgutils.for_range(builder, builder.sub(nch_, rest0)) as loop:
+            tile(builder.add(rest0, loop.index), 1)
+        return context.get_dummy_value()
+
+    return types.void(rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf, q0), codegen
+
+
 @njit(**JIT_INLINE)
 def _coefs16(cf, c):
     return (cf[c], cf[c + 1], cf[c + 2], cf[c + 3], cf[c + 4], cf[c + 5], cf[c + 6], cf[c + 7],
@@ -593,7 +681,6 @@ def _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar):
     g = tasks[t, T_GROUP]
     kk = rt.shape[0]
     bmax = lamb.shape[1]
-    mmax = cbuf.shape[1] // bmax
     pwb = lamb[t]  # holds the power P_g(n0+b), then the leak factors
     if normalized:
         s = sh[g]
@@ -626,10 +713,11 @@ def _steps(t, nb, lp, e, rt, sh, cbuf, lamb, tasks, mics, par, ipar):
                 cf[ml * bmax + b] = -mu * e[m, b]
         lamb[t, 0] = one - mu * nbt * beta
     else:
+        mp = _padded_mics(nm)           # the task's own stride (rows past nm stay zero)
         for b in range(nb):
             mu = alpha / (eps + pwb[b]) if normalized else alpha
             for ml in range(nm):
-                cf[b * mmax + ml] = -mu * e[mics[mo + ml], b]
+                cf[b * mp + ml] = -mu * e[mics[mo + ml], b]
             pwb[b] = one - mu * beta
 
 
@@ -640,18 +728,24 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     The history is chunked: for source ``jl`` of the task and reference
     ``k``, entry ``n`` (``n < TR``) of mic ``ml`` sits at ``ro + (n // U) *
     mp U + ml U + n % U`` (``mp`` = the task's mics up to a multiple of 8,
-    the extra rows kept at zero), so one chunk of ``U`` entries of 16 mics
-    is 16 aligned vectors at constant offsets from one address
-    (:func:`pass_rows`). At sample ``b`` a pass runs over the ``Lp + U``
-    entries from the chunk boundary ``b - b mod U``, with the weight row
-    shifted by ``b mod U`` into its guard taps (read and written unaligned,
-    once per pass); passes take 16 rows, or 8 for the last 8, and only the
-    first leaks and gives the output. The guard and padding taps are zeroed
-    again after each sample (they are zero whenever an output is computed).
-    (Against one row per pair read unaligned with the weight row aligned, the
-    layout before: the update stage of ``paper-broadband`` went from 110 to
-    72.5 us per block, ``tools/bench_kernel_parts.py``; by a micro-benchmark
-    of the pass alone, 1.6x at 16 mics and 1.8x at 30.)
+    the extra rows kept at zero), so one chunk of ``U`` entries of all ``mp``
+    mics is ``mp`` aligned vectors at constant offsets from one address.
+    Samples go in tiles of up to four (an aligned four of the ring position:
+    they share their chunk boundary ``b - b mod U``). For a tile,
+    :func:`gradient_tile` first forms each sample's sum over the mics,
+    ``sum_m c_m(b) r_m``, over the ``Lp + U`` entries from that boundary, each
+    history vector loaded once for the four samples; then, sample by sample, a
+    one-row :func:`pass_rows` gives the output with the weights as on entry
+    and the update ``w = lambda_b w + sum``, the weight row shifted by ``b mod
+    U`` into its guard taps (read and written unaligned). The guard and
+    padding taps are zeroed again after each sample (they are zero whenever
+    an output is computed). Each sum is one chain of fused multiply-adds over
+    the mics in order whatever the tiling, so a block's split changes no bit.
+    (Against one pass per sample over 16 rows at a time, bound by a load per
+    multiply-add: the update stage of ``full-broadband`` went from 147 to 120
+    us per block, ``paper-broadband``'s from 82.6 to 78.9,
+    ``tools/bench_kernel_parts.py``, fastest rounds; before that, against one
+    row per pair read unaligned, 110 to 72.5 for ``paper-broadband``.)
     """
     zero = par[P_ZERO]
     one = par[P_ONE]
@@ -672,13 +766,13 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     mp = _padded_mics(nm)
     cs = mp * lanes
     nch = lp // lanes + 1
-    bmax = lamb.shape[1]
-    mmax = cbuf.shape[1] // bmax
+    pq0 = cbuf.shape[1] - 4 * (lp + lanes)      # the tile's sums, after the coefficients
     xf = xh.reshape(xh.size)
     rf = rh.reshape(rh.size)
     wf = w.reshape(w.size)
     cf = cbuf[t]
     lam = lamb[t]
+    one1 = (one,)
     for jl in range(nj):
         j = srcs[so + jl]
         yj = y[j]
@@ -688,31 +782,21 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
             base = (j * kk + k) * wl
             xo = k * hx + h0 - (lp - 1)
             ro = r0 + (jl * kk + k) * tr * mp
-            for b in range(nb):
-                sh = b & (lanes - 1)        # org is a multiple of U
-                wo = base + lanes - sh
-                co = b * mmax
+            b = 0
+            while b < nb:
+                # a tile: up to 4 samples of one aligned four (org is a multiple of U,
+                # so they share their chunk boundary), their sums over the mics first
+                be = min(nb, b + 4 - (b & 3))
                 p = ro + ((org + b) >> lb) * cs
-                if mp > 8:
-                    acc = pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p, cs, lam[b],
-                                    _coefs16(cf, co))
-                    done = 16
-                else:
-                    acc = pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p, cs, lam[b],
-                                    _coefs8(cf, co))
-                    done = 8
-                while done < mp:
-                    if mp - done > 8:
-                        pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p + done * lanes, cs,
-                                  one, _coefs16(cf, co + done))
-                        done += 16
-                    else:
-                        pass_rows(wf, wo, nch, xf, xo + b - sh, rf, p + done * lanes, cs,
-                                  one, _coefs8(cf, co + done))
-                        done += 8
-                fill(wf, base, lanes + lp - ll, zero)
-                fill(wf, base + lanes + lp, lanes, zero)
-                yj[b] += acc
+                gradient_tile(rf, p, cs, nch, cf, b * mp, mp, be - b, mp, cf, pq0)
+                for bb in range(b, be):
+                    sh = bb & (lanes - 1)
+                    acc = pass_rows(wf, base + lanes - sh, nch, xf, xo + bb - sh, cf,
+                                    pq0 + (bb - b) * nch * lanes, lanes, lam[bb], one1)
+                    fill(wf, base, lanes + lp - ll, zero)
+                    fill(wf, base + lanes + lp, lanes, zero)
+                    yj[bb] += acc
+                b = be
 
 
 @njit(**JIT)
