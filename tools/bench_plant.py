@@ -19,25 +19,25 @@ ratio to the controller's median callback time on the same config (a short
 last, the loopback card's own per-block cost beyond its plant (CPU time of
 the card with a trivial callback minus its plant's ``process`` alone).
 
-Measured on the development machine (2 cores shared with other jobs, load
-1.9-2.4; ``python tools/bench_plant.py --blocks 2000``, the base commit's
-copy of this tool and this one back to back): loopback.yaml and
-loopback-broadband.yaml (33 x 31 x 256, B = 32, 2048 Hz): new median 0.159
-and 0.149 ms (the base commit's partitioned filter 0.223 and 0.228 ms: 1.4x
-and 1.5x faster), 0.80x and 0.74x of old by median (0.91x and 0.80x by
-mean); the card with a trivial callback 0.162 and 0.195 ms CPU per block
-(0.256 and 0.261 before). loopback-48k.yaml (33 x 31 x 1024, B = 256, 48
-kHz): new median 2.12 ms (2.74 before), old 0.82 ms (2.6x; 3.5x before),
-37 % of the block period. Where it goes at 2048 Hz (kernels timed inside
-numba, hot caches): the direct head about 30 us per block, the FFT levels'
-transforms 27 us, their spectral products 77 us, of which the two largest
-levels' 40 us stream their 3.3 MB of transfer functions from L3 (about 25
-GB/s measured here; the L2 is 2 MB): with zero latency every level costs
-about one transfer-function row per sample and path whatever its block, so
-this part does not shrink with another partition. At 48 kHz, 256-sample
-blocks, six levels of about 0.2-0.3 ms each and the head's 0.25 ms: more
-work per sample than one overlap-save partition over the card's block, the
-price of exactness with zero latency.
+Measured on the development machine (2 cores, ``python tools/bench_plant.py
+--blocks 2000``, five interleaved rounds; this session, whose host ran at
+60-100 % of its quiet speed): loopback-broadband.yaml (33 x 31 x 256, B = 32,
+2048 Hz): float32 median 0.123 ms, mean 0.155; float64 0.164 / 0.213 (float32
+0.73x of it by mean); the old block method 0.232 / 0.258. loopback-48k.yaml
+(33 x 31 x 1024, B = 256, 48 kHz): float32 1.82 / 1.94 ms, float64 2.47 /
+2.63, old 0.94 / 1.04 (the exact zero-latency levels cost more per sample
+than one overlap-save partition over the card's block). In the loopback
+card about three quarters of a block's plant work (the levels' work at the
+block's last boundary, ``mimo_fir.run_ahead``) runs in a worker thread
+beside the engine's callback (``loopback.plant_thread``); the part the
+block's own inputs need (``run_now``: the direct head and the boundaries
+inside the block) took 34 us of 120 at 2048 Hz, run alone. Where a block's
+work goes at 2048 Hz (an earlier session, float64, hot caches): the direct
+head about 30 us, the FFT levels' transforms 27 us, their spectral products
+77 us, of which the two largest levels' stream their transfer functions
+from L3 (the L2 is 2 MB): with zero latency every level costs about one
+transfer-function row per sample and path whatever its block, so this part
+does not shrink with another partition; float32 halves those bytes.
 """
 
 from __future__ import annotations
