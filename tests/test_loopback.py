@@ -166,7 +166,8 @@ def test_plant_thread_gives_the_same_bits(block, lat):
 
 
 def test_plant_thread_config_and_faults():
-    """auto follows the CPUs the process may use; a card with faults stays serial."""
+    """auto follows the CPUs the process may use and is off for a light callback; a card
+    with faults stays serial."""
     import os
 
     from bpc_rt.audio.factory import make_backend
@@ -179,6 +180,11 @@ def test_plant_thread_config_and_faults():
     assert cfg.loopback.plant_thread == "auto"
     auto = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
     assert auto == (len(os.sched_getaffinity(0)) >= 2)
+    light = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs), light_callback=True)
+    assert not light.plant_thread                  # identification's callback: serial
+    cfg, geo, plan = _setup(1, "loopback: {plant_thread: 'on', snr_db: null}")
+    assert make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs),
+                        light_callback=True).plant_thread       # 'on' is on
     cfg, geo, plan = _setup(1, """
 loopback:
   plant_thread: 'on'

@@ -5,17 +5,23 @@ from __future__ import annotations
 __all__ = ["make_backend"]
 
 
-def _plant_thread(choice: str) -> bool:
-    """``loopback.plant_thread``: on, off, or auto (on when the process may use 2 CPUs)."""
+def _plant_thread(choice: str, light: bool) -> bool:
+    """``loopback.plant_thread``: on, off, or auto: on when the process may use 2 CPUs and
+    the callback is not ``light`` (identification's only plays and records: there the
+    hand-over costs more than the overlap gives, 3.1 s against 2.9-3.0 s for the default
+    identification, measured)."""
     if choice != "auto":
         return choice == "on"
+    if light:
+        return False
     import os
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return (n or 1) >= 2
 
 
-def make_backend(cfg, geo, plan, primary):
-    """A started-nowhere backend for ``cfg.audio.backend`` (sounddevice imported only here)."""
+def make_backend(cfg, geo, plan, primary, *, light_callback: bool = False):
+    """A started-nowhere backend for ``cfg.audio.backend`` (sounddevice imported only here);
+    ``light_callback``: the callback does little (identification), see ``_plant_thread``."""
     if cfg.audio.backend == "loopback":
         from .loopback import LoopbackBackend
         from .plant import build_plant
@@ -27,7 +33,8 @@ def make_backend(cfg, geo, plan, primary):
                                paced=cfg.loopback.paced, seed=cfg.loopback.seed,
                                faults=FaultInjector(events, plant.n_out),
                                dtype=cfg.loopback.plant_dtype,
-                               plant_thread=_plant_thread(cfg.loopback.plant_thread))
+                               plant_thread=_plant_thread(cfg.loopback.plant_thread,
+                                                          light_callback))
     from .device import DeviceBackend
     a = cfg.audio
     return DeviceBackend(fs=plan.fs, block=plan.block, n_in=plan.n_in, n_out=plan.n_out,

@@ -128,7 +128,8 @@ def _record(cfg, geo, plan, exc, backend=None, service=None):
     """Run the excitation through the backend; return the recordings (M, N)."""
     from ..service.supervisor import Service, Supervisor
     run = IdentifyRun(plan, exc)
-    be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs),
+                                 light_callback=True)
     svc = service or Service(signals=True)
     with svc, audio_thread_first(realtime=cfg.audio.backend == "device"):
         try:
