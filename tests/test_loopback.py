@@ -144,19 +144,21 @@ def test_card_inputs_bit_for_bit_the_same_for_any_block_size(dtype):
     assert np.array_equal(a, b)
 
 
-@pytest.mark.parametrize("block, lat", [(16, 1), (64, 2)])
-def test_plant_thread_gives_the_same_bits(block, lat):
-    """The plant's run-ahead part in the worker thread, beside the callback: the card's
-    inputs are bit-for-bit the serial card's (and the thread ends with the card)."""
+@pytest.mark.parametrize("block, lat, paced", [(16, 1, False), (64, 2, False),
+                                               (16, 1, True)])
+def test_plant_thread_gives_the_same_bits(block, lat, paced):
+    """The plant in the worker thread, beside the callback: the card's inputs are
+    bit-for-bit the serial card's, unpaced (the worker spinning) and paced (the worker
+    asleep between blocks, woken by each request); the thread ends with the card."""
     import threading
     cfg, geo, plan = _setup(lat)
     plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
     rng = np.random.default_rng(7)
-    n = 64 * 30
+    n = 64 * (6 if paced else 30)         # paced: 24 blocks of 7.8 ms, longer than a spin
     drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
     serial = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat)
     threaded = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat,
-                               plant_thread=True)
+                               plant_thread=True, paced=paced)
     assert not serial.plant_thread and threaded.plant_thread
     a = _record(serial, plan.n_in, plan.n_out, n, drive)
     b = _record(threaded, plan.n_in, plan.n_out, n, drive)
@@ -166,8 +168,8 @@ def test_plant_thread_gives_the_same_bits(block, lat):
 
 
 def test_plant_thread_config_and_faults():
-    """auto follows the CPUs the process may use and is off for a light callback; a card
-    with faults stays serial."""
+    """auto follows the CPUs the process may use and is off for a light callback and a
+    paced card; a card with faults stays serial."""
     import os
 
     from bpc_rt.audio.factory import make_backend
@@ -182,6 +184,8 @@ def test_plant_thread_config_and_faults():
     assert auto == (len(os.sched_getaffinity(0)) >= 2)
     light = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs), light_callback=True)
     assert not light.plant_thread                  # identification's callback: serial
+    cfg, geo, plan = _setup(1, "loopback: {paced: true, snr_db: null}")
+    assert not make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
     cfg, geo, plan = _setup(1, "loopback: {plant_thread: 'on', snr_db: null}")
     assert make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs),
                         light_callback=True).plant_thread       # 'on' is on

@@ -5,14 +5,14 @@ from __future__ import annotations
 __all__ = ["make_backend"]
 
 
-def _plant_thread(choice: str, light: bool) -> bool:
-    """``loopback.plant_thread``: on, off, or auto: on when the process may use 2 CPUs and
-    the callback is not ``light`` (identification's only plays and records: there the
-    hand-over costs more than the overlap gives, 3.1 s against 2.9-3.0 s for the default
-    identification, measured)."""
+def _plant_thread(choice: str, light: bool, paced: bool) -> bool:
+    """``loopback.plant_thread``: on, off, or auto: on when the process may use 2 CPUs, the
+    card runs unpaced (paced, the plant is a few per cent of the period: no need for a
+    second core that spins), and the callback is not ``light`` (identification's only
+    plays and records)."""
     if choice != "auto":
         return choice == "on"
-    if light:
+    if light or paced:
         return False
     import os
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -34,7 +34,8 @@ def make_backend(cfg, geo, plan, primary, *, light_callback: bool = False):
                                faults=FaultInjector(events, plant.n_out),
                                dtype=cfg.loopback.plant_dtype,
                                plant_thread=_plant_thread(cfg.loopback.plant_thread,
-                                                          light_callback))
+                                                          light_callback,
+                                                          cfg.loopback.paced))
     from .device import DeviceBackend
     a = cfg.audio
     return DeviceBackend(fs=plan.fs, block=plan.block, n_in=plan.n_in, n_out=plan.n_out,

@@ -11,11 +11,12 @@ card's own sample format: its rounding stays below 1e-6 of the signal
 of float64, which bounds the plant's speed (``tools/bench_plant.py``);
 float64 is there for studies that want the plant exact to 1e-15.
 Unpaced it runs as fast as the CPU allows (CI), in the caller's thread, inside
-:meth:`advance` (with ``plant_thread``, the plant's run-ahead part, about
-three quarters of its work, runs in a worker thread beside each callback:
-``_PlantWorker``); paced, it is a card of its own: a thread calls the callback
-at the block rate in real time, as PortAudio's audio thread would, and
-:meth:`advance` only waits.
+:meth:`advance` (with ``plant_thread``, a worker thread plays the plant: it
+makes each block's inputs on request, then runs the rest of the block's plant
+work, about three quarters of it, beside the callback: ``_PlantWorker``);
+paced, it is a card of its own: a thread calls the callback at the block rate
+in real time, as PortAudio's audio thread would, and :meth:`advance` only
+waits.
 """
 
 from __future__ import annotations
@@ -25,8 +26,13 @@ import threading
 import time
 from pathlib import Path
 
+import platform
+
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from . import mimo_fir
 from .mimo_fir import MimoFir
@@ -86,50 +92,155 @@ _fir_run = _fir_now = None
 card_block = _make_card_block()
 
 
-class _PlantWorker:
-    """A thread that runs the plant's run-ahead part (``mimo_fir.run_ahead``, nogil)
-    while the engine's callback runs: the work of a block's last boundary only adds
-    to later blocks' outputs, so it overlaps the callback that computes the next
-    outputs, as a real card's acoustics run beside the CPU. Two locks hand the
-    block over (no spinning); the results are bit-for-bit the serial card's."""
+# --- the plant worker: a thread that plays the card's acoustics beside the CPU -------------
+# ``ctrl`` (int64, 16): [R_REQ] the block requested, [R_DONE] the block whose inputs are
+# ready, [R_ASLEEP] 1 while the worker blocks in Python, [R_STOP] 1: end, [R_SLOT_OUT],
+# [R_SLOT_IN], [R_NOISE] the request's FIFO slots and noise block. Sequentially consistent
+# loads and stores (the request and the worker's asleep flag are a Dekker pair).
+R_REQ, R_DONE, R_ASLEEP, R_STOP, R_SLOT_OUT, R_SLOT_IN, R_NOISE = 0, 8, 9, 10, 1, 2, 3
+_X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
 
-    def __init__(self, fir_args):
-        self._args = fir_args
-        self._go = threading.Lock()
-        self._go.acquire()
-        self._done = threading.Lock()
-        self._done.acquire()
-        self._stop = False
-        self._error = None
+
+def _slot(context, builder, sig, args):
+    ary = context.make_array(sig.args[0])(context, builder, args[0])
+    return cgutils.get_item_pointer(context, builder, sig.args[0], ary, [args[1]])
+
+
+@intrinsic
+def _load_sc(typingctx, arr, idx):
+    """``arr[idx]`` (int64), a sequentially consistent atomic load."""
+    def codegen(context, builder, sig, args):
+        return builder.load_atomic(_slot(context, builder, sig, args), "seq_cst", 8)
+    return types.int64(arr, types.intp), codegen
+
+
+@intrinsic
+def _store_sc(typingctx, arr, idx, val):
+    """``arr[idx] = val`` (int64), a sequentially consistent atomic store."""
+    def codegen(context, builder, sig, args):
+        v = context.cast(builder, args[2], sig.args[2], types.int64)
+        builder.store_atomic(v, _slot(context, builder, sig, args), "seq_cst", 8)
+        return context.get_dummy_value()
+    return types.void(arr, types.intp, val), codegen
+
+
+@intrinsic
+def _pause(typingctx):
+    """The x86 ``pause`` spin-loop hint (nothing elsewhere)."""
+    def codegen(context, builder, sig, args):
+        if _X86:
+            fn = cgutils.get_or_insert_function(
+                builder.module, ir.FunctionType(ir.VoidType(), []), "llvm.x86.sse2.pause")
+            builder.call(fn, [])
+        return context.get_dummy_value()
+    return types.void(), codegen
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _ctrl_get(ctrl, i):
+    return _load_sc(ctrl, i)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _ctrl_set(ctrl, i, v):
+    _store_sc(ctrl, i, v)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _post(ctrl, k, slot_out, slot_in, k_noise):
+    """The card's request for block ``k`` (its FIFO slots, its noise block); returns 1 if
+    the worker is asleep (the caller then wakes it)."""
+    ctrl[R_SLOT_OUT] = slot_out
+    ctrl[R_SLOT_IN] = slot_in
+    ctrl[R_NOISE] = k_noise
+    _store_sc(ctrl, R_REQ, k)
+    return _load_sc(ctrl, R_ASLEEP)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _wait_done(ctrl, k, spins):
+    """Spin (nogil) until block ``k``'s inputs are ready; False after ``spins`` pauses."""
+    n = 0
+    while _load_sc(ctrl, R_DONE) != k:
+        _pause()
+        n += 1
+        if n > spins:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _serve(ctrl, spins, fifo, outdata, field, indata, noise, fir_args):
+    """The worker's loop (nogil): for each requested block, the card's block without the
+    plant's run-ahead part (``card_block``), then ``done``, then the run-ahead part while
+    the engine's callback runs. Returns -1 on stop, 0 after ``spins`` pauses with no
+    request (the caller then blocks until woken)."""
+    n = 0
+    while True:
+        if _load_sc(ctrl, R_STOP) != 0:
+            return -1
+        req = _load_sc(ctrl, R_REQ)
+        if req != _load_sc(ctrl, R_DONE):
+            card_block(fifo, ctrl[R_SLOT_OUT], outdata, ctrl[R_SLOT_IN], field, indata, noise,
+                       ctrl[R_NOISE], fir_args, False)
+            _store_sc(ctrl, R_DONE, req)
+            mimo_fir.run_ahead(*fir_args)
+            n = 0
+            continue
+        _pause()
+        n += 1
+        if n > spins:
+            return 0
+
+
+class _PlantWorker:
+    """A thread that runs the card's plant while the engine's callback runs, as a real
+    card's acoustics run beside the CPU: on a request it makes the block's inputs (the
+    plant without its run-ahead part, which the inputs do not need), reports them done,
+    then runs the run-ahead part (``mimo_fir.run_ahead``: the levels' work at the block's
+    last boundary) beside the callback. Its data stay in its core's cache, away from
+    the controller's. Hand-overs are atomic flags, spun on for a bounded time
+    (``SPINS`` pauses, a few milliseconds), after which the worker blocks on an event
+    (set by the next request); the results are bit-for-bit the serial card's."""
+
+    SPINS = 50_000          # pauses (about 40 ns each on recent x86): a few milliseconds
+
+    def __init__(self, fifo, outdata, field, indata, noise, fir_args):
+        self.ctrl = np.zeros(16, np.int64)
+        self.ctrl[R_REQ] = self.ctrl[R_DONE] = -1          # nothing requested yet
+        self._args = (fifo, outdata, field, indata, noise, fir_args)
+        self._wake = threading.Event()
+        self._k = -1
         self._thread = threading.Thread(target=self._loop, name="bpc-loopback-plant",
                                         daemon=True)
         self._thread.start()
 
     def _loop(self) -> None:
+        ctrl = self.ctrl
         while True:
-            self._go.acquire()
-            if self._stop:
-                self._done.release()
+            if _serve(ctrl, self.SPINS, *self._args) < 0:
                 return
-            try:
-                mimo_fir.run_ahead(*self._args)
-            except BaseException as exc:   # handed to the card's thread, not lost
-                self._error = exc
-            self._done.release()
+            self._wake.clear()
+            _ctrl_set(ctrl, R_ASLEEP, 1)
+            if (_ctrl_get(ctrl, R_REQ) == _ctrl_get(ctrl, R_DONE)
+                    and _ctrl_get(ctrl, R_STOP) == 0):
+                self._wake.wait()
+            _ctrl_set(ctrl, R_ASLEEP, 0)
 
-    def start_block(self) -> None:
-        self._go.release()
-
-    def wait(self) -> None:
-        self._done.acquire()
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
+    def block(self, slot_out, slot_in, k_noise) -> None:
+        """Request the next block's inputs and wait for them (the worker then goes on
+        with the run-ahead part of the plant)."""
+        self._k += 1
+        if _post(self.ctrl, self._k, slot_out, slot_in, k_noise):
+            self._wake.set()
+        while not _wait_done(self.ctrl, self._k, self.SPINS):
+            if not self._thread.is_alive():
+                raise RuntimeError("the loopback card's plant worker died")
+            self._wake.set()
 
     def close(self) -> None:
-        self._stop = True
-        self._go.release()
-        self._done.acquire()
+        _ctrl_set(self.ctrl, R_STOP, 1)
+        self._wake.set()
         self._thread.join(timeout=5.0)
 
 
@@ -186,7 +297,9 @@ class LoopbackBackend:
         self._callback = callback
         self._t0 = time.perf_counter()
         if self.plant_thread and self._worker is None:
-            self._worker = _PlantWorker(self._fir.args)
+            noise = self._noise if self._noise is not None else self._no_noise
+            self._worker = _PlantWorker(self._fifo, self._outdata, self._field, self._indata,
+                                        noise, self._fir.args)
         if self.paced:
             self._running = True
             self._thread = threading.Thread(target=self._card, name="bpc-loopback-card",
@@ -211,17 +324,13 @@ class LoopbackBackend:
         if fl is None:          # one jitted call around the callback (issue 14)
             noise = self._noise if self._noise is not None else self._no_noise
             w = self._worker
-            card_block(self._fifo, self._pending, self._outdata, slot, self._field,
-                       self._indata, noise, self._k % _NOISE_BLOCKS, self._fir.args,
-                       w is None)
             if w is None:
-                self._callback(self._indata, self._outdata, self.block, None, 0)
-            else:
-                w.start_block()             # the plant's run-ahead part, beside:
-                try:
-                    self._callback(self._indata, self._outdata, self.block, None, 0)
-                finally:
-                    w.wait()
+                card_block(self._fifo, self._pending, self._outdata, slot, self._field,
+                           self._indata, noise, self._k % _NOISE_BLOCKS, self._fir.args,
+                           True)
+            else:                           # the worker makes the inputs, then goes on
+                w.block(self._pending, slot, self._k % _NOISE_BLOCKS)   # with the rest
+            self._callback(self._indata, self._outdata, self.block, None, 0)
             self._pending = slot
             self._k += 1
             return

@@ -312,8 +312,8 @@ class LoopbackConfig:
                        "(rounding below 1e-6 of the signal, 1.3x faster), or float64")
     plant_thread: Literal["auto", "on", "off"] = spec(
         "auto", doc="run the plant's run-ahead part in a thread beside the callback (the "
-                    "card's inputs are the same bits); auto: when the process has 2 CPUs, "
-                    "in control and reproduce (not identify, whose callback is light)")
+                    "card's inputs are the same bits); auto: when the process has 2 CPUs "
+                    "and the card is unpaced, in control and reproduce (not identify)")
     faults: FaultsConfig = spec(FaultsConfig())
     room: RoomConfig | None = spec(None, doc="a shoebox room; null: free field")
 
