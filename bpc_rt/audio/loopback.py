@@ -200,10 +200,10 @@ class _PlantWorker:
     then runs the run-ahead part (``mimo_fir.run_ahead``: the levels' work at the block's
     last boundary) beside the callback. Its data stay in its core's cache, away from
     the controller's. Hand-overs are atomic flags, spun on for a bounded time
-    (``SPINS`` pauses, a few milliseconds), after which the worker blocks on an event
+    (``SPINS`` pauses, about 1 ms here), after which the worker blocks on an event
     (set by the next request); the results are bit-for-bit the serial card's."""
 
-    SPINS = 50_000          # pauses (about 40 ns each on recent x86): a few milliseconds
+    SPINS = 50_000    # pauses: 0.95-1.00 ms on the development machine (fxlms.pause_loop)
 
     def __init__(self, fifo, outdata, field, indata, noise, fir_args):
         self.ctrl = np.zeros(16, np.int64)
