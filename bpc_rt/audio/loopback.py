@@ -26,14 +26,10 @@ import threading
 import time
 from pathlib import Path
 
-import platform
-
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.core import cgutils
-from numba.extending import intrinsic
+from numba import njit
 
+from ..kernels._atomics import load_seqcst, pause, store_seqcst
 from . import mimo_fir
 from .mimo_fir import MimoFir
 from .plant import PlantModel
@@ -43,15 +39,31 @@ __all__ = ["LoopbackBackend"]
 _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
 
 
-def _make_card_block():
-    global _fir_run, _fir_now
-    # the plant's kernels globals (a dispatcher in a closure cell misses numba's cache);
-    # the stamp of the files they are compiled from, a cell: recompiles when they change
+# --- the plant worker: a thread that plays the card's acoustics beside the CPU -------------
+# ``ctrl`` (int64, 16): [R_REQ] the block requested, [R_DONE] the block whose inputs are
+# ready, [R_ASLEEP] 1 while the worker blocks in Python, [R_STOP] 1: end, [R_SLOT_OUT],
+# [R_SLOT_IN], [R_NOISE] the request's FIFO slots and noise block. Sequentially consistent
+# loads and stores (the request and the worker's asleep flag are a Dekker pair).
+R_REQ, R_DONE, R_ASLEEP, R_STOP, R_SLOT_OUT, R_SLOT_IN, R_NOISE = 0, 8, 9, 10, 1, 2, 3
+
+
+def _make_card_kernels():
+    """The card's jitted functions: ``card_block`` and the plant worker's hand-over.
+
+    Each closes over one stamp, a hash of every file whose jitted code they
+    inline (the plant's kernels and FFTs, the atomics): numba's disk cache
+    keys a function on its own file only, and hashes closure cells into the
+    key, so an edit of those files recompiles them. The plant's kernels and
+    ``card_block`` are reached as globals (a dispatcher in a closure cell
+    misses numba's cache)."""
+    global _fir_run, _fir_now, _card_block
     _fir_run = mimo_fir._run
     _fir_now = mimo_fir.run_now
     h = hashlib.sha256()
-    for f in (Path(mimo_fir.__file__), Path(mimo_fir.__file__).with_name("lane_fft.py")):
-        h.update(f.read_bytes())                          # all the plant's jitted code
+    here = Path(mimo_fir.__file__)
+    for f in (here, here.with_name("lane_fft.py"),
+              here.parent.parent / "kernels" / "_atomics.py"):
+        h.update(f.read_bytes())
     stamp = int(h.hexdigest()[:15], 16)
 
     @njit(cache=True, nogil=True, _nrt=False)
@@ -85,112 +97,68 @@ def _make_card_block():
                 for i in range(n_i):
                     indata[j, i] += noise[k_noise, j, i]
 
-    return card_block
+    _card_block = card_block
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def ctrl_get(ctrl, i):
+        return load_seqcst(ctrl, i) if stamp >= 0 else 0
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def ctrl_set(ctrl, i, v):
+        if stamp >= 0:
+            store_seqcst(ctrl, i, v)
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def post(ctrl, k, slot_out, slot_in, k_noise):
+        """The card's request for block ``k`` (its FIFO slots, its noise block); returns 1
+        if the worker is asleep (the caller then wakes it)."""
+        ctrl[R_SLOT_OUT] = slot_out
+        ctrl[R_SLOT_IN] = slot_in
+        ctrl[R_NOISE] = k_noise
+        if stamp >= 0:
+            store_seqcst(ctrl, R_REQ, k)
+        return load_seqcst(ctrl, R_ASLEEP)
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def wait_done(ctrl, k, spins):
+        """Spin (nogil) until block ``k``'s inputs are ready; False after ``spins`` pauses."""
+        n = 0 if stamp >= 0 else spins
+        while load_seqcst(ctrl, R_DONE) != k:
+            pause()
+            n += 1
+            if n > spins:
+                return False
+        return True
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def serve(ctrl, spins, fifo, outdata, field, indata, noise, fir_args):
+        """The worker's loop (nogil): for each requested block, the card's block without
+        the plant's run-ahead part (``card_block``), then ``done``, then the run-ahead
+        part while the engine's callback runs. Returns -1 on stop, 0 after ``spins``
+        pauses with no request (the caller then blocks until woken)."""
+        n = 0 if stamp >= 0 else spins
+        while True:
+            if load_seqcst(ctrl, R_STOP) != 0:
+                return -1
+            req = load_seqcst(ctrl, R_REQ)
+            if req != load_seqcst(ctrl, R_DONE):
+                _card_block(fifo, ctrl[R_SLOT_OUT], outdata, ctrl[R_SLOT_IN], field, indata,
+                            noise, ctrl[R_NOISE], fir_args, False)
+                store_seqcst(ctrl, R_DONE, req)
+                _fir_ahead(*fir_args)
+                n = 0
+                continue
+            pause()
+            n += 1
+            if n > spins:
+                return 0
+
+    return card_block, ctrl_get, ctrl_set, post, wait_done, serve
 
 
-_fir_run = _fir_now = None
-card_block = _make_card_block()
-
-
-# --- the plant worker: a thread that plays the card's acoustics beside the CPU -------------
-# ``ctrl`` (int64, 16): [R_REQ] the block requested, [R_DONE] the block whose inputs are
-# ready, [R_ASLEEP] 1 while the worker blocks in Python, [R_STOP] 1: end, [R_SLOT_OUT],
-# [R_SLOT_IN], [R_NOISE] the request's FIFO slots and noise block. Sequentially consistent
-# loads and stores (the request and the worker's asleep flag are a Dekker pair).
-R_REQ, R_DONE, R_ASLEEP, R_STOP, R_SLOT_OUT, R_SLOT_IN, R_NOISE = 0, 8, 9, 10, 1, 2, 3
-_X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
-
-
-def _slot(context, builder, sig, args):
-    ary = context.make_array(sig.args[0])(context, builder, args[0])
-    return cgutils.get_item_pointer(context, builder, sig.args[0], ary, [args[1]])
-
-
-@intrinsic
-def _load_sc(typingctx, arr, idx):
-    """``arr[idx]`` (int64), a sequentially consistent atomic load."""
-    def codegen(context, builder, sig, args):
-        return builder.load_atomic(_slot(context, builder, sig, args), "seq_cst", 8)
-    return types.int64(arr, types.intp), codegen
-
-
-@intrinsic
-def _store_sc(typingctx, arr, idx, val):
-    """``arr[idx] = val`` (int64), a sequentially consistent atomic store."""
-    def codegen(context, builder, sig, args):
-        v = context.cast(builder, args[2], sig.args[2], types.int64)
-        builder.store_atomic(v, _slot(context, builder, sig, args), "seq_cst", 8)
-        return context.get_dummy_value()
-    return types.void(arr, types.intp, val), codegen
-
-
-@intrinsic
-def _pause(typingctx):
-    """The x86 ``pause`` spin-loop hint (nothing elsewhere)."""
-    def codegen(context, builder, sig, args):
-        if _X86:
-            fn = cgutils.get_or_insert_function(
-                builder.module, ir.FunctionType(ir.VoidType(), []), "llvm.x86.sse2.pause")
-            builder.call(fn, [])
-        return context.get_dummy_value()
-    return types.void(), codegen
-
-
-@njit(cache=True, nogil=True, _nrt=False)
-def _ctrl_get(ctrl, i):
-    return _load_sc(ctrl, i)
-
-
-@njit(cache=True, nogil=True, _nrt=False)
-def _ctrl_set(ctrl, i, v):
-    _store_sc(ctrl, i, v)
-
-
-@njit(cache=True, nogil=True, _nrt=False)
-def _post(ctrl, k, slot_out, slot_in, k_noise):
-    """The card's request for block ``k`` (its FIFO slots, its noise block); returns 1 if
-    the worker is asleep (the caller then wakes it)."""
-    ctrl[R_SLOT_OUT] = slot_out
-    ctrl[R_SLOT_IN] = slot_in
-    ctrl[R_NOISE] = k_noise
-    _store_sc(ctrl, R_REQ, k)
-    return _load_sc(ctrl, R_ASLEEP)
-
-
-@njit(cache=True, nogil=True, _nrt=False)
-def _wait_done(ctrl, k, spins):
-    """Spin (nogil) until block ``k``'s inputs are ready; False after ``spins`` pauses."""
-    n = 0
-    while _load_sc(ctrl, R_DONE) != k:
-        _pause()
-        n += 1
-        if n > spins:
-            return False
-    return True
-
-
-@njit(cache=True, nogil=True, _nrt=False)
-def _serve(ctrl, spins, fifo, outdata, field, indata, noise, fir_args):
-    """The worker's loop (nogil): for each requested block, the card's block without the
-    plant's run-ahead part (``card_block``), then ``done``, then the run-ahead part while
-    the engine's callback runs. Returns -1 on stop, 0 after ``spins`` pauses with no
-    request (the caller then blocks until woken)."""
-    n = 0
-    while True:
-        if _load_sc(ctrl, R_STOP) != 0:
-            return -1
-        req = _load_sc(ctrl, R_REQ)
-        if req != _load_sc(ctrl, R_DONE):
-            card_block(fifo, ctrl[R_SLOT_OUT], outdata, ctrl[R_SLOT_IN], field, indata, noise,
-                       ctrl[R_NOISE], fir_args, False)
-            _store_sc(ctrl, R_DONE, req)
-            mimo_fir.run_ahead(*fir_args)
-            n = 0
-            continue
-        _pause()
-        n += 1
-        if n > spins:
-            return 0
+_fir_run = _fir_now = _card_block = None
+_fir_ahead = mimo_fir.run_ahead
+card_block, _ctrl_get, _ctrl_set, _post, _wait_done, _serve = _make_card_kernels()
 
 
 class _PlantWorker:

@@ -87,13 +87,14 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
 """
 
 import hashlib
-import platform
 from pathlib import Path
 
 from llvmlite import ir
 from numba import njit, types, uint64
 from numba.core import cgutils
 from numba.extending import intrinsic
+
+from ._atomics import load_acquire, pause, store_release
 
 FASTMATH = {"reassoc", "contract", "nsz"}
 JIT = dict(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy", _nrt=False)
@@ -915,50 +916,11 @@ def fxlms_block(x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
 C_SEQ, C_NB, C_DONE = 0, 1, 8
 
 
-def _ctrl_ptr(context, builder, sig, args):
-    aryty = sig.args[0]
-    ary = context.make_array(aryty)(context, builder, args[0])
-    return cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
-
-
-@intrinsic
-def _load_acquire(typingctx, arr, idx):
-    """``arr[idx]`` (int64) with acquire ordering."""
-    def codegen(context, builder, sig, args):
-        return builder.load_atomic(_ctrl_ptr(context, builder, sig, args), "acquire", 8)
-    return types.int64(arr, types.intp), codegen
-
-
-@intrinsic
-def _store_release(typingctx, arr, idx, val):
-    """``arr[idx] = val`` (int64) with release ordering."""
-    def codegen(context, builder, sig, args):
-        v = context.cast(builder, args[2], sig.args[2], types.int64)
-        builder.store_atomic(v, _ctrl_ptr(context, builder, sig, args), "release", 8)
-        return context.get_dummy_value()
-    return types.void(arr, types.intp, val), codegen
-
-
-_X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
-
-
-@intrinsic
-def _pause(typingctx):
-    """The x86 ``pause`` spin-loop hint (nothing elsewhere)."""
-    def codegen(context, builder, sig, args):
-        if _X86:
-            fn = cgutils.get_or_insert_function(
-                builder.module, ir.FunctionType(ir.VoidType(), []), "llvm.x86.sse2.pause")
-            builder.call(fn, [])
-        return context.get_dummy_value()
-    return types.void(), codegen
-
-
 @njit(**JIT)
 def pause_loop(n):
     """Spin ``n`` pause instructions (used to calibrate spin limits)."""
     for _ in range(n):
-        _pause()
+        pause()
 
 
 @njit(**JIT)
@@ -977,8 +939,8 @@ def par_wait(ctrl, n_workers, spins):
     seq = ctrl[C_SEQ]
     for wk in range(n_workers):
         n = 0
-        while _load_acquire(ctrl, C_DONE * (wk + 1)) != seq:
-            _pause()
+        while load_acquire(ctrl, C_DONE * (wk + 1)) != seq:
+            pause()
             n += 1
             if n > spins:
                 return False
@@ -1016,7 +978,7 @@ def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, s
     _x_append(nb, sx, xh, ipar[I_H0])
     _ring_begin(nb, w, rh, ipar)
     ctrl[C_NB] = nb
-    _store_release(ctrl, C_SEQ, ctrl[C_SEQ] + 1)
+    store_release(ctrl, C_SEQ, ctrl[C_SEQ] + 1)
     _run_row(0, nb, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
              par, ipar)
     if not par_wait(ctrl, order.shape[0] - 1, spins):
@@ -1042,25 +1004,25 @@ def worker_loop(wk, ctrl, spins, spins_next, sx, se, sy, xh, gt, rout, rh, w, sh
     count = 0
     while True:
         n = 0
-        seq = _load_acquire(ctrl, C_SEQ)
+        seq = load_acquire(ctrl, C_SEQ)
         while seq == last:
-            _pause()
+            pause()
             n += 1
             if n > lim:
                 return count
-            seq = _load_acquire(ctrl, C_SEQ)
+            seq = load_acquire(ctrl, C_SEQ)
         if seq < 0:
             return -1
         _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks,
                  srcs, mics, order, par, ipar)
-        _store_release(ctrl, done, seq)
+        store_release(ctrl, done, seq)
         last = seq
         count += 1
         lim = spins_next
 
 
 def _source_stamp() -> int:
-    """A 62-bit hash of this module's and ``_simd``'s source.
+    """A 62-bit hash of this module's, ``_simd``'s and ``_atomics``' source.
 
     For jitted callers in other modules (``engine_io.control_block``): numba's
     cache keys a function on its own file only, so a caller that closes over
@@ -1069,7 +1031,8 @@ def _source_stamp() -> int:
     every run: its pickle differs between processes).
     """
     h = hashlib.sha256()
-    for f in (Path(__file__), Path(__file__).with_name("_simd.py")):
+    for f in (Path(__file__), Path(__file__).with_name("_simd.py"),
+              Path(__file__).with_name("_atomics.py")):
         h.update(f.read_bytes())
     return int(h.hexdigest()[:15], 16)
 
