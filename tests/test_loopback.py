@@ -117,6 +117,9 @@ def _record(card, n_in, n_out, n_samples, drive):
     k = [0]
 
     def cb(indata, outdata, frames, time_info, status):
+        if (k[0] + 1) * B > n_samples:      # a paced card runs on until stopped
+            outdata[:] = 0.0
+            return
         rec[k[0] * B:(k[0] + 1) * B] = indata
         outdata[:] = drive[k[0] * B:(k[0] + 1) * B]
         k[0] += 1

@@ -242,7 +242,9 @@ class LoopbackBackend:
         if noisy.any():
             self._noise = (rng.standard_normal((_NOISE_BLOCKS, self.block, self.n_in))
                            * np.asarray(plant.noise_rms)[None, None, :]).astype(np.float32)
-        self._no_noise = np.zeros((0, self.block, self.n_in), np.float32)
+        # the jitted card's noise: the blocks, or none (no blocks)
+        self._card_noise = (self._noise if self._noise is not None
+                            else np.zeros((0, self.block, self.n_in), np.float32))
         self._pending = -1          # the FIFO slot the last callback's output goes to
         self._k = 0
         self._callback = None
@@ -265,9 +267,8 @@ class LoopbackBackend:
         self._callback = callback
         self._t0 = time.perf_counter()
         if self.plant_thread and self._worker is None:
-            noise = self._noise if self._noise is not None else self._no_noise
             self._worker = _PlantWorker(self._fifo, self._outdata, self._field, self._indata,
-                                        noise, self._fir.args)
+                                        self._card_noise, self._fir.args)
         if self.paced:
             self._running = True
             self._thread = threading.Thread(target=self._card, name="bpc-loopback-card",
@@ -290,12 +291,11 @@ class LoopbackBackend:
         slot = self._k % self.latency_blocks
         fl = self.faults
         if fl is None:          # one jitted call around the callback (issue 14)
-            noise = self._noise if self._noise is not None else self._no_noise
             w = self._worker
             if w is None:
                 card_block(self._fifo, self._pending, self._outdata, slot, self._field,
-                           self._indata, noise, self._k % _NOISE_BLOCKS, self._fir.args,
-                           True)
+                           self._indata, self._card_noise, self._k % _NOISE_BLOCKS,
+                           self._fir.args, True)
             else:                           # the worker makes the inputs, then goes on
                 w.block(self._pending, slot, self._k % _NOISE_BLOCKS)   # with the rest
             self._callback(self._indata, self._outdata, self.block, None, 0)
