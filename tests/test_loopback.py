@@ -245,3 +245,23 @@ def test_jitted_card_block_equals_the_python_path():
     a = _record(fast, plan.n_in, plan.n_out, n, drive)
     b = _record(slow, plan.n_in, plan.n_out, n, drive)
     assert np.array_equal(a, b)
+
+
+def test_paced_card_whose_callback_raises_stops_and_says_so():
+    """A callback that raises stops the paced card's thread; advance() raises it, not hangs."""
+    cfg, geo, plan = _setup(1)
+    card = LoopbackBackend(build_plant(cfg, geo, plan), fs=plan.fs, block=plan.block,
+                           paced=True)
+    calls = [0]
+
+    def cb(indata, outdata, frames, time_info, status):
+        calls[0] += 1
+        outdata[:] = 0.0
+        if calls[0] == 3:
+            raise ValueError("boom")
+
+    card.start(cb)
+    with pytest.raises(RuntimeError, match="boom"):
+        card.advance(50, timeout_s=10.0)
+    card.stop()
+    assert calls[0] == 3

@@ -257,6 +257,7 @@ class LoopbackBackend:
         # hooks act on the plant's input between blocks: there the card stays serial)
         self.plant_thread = bool(plant_thread) and self.faults is None
         self._worker = None
+        self._error = None
 
     @property
     def realtime(self) -> bool:
@@ -285,7 +286,12 @@ class LoopbackBackend:
                 time.sleep(wait)
             if not self._running:
                 break
-            self._one_block()
+            try:
+                self._one_block()
+            except BaseException as exc:    # the card stops, and advance() raises it
+                self._error = exc
+                self._running = False
+                return
 
     def _one_block(self) -> None:
         slot = self._k % self.latency_blocks
@@ -343,6 +349,9 @@ class LoopbackBackend:
             if deadline is not None and time.monotonic() >= deadline:
                 return
             time.sleep(min(period, 0.005))
+        if self._error is not None:         # the card's thread died (a callback raised)
+            err, self._error = self._error, None
+            raise RuntimeError(f"the paced loopback card stopped: {err!r}") from err
 
     def stop(self) -> None:
         self._running = False
