@@ -10,13 +10,19 @@ One row per scenario: ``macs_per_sample`` counts the algorithm's work
 ``rtf_median`` is the median compute time of one block over the block period,
 ``gmacs`` the MAC rate that median implies, ``peak_gflops`` a single-thread
 BLAS matrix product (float64 or float32, as the row) measured in the same run,
-``efficiency = 2 gmacs / peak_gflops`` (for parallel rows still against the
-one-thread peak); for serial rows also ``efficiency_paired`` (``eff_pr``): the
-blocks are timed in ``ROUNDS`` rounds, each right after its own peak (best of
-two products), and it is the median over the rounds of each round's median
-rate over its own peak (the host's speed drifts by tens of per cent within
-seconds: a single peak taken before pairs the kernel's slow seconds with the
-machine's fast ones), and ``numpy_rtf`` the real-time factor of a straightforward
+``efficiency`` (``eff``) the kernel's rate over the BLAS rate of the same
+moments: the blocks are timed in ``ROUNDS`` short rounds (tens of
+milliseconds each) with one BLAS product timed before the first, between every
+two and after the last; a round's peak is the faster of the products on its
+two sides, its efficiency ``2 x`` its median MAC rate over that peak, and the
+row's the median over the rounds. (This host's speed drifts by tens of per
+cent within a second, and unevenly: in a slow spell the kernel, bound by loads
+from its caches, slows more than the matrix product, so a peak taken once,
+before, pairs the kernel's slow seconds with the machine's fast ones.
+``efficiency_single`` (``eff1``) is that old figure, ``2 gmacs /
+peak_gflops`` with the whole run's median over one peak taken at the start,
+kept for comparison; for parallel rows it is the only one, against the
+one-thread peak.) ``numpy_rtf`` the real-time factor of a straightforward
 vectorised numpy per-sample implementation, timed on a shorter signal.
 Blocks are timed back to back (``rtf_median``, ``rtf_p99``) and then paced at
 the block period with the CPU idle in between, as a stream would deliver them
@@ -134,7 +140,7 @@ def numpy_per_sample(g_hat, x, e, n_taps, step, leakage, groups=None):
     return y, W
 
 
-ROUNDS = 8      # kernel timing rounds, each paired with a peak taken just before it
+ROUNDS = 24     # short kernel timing rounds, with a BLAS peak taken between every two
 
 
 def peak_gflops(dtype, n=1536, repeat=5):
@@ -181,19 +187,20 @@ def bench(sc, n_blocks, n_paced, serial_median=None):
         ctl.process(xs[i % pool], es[i % pool], out=y)
     times = np.empty(n_blocks)
     clock = time.perf_counter
-    # in ROUNDS rounds, each after its own BLAS peak: the host's speed drifts by tens of
-    # per cent within seconds, and a peak taken once, before, pairs the kernel's slow
-    # minutes with the machine's fast ones
+    # in ROUNDS short rounds with a BLAS peak between every two (and before the first and
+    # after the last): the host's speed drifts by tens of per cent within a second
     edges = np.linspace(0, n_blocks, ROUNDS + 1).astype(int)
     peaks, round_med = [], []
     for r in range(ROUNDS):
         if not sc["parallel"]:
-            peaks.append(peak_gflops(dt, repeat=2))
+            peaks.append(peak_gflops(dt, repeat=1))
         for i in range(edges[r], edges[r + 1]):
             t0 = clock()
             ctl.process(xs[i % pool], es[i % pool], out=y)
             times[i] = clock() - t0
         round_med.append(float(np.median(times[edges[r]:edges[r + 1]])))
+    if peaks:
+        peaks.append(peak_gflops(dt, repeat=1))
     med = float(np.median(times))
     period = B / fs
     # paced: one block per block period, as a stream delivers them (the CPU idles between)
@@ -239,9 +246,10 @@ def bench(sc, n_blocks, n_paced, serial_median=None):
     if serial_median is not None:
         row["speedup_vs_serial"] = serial_median / med
     if peaks:
-        eff = [2 * macs * B / m / 1e9 / p for m, p in zip(round_med, peaks, strict=True)]
+        sides = np.maximum(peaks[:-1], peaks[1:])          # each round's faster neighbour
+        eff = [2 * macs * B / m / 1e9 / p for m, p in zip(round_med, sides, strict=True)]
         row["efficiency_rounds"] = eff
-        row["efficiency_paired"] = float(np.median(eff))
+        row["efficiency"] = float(np.median(eff))
         row["round_peaks_gflops"] = peaks
     return row, med
 
@@ -346,7 +354,9 @@ def main(argv=None):
         if not sc["parallel"]:
             serial[key] = med
         row["peak_gflops"] = peaks[sc["dtype"]]
-        row["efficiency"] = 2 * row["gmacs"] / row["peak_gflops"]
+        row["efficiency_single"] = 2 * row["gmacs"] / row["peak_gflops"]
+        if sc["parallel"]:
+            row["efficiency"] = row["efficiency_single"]
         rows.append(row)
         _print_row(row, header=len(rows) == 1)
     info = {"python": sys.version.split()[0], "machine": platform.machine(),
@@ -369,7 +379,7 @@ _COLS = [("name", "name", 21, "{}"), ("fs", "fs", 6, "{}"), ("block", "B", 4, "{
          ("rtf_median", "rtf_med", 7, "{:.4f}"), ("rtf_paced_median", "rtf_pace", 8, "{:.4f}"),
          ("gmacs", "GMAC/s", 6, "{:.2f}"),
          ("peak_gflops", "peak", 5, "{:.1f}"), ("efficiency", "eff", 5, "{:.3f}"),
-         ("efficiency_paired", "eff_pr", 6, "{:.3f}"),
+         ("efficiency_single", "eff1", 5, "{:.3f}"),
          ("numpy_rtf", "np_rtf", 7, "{:.2f}"), ("speedup_vs_numpy", "x_numpy", 7, "{:.0f}"),
          ("state_bytes", "state_B", 8, "{}"), ("speedup_vs_serial", "x_ser", 5, "{:.2f}")]
 
