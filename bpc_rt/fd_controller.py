@@ -90,6 +90,15 @@ def power_weights(g_hat, groups):
     return dg
 
 
+def pack_power_weights(dg):
+    """``D'`` (G, I, I) packed for :func:`bpc_rt.kernels.fdblock._power_sums`: per
+    group, row ``i`` holds its lags ``tau < I - i`` only (the rest are zero), rows
+    back to back: (G I (I+1) / 2,), half the bytes read per block."""
+    n_groups, n_path, _ = dg.shape
+    return np.concatenate([dg[g, i, :n_path - i] for g in range(n_groups)
+                           for i in range(n_path)])
+
+
 class FdBlockController(FxlmsController):
     """Leaky multichannel FXLMS, block variant, by FFTs (see the module docstring).
 
@@ -165,9 +174,9 @@ class FdBlockController(FxlmsController):
             "gre": np.ascontiguousarray(gf.real, dtype=ft),
             "gim": np.ascontiguousarray(gf.imag, dtype=ft),
             "lamv": z(nw), "muv": z(nw),
-            "pe": (power_weights(self._g64, self.groups) if self.normalized
-                   else np.zeros((len(self.groups), 1, 1))),
-            "zq": np.zeros((3, I if self.normalized else 1)),
+            "pe": (pack_power_weights(power_weights(self._g64, self.groups))
+                   if self.normalized else np.zeros(len(self.groups))),
+            "zq": np.zeros(3 * I if self.normalized else 3),
             "psum": np.zeros(len(self.groups)),
         }
         self._a = a

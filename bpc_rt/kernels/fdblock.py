@@ -72,19 +72,19 @@ errors, gradients), real and imaginary planes; ``ob`` (Bmax, Jc), ``eb``
 K), ``xgr, xgi`` (K, nbg) the reference's spectra; ``spec``, ``work`` complex
 scratch of the reference's transform, ``xr`` (N_g + Bmax + L + 2 I,) float64
 scratch; ``gre, gim`` (P, nbf) the model spectra, pair ``p = pair0[g] + jl *
-n_mic + ml``; ``lamv, muv`` (C,) per-lane leak and step; ``pe`` = ``D'`` (G, I,
-I) float64, ``zq`` (3, I) float64 scratch; ``psum`` (G,) float64; the plans'
-tables (scalar ``rfft_plan`` for N_o and N_g, then the ``lane_plan`` tables of
-N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int64: ``src_off, n_src,
-mic_off, n_mic, pair0``; ``mics`` global mic indices; ``qpos`` (J,), ``qgrp``
-(J,) int64: each source's lane, each lane's group; ``par`` (3,) float64
-``alpha, beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
+n_mic + ml``; ``lamv, muv`` (C,) per-lane leak and step; ``pe`` = ``D'`` packed (G I (I+1)
+/ 2,) float64 (:func:`_power_sums`), ``zq`` (3 I,) float64 scratch; ``psum`` (G,) float64;
+the plans' tables (scalar ``rfft_plan`` for N_o and N_g, then the ``lane_plan`` tables of
+N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int64:
+``src_off, n_src, mic_off, n_mic, pair0``; ``mics`` global mic indices; ``qpos`` (J,),
+``qgrp`` (J,) int64: each source's lane, each lane's group; ``par`` (3,) float64 ``alpha,
+beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
 """
 
 import hashlib
 from pathlib import Path
 
-from numba import njit
+from numba import njit, uint64
 
 from .fft import irfft_lanes, rfft, rfft_lanes
 
@@ -96,6 +96,8 @@ G_SRC0, G_NSRC, G_MIC0, G_NMIC, G_PAIR0 = range(5)
 # par / ipar slots
 P_ALPHA, P_BETA, P_EPS = range(3)
 I_L, I_NORM, I_I, I_BMAX = range(4)
+
+u = uint64  # unsigned offsets: no negative-index wrap in the vector loops
 
 
 @njit(**JIT)
@@ -111,63 +113,62 @@ def _shift_append(xh, x, nb):
 
 
 @njit(**JIT)
-def _add_products(row, xr, u):
-    """``row[tau] += xr[u] * xr[u + tau]`` for every lag ``tau``."""
-    a = xr[u]
-    src = xr[u:u + row.shape[0]]
-    for tau in range(row.shape[0]):
-        row[tau] += a * src[tau]
-
-
-@njit(**JIT)
-def _power_sums(xh, xr, dg, zq, nb, ll, psum):
+def _power_sums(xh, xr, dg, zq, nb, ll, ii, psum):
     """``psum[g] = sum_b P_g(n0+b)`` from the reference history (see the module doc).
 
     ``sum_tau sum_i D'_g[i, tau] Z_tau(i)`` with ``Z_tau(i) = sum_{b<B, l<L}
     p_tau(i+b+l)``, ``p_tau(u) = x(T-u) x(T-u-tau)``: ``Z`` by sliding sums over
-    ``i``, all lags at once (``zq`` rows: ``q(i)``, ``q(i+L)``, ``Z(i)`` with ``q(a) =
-    sum_{b<B} p(a+b)``).
+    ``i``, all lags at once (``zq`` (3 I,): ``q(i)``, ``q(i+L)``, ``Z(i)`` with ``q(a) =
+    sum_{b<B} p(a+b)``). ``dg`` is ``D'`` packed (G I (I+1) / 2,): group ``g``'s row
+    ``i`` (its lags ``tau < I - i``) at ``g I (I+1) / 2 + i I - i (i-1) / 2``.
+
+    Flat arrays and unsigned offsets: with the three sums as rows of one array and
+    the history as another, the compiler's vector loops need no gathers (numba's
+    negative-index wrap, for signed sums of indices) and no more overlap checks than
+    it makes (three arrays written in one loop were a scalar loop: 5x slower).
     """
     kk, n = xh.shape
-    n_groups, ii, _ = dg.shape
-    qlo, qhi, z = zq[0], zq[1], zq[2]
+    n_groups = psum.shape[0]
+    tri = ii * (ii + 1) // 2
+    lo, hi, zo = u(0), u(ii), u(2 * ii)
     for g in range(n_groups):
         psum[g] = 0.0
     for k in range(kk):
         row = xh[k]
-        for u in range(n):
-            xr[u] = row[n - 1 - u]
-        for u in range(n, xr.shape[0]):
-            xr[u] = 0.0
-        for tau in range(ii):
-            qlo[tau] = 0.0
-            z[tau] = 0.0
-        for b in range(nb):
-            _add_products(qlo, xr, b)
-        for tau in range(ii):
-            qhi[tau] = qlo[tau]
-        for l in range(ll):
+        for t in range(n):
+            xr[t] = row[n - 1 - t]
+        for t in range(n, xr.shape[0]):
+            xr[t] = 0.0
+        for tau in range(u(0), u(3 * ii)):
+            zq[tau] = 0.0
+        for b in range(nb):                    # q(0)
+            a, sb = xr[b], u(b)
+            for tau in range(u(0), u(ii)):
+                zq[lo + tau] += a * xr[sb + tau]
+        for tau in range(u(0), u(ii)):
+            zq[hi + tau] = zq[lo + tau]
+        for l in range(ll):                    # Z(0) = sum_{l<L} q(l); q(L)
             c, d_ = xr[l + nb], xr[l]
-            pc, pd = xr[l + nb:l + nb + ii], xr[l:l + ii]
-            for tau in range(ii):
-                z[tau] += qhi[tau]
-                qhi[tau] += c * pc[tau] - d_ * pd[tau]
+            sc, sd = u(l + nb), u(l)
+            for tau in range(u(0), u(ii)):
+                zq[zo + tau] += zq[hi + tau]
+                zq[hi + tau] += c * xr[sc + tau] - d_ * xr[sd + tau]
         for i in range(ii):
+            m = u(ii - i)
             for g in range(n_groups):
-                d = dg[g, i]
+                r0 = u(g * tri + i * ii - i * (i - 1) // 2)
                 acc = 0.0
-                for tau in range(ii - i):
-                    acc += d[tau] * z[tau]
+                for tau in range(u(0), m):
+                    acc += dg[r0 + tau] * zq[zo + tau]
                 psum[g] += acc
             if i + 1 < ii:
                 a, b = xr[i + nb], xr[i]
                 c, d_ = xr[i + ll + nb], xr[i + ll]
-                pa, pb = xr[i + nb:i + nb + ii], xr[i:i + ii]
-                pc, pd = xr[i + ll + nb:i + ll + nb + ii], xr[i + ll:i + ll + ii]
-                for tau in range(ii):
-                    z[tau] += qhi[tau] - qlo[tau]
-                    qlo[tau] += a * pa[tau] - b * pb[tau]
-                    qhi[tau] += c * pc[tau] - d_ * pd[tau]
+                sa, sb, sc, sd = u(i + nb), u(i), u(i + ll + nb), u(i + ll)
+                for tau in range(u(0), u(ii)):
+                    zq[zo + tau] += zq[hi + tau] - zq[lo + tau]
+                    zq[lo + tau] += a * xr[sa + tau] - b * xr[sb + tau]
+                    zq[hi + tau] += c * xr[sc + tau] - d_ * xr[sd + tau]
 
 
 @njit(**JIT)
@@ -332,7 +333,7 @@ def _make_fd_block():
                 y[j, b] = ob[b, q]
         # the update
         if ipar[I_NORM] != 0:
-            _power_sums(xh, xr, pe, zq, nb, ll, psum)
+            _power_sums(xh, xr, pe, zq, nb, ll, ipar[I_I], psum)
         alpha = par[P_ALPHA]
         for c in range(nw):
             lamv[c] = 1.0
