@@ -68,6 +68,22 @@ def test_wrong_frame_count_is_counted_not_raised():
     assert eng.counters[6] == 1
 
 
+def test_xrun_log_names_the_blocks_and_their_callback_times():
+    eng, plan, ind, outd = _engine(0.1)
+    flags = [0, 0, 1, 0, 0, 0, 2, 0]                    # told at blocks 2 and 6
+    for f in flags:
+        eng.callback(ind, outd, 8, None, f)
+    log = eng.xrun_log()
+    assert [x["block"] for x in log] == [2, 6]
+    assert log[0]["t_s"] == 2 * 8 / plan.fs
+    for x in log:
+        k = x["block"]
+        assert x["callback_ms"] == 1e3 * eng.timing[k & eng._tmask] > 0.0
+        assert x["callback_ms_before"] == 1e3 * eng.timing[(k - 1) & eng._tmask] > 0.0
+    eng.warm_up()                                        # a reset forgets them
+    assert eng.xrun_log() == []
+
+
 def test_io_kernels_allocate_nothing_per_block():
     # Driven from a jitted loop, so that the count is the kernels' own: a call from
     # Python also wraps each array argument in a meminfo (a small struct, no data),

@@ -270,6 +270,7 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
         "block_period_ms": period,
         "callback_ms": {k: cb[k] for k in ("median", "p99", "p999", "max")},
         "p999_over_half_period": cb["p999"] / (0.5 * period),
+        "xrun_log": rep.get("xrun_log", []),
         "attenuation_mics_db": None if alone else rep["mean_attenuation_mics_db"],
         "tone_attenuation_mics_db": None if alone else
         (rep.get("tone") or {}).get("mean_attenuation_mics_db"),
@@ -290,6 +291,21 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
               + (f", {tone:.1f} dB at the tone" if tone is not None else ""))
     if fig["plant"]:
         print(f"plant client: {fig['plant']}")
+    # an xrun after callbacks within the budget was not the controller's work running
+    # late: the audio thread was woken late (the server's "client not finished, state =
+    # Triggered"), which the report cannot tell from a long callback otherwise
+    long_before = [x for x in fig["xrun_log"]
+                   if max(x["callback_ms_before"] or 0.0, x["callback_ms"] or 0.0)
+                   >= 0.5 * period]
+    fig["xruns_after_long_callback"] = len(long_before)
+    for x in fig["xrun_log"]:
+        before, at = x["callback_ms_before"], x["callback_ms"]
+        fmt = lambda v: "?" if v is None else f"{v:.3f}"        # noqa: E731
+        print(f"xrun told at block {x['block']} (t = {x['t_s']:.2f} s): callback before it "
+              f"{fmt(before)} ms, its own {fmt(at)} ms")
+    if fig["xruns"]:
+        print(f"xruns after a callback of half the period or more: "
+              f"{len(long_before)} of {fig['xruns']}")
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
     print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
           f"load average {fig['load_avg'][0]:.2f}")

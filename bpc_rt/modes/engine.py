@@ -42,6 +42,7 @@ __all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "RingReader",
            "audio_thread_first"]
 
 C_FIRST_XRUN = 7  # block of the first status flag
+XRUN_LOG = 64     # the xruns whose blocks the engine keeps (Engine.xrun_log)
 
 
 
@@ -162,6 +163,8 @@ class Engine:
         self.timing = np.zeros(n_t)          # seconds per callback, block k in slot k % n_t
         self._tmask = n_t - 1
         self.tmax = np.zeros(1)              # all-time longest callback, s
+        # the blocks whose callback was told of an xrun (the first XRUN_LOG of them)
+        self.xrun_at = np.full(XRUN_LOG, -1, np.int64)
         self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
         self.limit = output_limit
         M, J = plan.n_mics, plan.n_sources
@@ -276,6 +279,7 @@ class Engine:
         self.y[:] = 0.0
         self.timing[:] = 0.0
         self.tmax[:] = 0.0
+        self.xrun_at[:] = -1
 
     def callback(self, indata, outdata, frames, time_info, status) -> None:
         """One block: the real-time path (see the module docstring for its contract)."""
@@ -285,6 +289,8 @@ class Engine:
             if c[C_XRUN] == 0:
                 c[C_FIRST_XRUN] = c[C_BLOCKS]
                 self.first_status = status
+            if c[C_XRUN] < XRUN_LOG:
+                self.xrun_at[c[C_XRUN]] = c[C_BLOCKS]
             c[C_XRUN] += 1
         if frames != self.plan.block:
             outdata.fill(0.0)
@@ -336,6 +342,29 @@ class Engine:
         return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
                 "p999": float(np.percentile(ms, 99.9)), "max": 1e3 * float(self.tmax[0]),
                 "window_blocks": int(v.size)}
+
+    def xrun_log(self) -> list[dict]:
+        """The first ``XRUN_LOG`` xruns: for each, the block whose callback was told of it
+        (PortAudio reports a missed cycle at the next callback), and the callback times of
+        that block and of the one before it, ms (None once the timing ring has moved on).
+
+        Whether the controller caused an xrun shows here: a callback before it that ran
+        for most of a period, against one that took its usual time (the audio thread
+        was woken late, or the server missed its cycle)."""
+        n_t = self.timing.shape[0]
+        done = self.blocks_done()
+        out = []
+        for k in self.xrun_at:
+            if k < 0:
+                break
+            k = int(k)
+
+            def ms(b):
+                return (1e3 * float(self.timing[b & self._tmask])
+                        if 0 <= b < done and done - b <= n_t else None)
+            out.append({"block": k, "t_s": k * self.plan.block / self.plan.fs,
+                        "callback_ms_before": ms(k - 1), "callback_ms": ms(k)})
+        return out
 
     def mute(self) -> None:
         """Control outputs to zero from the next block on (no fade): the emergency stop."""

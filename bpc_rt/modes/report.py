@@ -166,6 +166,7 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
             "block": int(engine.counters[C_FIRST_XRUN]),
             "t_s": float(engine.counters[C_FIRST_XRUN] * B / fs),
             "flags": str(engine.first_status)},
+        "xrun_log": engine.xrun_log(),
         "bad_frames": int(engine.counters[C_BADFRAMES]),
         "recorder_lost_blocks": int(lost),
         "nan_trips": int(engine.counters[C_NAN]),
