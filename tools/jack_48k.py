@@ -3,7 +3,7 @@
 
     python tools/jack_48k.py [--seconds 60] [--fs 48000] [--block 256]
         [--path-taps 256] [--filter-taps 256] [--variant fd-block]
-        [--signal tone|noise] [--no-normalized] [--dtype float64|float32]
+        [--signal tone|noise] [--no-normalized] [--dtype float32|float64]
         [--controller-only]
         [--out DIR] [--json FILE]
 
@@ -34,17 +34,23 @@ the error inputs are the server's silent capture ports). The controller's
 work per block does not depend on what its signals hold, so its xruns and
 callback times are the check's; there is no attenuation to report.
 
-Measured (``python tools/jack_48k.py --seconds 60 [--dtype float32]``, this
-2-core machine shared with two other jobs, load average 1.0-1.9, no CPU steal
-in /proc/stat), two 60 s runs each: float64 0 xruns, callback p50 1.00 / 1.13
-ms, p99 1.63 / 1.72, p99.9 2.50 / 2.87, max 4.23 / 4.59 (p99.9 / half period
-0.94 / 1.08); float32 0 / 1 xruns, p50 0.63 / 0.91, p99 1.14 / 1.38, p99.9
-1.81 / 2.24, max 3.11 / 3.74 (0.68 / 0.84). The one xrun came with no callback
-longer than 3.74 ms: jackd logged the client "not finished, state =
-Triggered", woken too late to run. The kernel alone
-(``tools/bench_kernel.py --only 48k-fd-nlms``, paced at the period) takes about
-1.0 ms a block: the callback's median is the kernel's with a cold cache; its
-tail is the machine's.
+The default dtype is float32: the fd-block kernel controls as well in it at
+48 kHz (``bpc-rt control`` on configs/loopback-48k.yaml with a 300 Hz tone,
+fd-block, I = 1024, L = 256, step 0.01, 30 s: 39.8 dB broadband and 57.9 dB
+at the tone at the error mics in float32 and in float64 alike), the card's
+samples are float32 anyway, and it reads half the bytes per block.
+
+Measured (``python tools/jack_48k.py --seconds 60``, float32, this 2-core
+machine, eight 60 s runs in one session): five met the criterion (0 xruns,
+p99.9 / half period 0.49-0.92, callback p50 0.55-0.86 ms); three did not,
+in a slow spell of the host (p50 0.80-0.88 ms): p99.9 / half period 1.01,
+1.02 and 1.06, and one xrun in two of them. Each xrun came after callbacks of
+their usual length (the report's ``xrun_log``: 1.09 and 0.92 ms, before and
+at the block told of it), and jackd logged the client "not finished, state =
+Triggered": its thread was woken too late to run, not late in its work. The
+kernel alone, paced at the period (``tools/bench_kernel.py --only
+48k-fd-nlms``), takes the callback's median: the kernel's work with a cold
+cache; the tail is the machine's.
 """
 
 from __future__ import annotations
@@ -120,8 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--signal", default="tone", choices=["tone", "noise"])
     ap.add_argument("--step", type=float, default=None, help="control.step (default: config)")
     ap.add_argument("--no-normalized", action="store_true")
-    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"],
-                    help="control.dtype (the fd-block kernel computes in it)")
+    ap.add_argument("--dtype", default="float32", choices=["float64", "float32"],
+                    help="control.dtype (the fd-block kernel computes in it; float32, "
+                         "the default, controls as well at 48 kHz: see the docstring)")
     ap.add_argument("--controller-only", action="store_true",
                     help="stop the plant before control (forced when I cannot hold the loop)")
     ap.add_argument("--identify-s", type=float, default=6.0, help="identification noise, s")
