@@ -86,6 +86,9 @@ SCENARIOS = [
          dtype="float32", variant="fd-block", parallel=False),
     dict(name="48k-fd-nlms", fs=48000, block=256, M=30, J=30, K=1, I=256, L=256, groups=TWO,
          dtype="float64", variant="fd-block", parallel=False, normalized=True),
+    # tools/jack_48k.py's controller (float32 by default there)
+    dict(name="48k-fd-nlms-f32", fs=48000, block=256, M=30, J=30, K=1, I=256, L=256,
+         groups=TWO, dtype="float32", variant="fd-block", parallel=False, normalized=True),
 ]
 
 

@@ -49,7 +49,7 @@ their usual length (the report's ``xrun_log``: 1.09 and 0.92 ms, before and
 at the block told of it), and jackd logged the client "not finished, state =
 Triggered": its thread was woken too late to run, not late in its work. The
 kernel alone, paced at the period (``tools/bench_kernel.py --only
-48k-fd-nlms``), takes the callback's median: the kernel's work with a cold
+48k-fd-nlms-f32``, its ``rtf_pace``), takes the callback's median: the kernel's work with a cold
 cache; the tail is the machine's.
 """
 
