@@ -30,7 +30,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 __all__ = ["RfftPlan", "rfft_plan", "rfft", "irfft", "cfft_inplace", "LanePlan", "lane_plan",
            "rfft_lanes", "irfft_lanes"]
@@ -260,66 +263,163 @@ def lane_plan(n: int, dtype=np.float64) -> LanePlan:
                     np.array(offs, np.int64), np.ascontiguousarray(spl, dtype=dtype))
 
 
-@njit(**_JIT, fastmath=True, inline="always")
+def _butterfly_math(b, dit, a, w, s):
+    """The radix-2^2 butterfly on LLVM values (vectors or scalars alike).
+
+    ``a``: the four points ``r0..r3, i0..i3``; ``w``: ``w^k, w^2k, w^3k`` as (re, im);
+    ``s``: the inverse's output scale. Decimation in frequency (``dit`` False)::
+
+        t0 = a0 + a2, t1 = a1 + a3, t2 = a0 - a2, t3 = -1j (a1 - a3)
+        b0 = t0 + t1, b1 = (t0 - t1) w^2k, b2 = (t2 + t3) w^k, b3 = (t2 - t3) w^3k
+
+    and its transpose (conjugate twiddles, then ``s``) in time.
+    """
+    add, sub, mul = b.fadd, b.fsub, b.fmul
+    r0, r1, r2, r3, i0, i1, i2, i3 = a
+    w1r, w1i, w2r, w2i, w3r, w3i = w
+    if not dit:
+        t0r, t0i = add(r0, r2), add(i0, i2)
+        t1r, t1i = add(r1, r3), add(i1, i3)
+        t2r, t2i = sub(r0, r2), sub(i0, i2)
+        t3r, t3i = sub(i1, i3), sub(r3, r1)
+        out = [add(t0r, t1r), None, None, None, add(t0i, t1i), None, None, None]
+        for q, (ur, ui), (wr, wi) in ((1, (sub(t0r, t1r), sub(t0i, t1i)), (w2r, w2i)),
+                                      (2, (add(t2r, t3r), add(t2i, t3i)), (w1r, w1i)),
+                                      (3, (sub(t2r, t3r), sub(t2i, t3i)), (w3r, w3i))):
+            out[q] = sub(mul(ur, wr), mul(ui, wi))
+            out[4 + q] = add(mul(ur, wi), mul(ui, wr))
+        return out
+    u1r, u1i = add(mul(r1, w2r), mul(i1, w2i)), sub(mul(i1, w2r), mul(r1, w2i))
+    u2r, u2i = add(mul(r2, w1r), mul(i2, w1i)), sub(mul(i2, w1r), mul(r2, w1i))
+    u3r, u3i = add(mul(r3, w3r), mul(i3, w3i)), sub(mul(i3, w3r), mul(r3, w3i))
+    t0r, t0i = add(r0, u1r), add(i0, u1i)
+    t1r, t1i = sub(r0, u1r), sub(i0, u1i)
+    t2r, t2i = add(u2r, u3r), add(u2i, u3i)
+    t3r, t3i = sub(u2r, u3r), sub(u2i, u3i)
+    out = (add(t0r, t2r), sub(t1r, t3i), sub(t0r, t2r), add(t1r, t3i),   # t1 +- 1j t3
+           add(t0i, t2i), add(t1i, t3r), sub(t0i, t2i), sub(t1i, t3r))
+    return [mul(v, s) for v in out]
+
+
+def _make_butterfly(dit):
+    """A numba intrinsic: the radix-2^2 butterfly on lanes ``< nl`` of 16 rows, in vectors.
+
+    Written in LLVM IR because numba's loops over the lanes did not vectorise: with eight
+    rows written and eight read (the same rows, in place) the compiler's overlap checks
+    exceed its limit and it kept the scalar loop (measured: 1.1-1.6x for a forward and
+    inverse pair, 32 lanes). All eight inputs of a lane vector are loaded before any
+    output is stored, so the outputs may be the input rows (in place), and inputs may
+    repeat (a zero row) as may outputs (a junk row). Rows whose inner stride is not the
+    item size take a scalar loop.
+    """
+    def butterfly(typingctx, ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3,
+                  bi0, bi1, bi2, bi3, t, scale, nl):
+        rows = (ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3)
+        dt = ar0.dtype
+        if not all(isinstance(r, types.Array) and r.ndim == 1 and r.dtype == dt
+                   for r in rows + (t,)):
+            return None
+
+        def codegen(context, builder, sig, args):
+            i1, i32, i64 = ir.IntType(1), ir.IntType(32), ir.IntType(64)
+            elt = context.get_value_type(dt)
+            item = dt.bitwidth // 8
+            arys = [context.make_array(sig.args[k])(context, builder, args[k])
+                    for k in range(17)]
+
+            def item_ptr(k, idx):
+                a = arys[k]
+                return cgutils.get_item_pointer2(
+                    context, builder, a.data, cgutils.unpack_tuple(builder, a.shape, 1),
+                    cgutils.unpack_tuple(builder, a.strides, 1), sig.args[k].layout, [idx])
+
+            tw = [builder.load(item_ptr(16, ir.Constant(i64, j))) for j in range(6)]
+            sc = context.cast(builder, args[17], sig.args[17], dt)
+            n = context.cast(builder, args[18], sig.args[18], types.int64)
+            contig = ir.Constant(i1, 1)
+            for a in arys[:16]:
+                st = builder.extract_value(a.strides, 0)
+                contig = builder.and_(contig, builder.icmp_signed("==", st,
+                                                                  ir.Constant(i64, item)))
+
+            def step(width, off):
+                """One butterfly on ``width`` lanes from lane ``off`` (contiguous rows)."""
+                if width == 1:
+                    ptrs = [builder.gep(a.data, [off]) for a in arys[:16]]
+                    vals = [builder.load(p) for p in ptrs[:8]]
+                    outs = _butterfly_math(builder, dit, vals, tw, sc)
+                else:
+                    vec = ir.VectorType(elt, width)
+                    undef = ir.Constant(vec, ir.Undefined)
+                    zeros = ir.Constant(ir.VectorType(i32, width), [0] * width)
+
+                    def bcast(v):
+                        v = builder.insert_element(undef, v, ir.Constant(i32, 0))
+                        return builder.shuffle_vector(v, undef, zeros)
+
+                    ptrs = [builder.bitcast(builder.gep(a.data, [off]), vec.as_pointer())
+                            for a in arys[:16]]
+                    vals = [builder.load(p, align=item) for p in ptrs[:8]]
+                    outs = _butterfly_math(builder, dit, vals, [bcast(v) for v in tw],
+                                           bcast(sc))
+                for p, v in zip(ptrs[8:], outs, strict=True):
+                    if width == 1:
+                        builder.store(v, p)
+                    else:
+                        builder.store(v, p, align=item)
+
+            width = 512 // dt.bitwidth
+            with builder.if_else(contig) as (vector_path, strided_path):
+                with vector_path:
+                    nvec = builder.sdiv(n, ir.Constant(i64, width))
+                    with cgutils.for_range(builder, nvec) as loop:
+                        step(width, builder.mul(loop.index, ir.Constant(i64, width)))
+                    done = builder.mul(nvec, ir.Constant(i64, width))
+                    if width > 8:                   # float32: one half vector of 8 lanes
+                        more = builder.icmp_signed(">=", builder.sub(n, done),
+                                                   ir.Constant(i64, 8))
+                        with builder.if_then(more):
+                            step(8, done)
+                        done = builder.select(more, builder.add(done, ir.Constant(i64, 8)),
+                                              done)
+                    with cgutils.for_range_slice(builder, done, n, ir.Constant(i64, 1),
+                                                 inc=True) as (idx, _):
+                        step(1, idx)
+                with strided_path:
+                    with cgutils.for_range(builder, n) as loop:
+                        ptrs = [item_ptr(k, loop.index) for k in range(16)]
+                        vals = [builder.load(p) for p in ptrs[:8]]
+                        for p, v in zip(ptrs[8:], _butterfly_math(builder, dit, vals, tw, sc),
+                                        strict=True):
+                            builder.store(v, p)
+            return context.get_dummy_value()
+
+        return types.void(*rows, t, scale, nl), codegen
+
+    butterfly.__name__ = "_butterfly_dit" if dit else "_butterfly_dif"
+    return intrinsic(butterfly)
+
+
+_butterfly_dif = _make_butterfly(False)
+_butterfly_dit = _make_butterfly(True)
+
+
+@njit(**_JIT, inline="always")
 def _dif4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3, t,
           nl):
     """One radix-2^2 decimation-in-frequency butterfly on lanes ``< nl``: points ``a``
     (rows: real parts ``ar*``, imaginary ``ai*``) into ``b`` (may be the same rows);
-    ``t`` the pass's twiddle row ``w^k, w^2k, w^3k``."""
-    w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
-    for c in range(nl):
-        t0r = ar0[c] + ar2[c]
-        t0i = ai0[c] + ai2[c]
-        t1r = ar1[c] + ar3[c]
-        t1i = ai1[c] + ai3[c]
-        t2r = ar0[c] - ar2[c]
-        t2i = ai0[c] - ai2[c]
-        t3r = ai1[c] - ai3[c]                   # -1j (x1 - x3)
-        t3i = ar3[c] - ar1[c]
-        br0[c] = t0r + t1r
-        bi0[c] = t0i + t1i
-        ur = t0r - t1r
-        ui = t0i - t1i
-        br1[c] = ur * w2r - ui * w2i
-        bi1[c] = ur * w2i + ui * w2r
-        ur = t2r + t3r
-        ui = t2i + t3i
-        br2[c] = ur * w1r - ui * w1i
-        bi2[c] = ur * w1i + ui * w1r
-        ur = t2r - t3r
-        ui = t2i - t3i
-        br3[c] = ur * w3r - ui * w3i
-        bi3[c] = ur * w3i + ui * w3r
+    ``t`` the pass's twiddle row ``w^k, w^2k, w^3k`` (see :func:`_butterfly_math`)."""
+    _butterfly_dif(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2,
+                   bi3, t, 1.0, nl)
 
 
-@njit(**_JIT, fastmath=True, inline="always")
+@njit(**_JIT, inline="always")
 def _dit4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3, t,
           scale, nl):
     """The transpose of :func:`_dif4` (conjugate twiddles), outputs times ``scale``."""
-    w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
-    for c in range(nl):
-        u1r = ar1[c] * w2r + ai1[c] * w2i
-        u1i = ai1[c] * w2r - ar1[c] * w2i
-        u2r = ar2[c] * w1r + ai2[c] * w1i
-        u2i = ai2[c] * w1r - ar2[c] * w1i
-        u3r = ar3[c] * w3r + ai3[c] * w3i
-        u3i = ai3[c] * w3r - ar3[c] * w3i
-        t0r = ar0[c] + u1r
-        t0i = ai0[c] + u1i
-        t1r = ar0[c] - u1r
-        t1i = ai0[c] - u1i
-        t2r = u2r + u3r
-        t2i = u2i + u3i
-        t3r = u2r - u3r
-        t3i = u2i - u3i
-        br0[c] = (t0r + t2r) * scale
-        bi0[c] = (t0i + t2i) * scale
-        br2[c] = (t0r - t2r) * scale
-        bi2[c] = (t0i - t2i) * scale
-        br1[c] = (t1r - t3i) * scale           # t1 + 1j t3
-        bi1[c] = (t1i + t3r) * scale
-        br3[c] = (t1r + t3i) * scale           # t1 - 1j t3
-        bi3[c] = (t1i - t3r) * scale
+    _butterfly_dit(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2,
+                   bi3, t, scale, nl)
 
 
 @njit(**_JIT, fastmath=True)
