@@ -263,110 +263,69 @@ def lane_plan(n: int, dtype=np.float64) -> LanePlan:
                     np.array(offs, np.int64), np.ascontiguousarray(spl, dtype=dtype))
 
 
-def _butterfly_math(b, dit, a, w, s):
-    """The radix-2^2 butterfly on LLVM values (vectors or scalars alike).
+def _lane_op(n_in, n_out, n_par, math, name):
+    """A numba intrinsic ``op(in_0 .. in_{n_in-1}, out_0 .. out_{n_out-1}, p_0 ..
+    p_{n_par-1}, nl)``: for every lane ``c < nl``, ``out_j[c] = math(in_*[c], p_*)_j``,
+    on 1-D rows of one float dtype (parameters cast to it), in vectors.
 
-    ``a``: the four points ``r0..r3, i0..i3``; ``w``: ``w^k, w^2k, w^3k`` as (re, im);
-    ``s``: the inverse's output scale. Decimation in frequency (``dit`` False)::
-
-        t0 = a0 + a2, t1 = a1 + a3, t2 = a0 - a2, t3 = -1j (a1 - a3)
-        b0 = t0 + t1, b1 = (t0 - t1) w^2k, b2 = (t2 + t3) w^k, b3 = (t2 - t3) w^3k
-
-    and its transpose (conjugate twiddles, then ``s``) in time.
+    Written in LLVM IR because numba's loops over the lanes did not vectorise: with the
+    rows written also read (in place), or many rows in one loop, the compiler's overlap
+    checks exceed its limit and it keeps the scalar loop (measured: a lane FFT's passes
+    1.1-1.6x faster for 32 lanes, its real split and unsplit 2-3x). Every input of a lane
+    vector is loaded before any output is stored, so outputs may be input rows (in
+    place), and inputs may repeat (a zero row), as may outputs (a junk row). Full vectors
+    of 512 bits, then (float32) one of 256, then single lanes; rows whose inner stride is
+    not the item size take a scalar loop. ``math(builder, ins, pars)`` builds the
+    outputs from LLVM values, vectors or scalars alike.
     """
-    add, sub, mul = b.fadd, b.fsub, b.fmul
-    r0, r1, r2, r3, i0, i1, i2, i3 = a
-    w1r, w1i, w2r, w2i, w3r, w3i = w
-    if not dit:
-        t0r, t0i = add(r0, r2), add(i0, i2)
-        t1r, t1i = add(r1, r3), add(i1, i3)
-        t2r, t2i = sub(r0, r2), sub(i0, i2)
-        t3r, t3i = sub(i1, i3), sub(r3, r1)
-        out = [add(t0r, t1r), None, None, None, add(t0i, t1i), None, None, None]
-        for q, (ur, ui), (wr, wi) in ((1, (sub(t0r, t1r), sub(t0i, t1i)), (w2r, w2i)),
-                                      (2, (add(t2r, t3r), add(t2i, t3i)), (w1r, w1i)),
-                                      (3, (sub(t2r, t3r), sub(t2i, t3i)), (w3r, w3i))):
-            out[q] = sub(mul(ur, wr), mul(ui, wi))
-            out[4 + q] = add(mul(ur, wi), mul(ui, wr))
-        return out
-    u1r, u1i = add(mul(r1, w2r), mul(i1, w2i)), sub(mul(i1, w2r), mul(r1, w2i))
-    u2r, u2i = add(mul(r2, w1r), mul(i2, w1i)), sub(mul(i2, w1r), mul(r2, w1i))
-    u3r, u3i = add(mul(r3, w3r), mul(i3, w3i)), sub(mul(i3, w3r), mul(r3, w3i))
-    t0r, t0i = add(r0, u1r), add(i0, u1i)
-    t1r, t1i = sub(r0, u1r), sub(i0, u1i)
-    t2r, t2i = add(u2r, u3r), add(u2i, u3i)
-    t3r, t3i = sub(u2r, u3r), sub(u2i, u3i)
-    out = (add(t0r, t2r), sub(t1r, t3i), sub(t0r, t2r), add(t1r, t3i),   # t1 +- 1j t3
-           add(t0i, t2i), add(t1i, t3r), sub(t0i, t2i), sub(t1i, t3r))
-    return [mul(v, s) for v in out]
+    n_rows = n_in + n_out
 
-
-def _make_butterfly(dit):
-    """A numba intrinsic: the radix-2^2 butterfly on lanes ``< nl`` of 16 rows, in vectors.
-
-    Written in LLVM IR because numba's loops over the lanes did not vectorise: with eight
-    rows written and eight read (the same rows, in place) the compiler's overlap checks
-    exceed its limit and it kept the scalar loop (measured: 1.1-1.6x for a forward and
-    inverse pair, 32 lanes). All eight inputs of a lane vector are loaded before any
-    output is stored, so the outputs may be the input rows (in place), and inputs may
-    repeat (a zero row) as may outputs (a junk row). Rows whose inner stride is not the
-    item size take a scalar loop.
-    """
-    def butterfly(typingctx, ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3,
-                  bi0, bi1, bi2, bi3, t, scale, nl):
-        rows = (ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3)
-        dt = ar0.dtype
-        if not all(isinstance(r, types.Array) and r.ndim == 1 and r.dtype == dt
-                   for r in rows + (t,)):
+    def typer(args):
+        rows, pars, nl = args[:n_rows], args[n_rows:-1], args[-1]
+        dt = rows[0].dtype
+        if not (all(isinstance(r, types.Array) and r.ndim == 1 and r.dtype == dt
+                    for r in rows) and all(isinstance(v, types.Number) for v in pars)
+                and isinstance(nl, types.Integer)):
             return None
 
-        def codegen(context, builder, sig, args):
+        def codegen(context, builder, sig, vals):
             i1, i32, i64 = ir.IntType(1), ir.IntType(32), ir.IntType(64)
             elt = context.get_value_type(dt)
             item = dt.bitwidth // 8
-            arys = [context.make_array(sig.args[k])(context, builder, args[k])
-                    for k in range(17)]
-
-            def item_ptr(k, idx):
-                a = arys[k]
-                return cgutils.get_item_pointer2(
-                    context, builder, a.data, cgutils.unpack_tuple(builder, a.shape, 1),
-                    cgutils.unpack_tuple(builder, a.strides, 1), sig.args[k].layout, [idx])
-
-            tw = [builder.load(item_ptr(16, ir.Constant(i64, j))) for j in range(6)]
-            sc = context.cast(builder, args[17], sig.args[17], dt)
-            n = context.cast(builder, args[18], sig.args[18], types.int64)
+            arys = [context.make_array(sig.args[k])(context, builder, vals[k])
+                    for k in range(n_rows)]
+            ps = [context.cast(builder, vals[n_rows + j], sig.args[n_rows + j], dt)
+                  for j in range(n_par)]
+            n = context.cast(builder, vals[-1], sig.args[-1], types.int64)
             contig = ir.Constant(i1, 1)
-            for a in arys[:16]:
+            for a in arys:
                 st = builder.extract_value(a.strides, 0)
                 contig = builder.and_(contig, builder.icmp_signed("==", st,
                                                                   ir.Constant(i64, item)))
 
+            def run(ptrs, pars, load, store):
+                outs = math(builder, [load(p) for p in ptrs[:n_in]], pars)
+                for p, v in zip(ptrs[n_in:], outs, strict=True):
+                    store(v, p)
+
             def step(width, off):
-                """One butterfly on ``width`` lanes from lane ``off`` (contiguous rows)."""
+                """Lanes ``off .. off + width`` (contiguous rows)."""
                 if width == 1:
-                    ptrs = [builder.gep(a.data, [off]) for a in arys[:16]]
-                    vals = [builder.load(p) for p in ptrs[:8]]
-                    outs = _butterfly_math(builder, dit, vals, tw, sc)
-                else:
-                    vec = ir.VectorType(elt, width)
-                    undef = ir.Constant(vec, ir.Undefined)
-                    zeros = ir.Constant(ir.VectorType(i32, width), [0] * width)
+                    run([builder.gep(a.data, [off]) for a in arys], ps, builder.load,
+                        builder.store)
+                    return
+                vec = ir.VectorType(elt, width)
+                undef = ir.Constant(vec, ir.Undefined)
+                zeros = ir.Constant(ir.VectorType(i32, width), [0] * width)
 
-                    def bcast(v):
-                        v = builder.insert_element(undef, v, ir.Constant(i32, 0))
-                        return builder.shuffle_vector(v, undef, zeros)
+                def bcast(v):
+                    v = builder.insert_element(undef, v, ir.Constant(i32, 0))
+                    return builder.shuffle_vector(v, undef, zeros)
 
-                    ptrs = [builder.bitcast(builder.gep(a.data, [off]), vec.as_pointer())
-                            for a in arys[:16]]
-                    vals = [builder.load(p, align=item) for p in ptrs[:8]]
-                    outs = _butterfly_math(builder, dit, vals, [bcast(v) for v in tw],
-                                           bcast(sc))
-                for p, v in zip(ptrs[8:], outs, strict=True):
-                    if width == 1:
-                        builder.store(v, p)
-                    else:
-                        builder.store(v, p, align=item)
+                run([builder.bitcast(builder.gep(a.data, [off]), vec.as_pointer())
+                     for a in arys], [bcast(v) for v in ps],
+                    lambda p: builder.load(p, align=item),
+                    lambda v, p: builder.store(v, p, align=item))
 
             width = 512 // dt.bitwidth
             with builder.if_else(contig) as (vector_path, strided_path):
@@ -387,21 +346,102 @@ def _make_butterfly(dit):
                         step(1, idx)
                 with strided_path:
                     with cgutils.for_range(builder, n) as loop:
-                        ptrs = [item_ptr(k, loop.index) for k in range(16)]
-                        vals = [builder.load(p) for p in ptrs[:8]]
-                        for p, v in zip(ptrs[8:], _butterfly_math(builder, dit, vals, tw, sc),
-                                        strict=True):
-                            builder.store(v, p)
+                        run([cgutils.get_item_pointer2(
+                            context, builder, a.data, cgutils.unpack_tuple(builder, a.shape, 1),
+                            cgutils.unpack_tuple(builder, a.strides, 1), sig.args[k].layout,
+                            [loop.index]) for k, a in enumerate(arys)], ps, builder.load,
+                            builder.store)
             return context.get_dummy_value()
 
-        return types.void(*rows, t, scale, nl), codegen
+        return types.void(*args), codegen
 
-    butterfly.__name__ = "_butterfly_dit" if dit else "_butterfly_dif"
-    return intrinsic(butterfly)
+    # numba's intrinsics take named positional parameters only (no *args)
+    names = ", ".join(f"a{k}" for k in range(n_rows + n_par + 1))
+    scope = {"typer": typer}
+    exec(f"def {name}(typingctx, {names}):\n    return typer(({names},))\n", scope)
+    return intrinsic(scope[name])
 
 
-_butterfly_dif = _make_butterfly(False)
-_butterfly_dit = _make_butterfly(True)
+def _cmul(b, ur, ui, wr, wi):
+    """``(ur + 1j ui) (wr + 1j wi)``."""
+    return b.fsub(b.fmul(ur, wr), b.fmul(ui, wi)), b.fadd(b.fmul(ur, wi), b.fmul(ui, wr))
+
+
+def _dif4_math(b, a, p):
+    """Radix-2^2 decimation in frequency: ``t0 = a0 + a2``, ``t1 = a1 + a3``, ``t2 = a0 -
+    a2``, ``t3 = -1j (a1 - a3)``; ``b0 = t0 + t1``, ``b1 = (t0 - t1) w^2k``, ``b2 = (t2 +
+    t3) w^k``, ``b3 = (t2 - t3) w^3k`` (``p``: ``w^k, w^2k, w^3k`` as (re, im))."""
+    add, sub = b.fadd, b.fsub
+    r0, r1, r2, r3, i0, i1, i2, i3 = a
+    w1r, w1i, w2r, w2i, w3r, w3i = p
+    t0r, t0i, t1r, t1i = add(r0, r2), add(i0, i2), add(r1, r3), add(i1, i3)
+    t2r, t2i, t3r, t3i = sub(r0, r2), sub(i0, i2), sub(i1, i3), sub(r3, r1)
+    o1 = _cmul(b, sub(t0r, t1r), sub(t0i, t1i), w2r, w2i)
+    o2 = _cmul(b, add(t2r, t3r), add(t2i, t3i), w1r, w1i)
+    o3 = _cmul(b, sub(t2r, t3r), sub(t2i, t3i), w3r, w3i)
+    return add(t0r, t1r), o1[0], o2[0], o3[0], add(t0i, t1i), o1[1], o2[1], o3[1]
+
+
+def _dit4_math(b, a, p):
+    """The transpose of :func:`_dif4_math` (conjugate twiddles), outputs times ``p[6]``."""
+    add, sub = b.fadd, b.fsub
+    r0, r1, r2, r3, i0, i1, i2, i3 = a
+    w1r, w1i, w2r, w2i, w3r, w3i, s = p
+    u1r, u1i = _cmul(b, r1, i1, w2r, b.fneg(w2i))
+    u2r, u2i = _cmul(b, r2, i2, w1r, b.fneg(w1i))
+    u3r, u3i = _cmul(b, r3, i3, w3r, b.fneg(w3i))
+    t0r, t0i, t1r, t1i = add(r0, u1r), add(i0, u1i), sub(r0, u1r), sub(i0, u1i)
+    t2r, t2i, t3r, t3i = add(u2r, u3r), add(u2i, u3i), sub(u2r, u3r), sub(u2i, u3i)
+    out = (add(t0r, t2r), sub(t1r, t3i), sub(t0r, t2r), add(t1r, t3i),   # t1 +- 1j t3
+           add(t0i, t2i), add(t1i, t3r), sub(t0i, t2i), sub(t1i, t3r))
+    return [b.fmul(v, s) for v in out]
+
+
+def _const(v, x):
+    """The constant ``x`` of ``v``'s LLVM type (a vector's lanes all ``x``)."""
+    t = v.type
+    return ir.Constant(t, [x] * t.count if isinstance(t, ir.VectorType) else x)
+
+
+def _split_math(b, a, p):
+    """The forward real split of bin ``k``: ``a`` = ``z[k], z[m-k]`` (re, im), ``p`` =
+    ``split[k]`` (re, im): ``E + split[k] O`` with ``E = (z[k] + conj z[m-k]) / 2``,
+    ``O = -0.5j (z[k] - conj z[m-k])``."""
+    ar, ai, br, ib = a
+    sr, si = p
+    half = _const(ar, 0.5)
+    bi = b.fneg(ib)
+    er, ei = b.fmul(b.fadd(ar, br), half), b.fmul(b.fadd(ai, bi), half)
+    dr, di = b.fmul(b.fsub(ai, bi), half), b.fneg(b.fmul(b.fsub(ar, br), half))
+    pr, pi = _cmul(b, dr, di, sr, si)
+    return b.fadd(er, pr), b.fadd(ei, pi)
+
+
+def _unsplit_math(b, a, p):
+    """The inverse of :func:`_split_math` for bin ``k``: ``a`` = the spectrum's bins
+    ``k, m-k`` (re, im), ``p`` = ``conj(split[k])`` (re, im) and ``f`` (0 for bin 0,
+    whose imaginary parts are ignored, else 1); returns ``E + 1j O`` (re, im)."""
+    ra, ia, rb, ib = a
+    sr, si, f = p
+    half = _const(ra, 0.5)
+    ai, bi = b.fmul(ia, f), b.fneg(b.fmul(ib, f))
+    er, ei = b.fmul(b.fadd(ra, rb), half), b.fmul(b.fadd(ai, bi), half)
+    dr, di = b.fmul(b.fsub(ra, rb), half), b.fmul(b.fsub(ai, bi), half)
+    orr, oi = _cmul(b, dr, di, sr, si)
+    return b.fsub(er, oi), b.fadd(ei, orr)
+
+
+def _radix2_math(b, a, p):
+    """``(a0 + a1, a0 - a1)`` on (re, im) rows ``r0, r1, i0, i1``."""
+    r0, r1, i0, i1 = a
+    return b.fadd(r0, r1), b.fsub(r0, r1), b.fadd(i0, i1), b.fsub(i0, i1)
+
+
+_dif4_op = _lane_op(8, 8, 6, _dif4_math, "_dif4_op")
+_dit4_op = _lane_op(8, 8, 7, _dit4_math, "_dit4_op")
+_split_op = _lane_op(4, 2, 2, _split_math, "_split_op")
+_unsplit_op = _lane_op(4, 2, 3, _unsplit_math, "_unsplit_op")
+_radix2_op = _lane_op(4, 4, 0, _radix2_math, "_radix2_op")
 
 
 @njit(**_JIT, inline="always")
@@ -409,17 +449,17 @@ def _dif4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, 
           nl):
     """One radix-2^2 decimation-in-frequency butterfly on lanes ``< nl``: points ``a``
     (rows: real parts ``ar*``, imaginary ``ai*``) into ``b`` (may be the same rows);
-    ``t`` the pass's twiddle row ``w^k, w^2k, w^3k`` (see :func:`_butterfly_math`)."""
-    _butterfly_dif(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2,
-                   bi3, t, 1.0, nl)
+    ``t`` the pass's twiddle row ``w^k, w^2k, w^3k`` (see :func:`_dif4_math`)."""
+    _dif4_op(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3,
+             t[0], t[1], t[2], t[3], t[4], t[5], nl)
 
 
 @njit(**_JIT, inline="always")
 def _dit4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3, t,
           scale, nl):
     """The transpose of :func:`_dif4` (conjugate twiddles), outputs times ``scale``."""
-    _butterfly_dit(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2,
-                   bi3, t, scale, nl)
+    _dit4_op(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3,
+             t[0], t[1], t[2], t[3], t[4], t[5], scale, nl)
 
 
 @njit(**_JIT, fastmath=True)
@@ -427,13 +467,7 @@ def _radix2_lanes(zr, zi, nl):
     """The last (first) radix-2 stage of span 1, no twiddles."""
     for s in range(0, zr.shape[0], 2):
         r0, r1, i0, i1 = zr[s], zr[s + 1], zi[s], zi[s + 1]
-        for c in range(nl):
-            ar = r0[c]
-            ai = i0[c]
-            r0[c] = ar + r1[c]
-            i0[c] = ai + i1[c]
-            r1[c] = ar - r1[c]
-            i1[c] = ai - i1[c]
+        _radix2_op(r0, r1, i0, i1, r0, r1, i0, i1, nl)
 
 
 @njit(**_JIT, fastmath=True)
@@ -540,19 +574,8 @@ def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
     for k in range(1, m):
         sr = spl[k, 0]
         si = spl[k, 1]
-        ra, ia, rb, ib = zr[rev[k]], zi[rev[k]], zr[rev[m - k]], zi[rev[m - k]]
-        orow, oirow = outr[k], outi[k]
-        for c in range(nl):
-            ar = ra[c]
-            ai = ia[c]
-            br = rb[c]
-            bi = -ib[c]
-            er = 0.5 * (ar + br)
-            ei = 0.5 * (ai + bi)
-            dr = 0.5 * (ai - bi)            # odd = -0.5j (a - b)
-            di = -0.5 * (ar - br)
-            orow[c] = er + sr * dr - si * di
-            oirow[c] = ei + sr * di + si * dr
+        _split_op(zr[rev[k]], zi[rev[k]], zr[rev[m - k]], zi[rev[m - k]], outr[k], outi[k],
+                  sr, si, nl)
 
 
 @njit(**_JIT, fastmath=True)
@@ -582,22 +605,9 @@ def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
     for k in range(m):
         sr = spl[k, 0]
         si = -spl[k, 1]                     # conj(split[k])
-        ra, ia, rb, ib = specr[k], speci[k], specr[m - k], speci[m - k]
-        ur, ui = zr[rev[k]], zi[rev[k]]
         f = 0.0 if k == 0 else 1.0
-        for c in range(nl):
-            ar = ra[c]
-            ai = ia[c] * f
-            br = rb[c]
-            bi = -ib[c] * f
-            er = 0.5 * (ar + br)
-            ei = 0.5 * (ai + bi)
-            dr = 0.5 * (ar - br)
-            di = 0.5 * (ai - bi)
-            orr = dr * sr - di * si
-            oi = dr * si + di * sr
-            ur[c] = er - oi                 # even + 1j odd
-            ui[c] = ei + orr
+        _unsplit_op(specr[k], speci[k], specr[m - k], speci[m - k], zr[rev[k]], zi[rev[k]],
+                    sr, si, f, nl)
     scale = 1.0 / m
     if m < 4:
         _dit_lanes(zr, zi, nl, tw4, offs, 0)
