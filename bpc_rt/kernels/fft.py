@@ -198,7 +198,8 @@ def irfft(spec, out, work, rev, tw, split):
 # replaced ran 1.6x the one-channel FFT per transform, these 2.5x). No bit-reversal pass: the
 # forward transform is decimation-in-frequency (natural order in, bit-reversed out) and
 # the real split reads its bins through the permutation; the inverse is the transpose
-# (the unsplit writes bit-reversed, decimation-in-time brings natural order back).
+# (the unsplit writes bit-reversed, decimation-in-time brings natural order back). The
+# loops over the lanes are LLVM vector code (:func:`_lane_op`): numba's own stayed scalar.
 
 
 class LanePlan(NamedTuple):
