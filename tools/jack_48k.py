@@ -41,16 +41,19 @@ at the tone at the error mics in float32 and in float64 alike), the card's
 samples are float32 anyway, and it reads half the bytes per block.
 
 Measured (``python tools/jack_48k.py --seconds 60``, float32, this 2-core
-machine, eight 60 s runs in one session): five met the criterion (0 xruns,
-p99.9 / half period 0.49-0.92, callback p50 0.55-0.86 ms); three did not,
-in a slow spell of the host (p50 0.80-0.88 ms): p99.9 / half period 1.01,
-1.02 and 1.06, and one xrun in two of them. Each xrun came after callbacks of
-their usual length (the report's ``xrun_log``: 1.09 and 0.92 ms, before and
-at the block told of it), and jackd logged the client "not finished, state =
-Triggered": its thread was woken too late to run, not late in its work. The
-kernel alone, paced at the period (``tools/bench_kernel.py --only
-48k-fd-nlms-f32``, its ``rtf_pace``), takes the callback's median: the kernel's work with a cold
-cache; the tail is the machine's.
+machine, one session, 60 s runs). Before the lane FFTs were vector code: five
+of eight met the criterion (0 xruns, p99.9 / half period 0.49-0.92, callback
+p50 0.55-0.86 ms); three did not, in a slow spell of the host (p50 0.80-0.88
+ms): p99.9 / half period 1.01, 1.02 and 1.06, one xrun in two of them. After
+(two runs with the butterflies in vectors, three with the real split too; the
+fd-block kernel paced 0.71-0.73x): four of five met (0.76-0.95, p50 0.64-0.75
+ms, the host still slow); one had one xrun, at 0.93. Each xrun came after
+callbacks of their usual length (the report's ``xrun_log``: 0.82-1.09 ms,
+before and at the block told of it), and jackd logged the client "not
+finished, state = Triggered": its thread was woken too late to run, not late
+in its work. The kernel alone, paced at the period (``tools/bench_kernel.py
+--only 48k-fd-nlms-f32``, its ``rtf_pace``), takes the callback's median: the
+kernel's work with a cold cache; the tail is the machine's.
 """
 
 from __future__ import annotations
