@@ -31,7 +31,7 @@ unsigned index, so that numba emits no negative-index wrap-around code and
 LLVM vectorises it; ``fastmath`` allows re-association and fused
 multiply-adds but keeps NaN/infinity semantics (a diverging filter still
 shows as NaN). Helpers take element offsets into flat views of the arrays.
-The sample update's pieces (:func:`gradient_tile`, :func:`pass_rows`) are
+The sample update's pieces (:func:`gradient_tile`, :func:`pass_row`) are
 written in LLVM IR, as vectors: numba's loops cannot give them one base
 address for many history rows, nor keep a tile of sums in registers.
 
@@ -219,55 +219,6 @@ def axpy_rows(wf, wo, n, rf, r0, rs, cf, c0, cnt, zero):
 
 
 @njit(**JIT_INLINE)
-def out_leak_axpy(wf, wo, n, xf, xo, lam, rf, r0, rs, cf, c0, cnt, zero):
-    """Output sample, leak and the first rows of the update, in one pass.
-
-    Returns ``(acc, done)``: ``acc = sum_q wf[wo+q] * xf[xo+q]`` with the
-    weights as on entry, after which ``wf[wo+q] = lam * wf[wo+q] + sum_i
-    cf[c0+i] * rf[r0 + i*rs + q]`` for the first ``done`` rows (8, 4, 1 or 0,
-    as ``cnt`` allows); :func:`axpy_rows` adds the rest. ``lam`` is the leak
-    factor ``1 - mu beta'``; ``zero`` a zero of the state dtype.
-    """
-    w = u(wo)
-    x = u(xo)
-    acc = zero
-    if cnt >= 8:
-        a0, a1, a2, a3 = cf[c0], cf[c0 + 1], cf[c0 + 2], cf[c0 + 3]
-        a4, a5, a6, a7 = cf[c0 + 4], cf[c0 + 5], cf[c0 + 6], cf[c0 + 7]
-        s0, s1, s2, s3 = u(r0), u(r0 + rs), u(r0 + 2 * rs), u(r0 + 3 * rs)
-        s4, s5, s6, s7 = u(r0 + 4 * rs), u(r0 + 5 * rs), u(r0 + 6 * rs), u(r0 + 7 * rs)
-        for q in range(u(0), u(n)):
-            wq = wf[w + q]
-            acc += wq * xf[x + q]
-            wf[w + q] = (lam * wq + a0 * rf[s0 + q] + a1 * rf[s1 + q]
-                         + a2 * rf[s2 + q] + a3 * rf[s3 + q] + a4 * rf[s4 + q]
-                         + a5 * rf[s5 + q] + a6 * rf[s6 + q] + a7 * rf[s7 + q])
-        return acc, 8
-    if cnt >= 4:
-        a0, a1, a2, a3 = cf[c0], cf[c0 + 1], cf[c0 + 2], cf[c0 + 3]
-        s0, s1, s2, s3 = u(r0), u(r0 + rs), u(r0 + 2 * rs), u(r0 + 3 * rs)
-        for q in range(u(0), u(n)):
-            wq = wf[w + q]
-            acc += wq * xf[x + q]
-            wf[w + q] = (lam * wq + a0 * rf[s0 + q] + a1 * rf[s1 + q]
-                         + a2 * rf[s2 + q] + a3 * rf[s3 + q])
-        return acc, 4
-    if cnt >= 1:
-        a0 = cf[c0]
-        s0 = u(r0)
-        for q in range(u(0), u(n)):
-            wq = wf[w + q]
-            acc += wq * xf[x + q]
-            wf[w + q] = lam * wq + a0 * rf[s0 + q]
-        return acc, 1
-    for q in range(u(0), u(n)):
-        wq = wf[w + q]
-        acc += wq * xf[x + q]
-        wf[w + q] = lam * wq
-    return acc, 0
-
-
-@njit(**JIT_INLINE)
 def dot(wf, wo, n, xf, xo, zero):
     """``sum_q wf[wo+q] * xf[xo+q]`` for ``q < n``."""
     w = u(wo)
@@ -304,30 +255,21 @@ def shift_left(f, o, n, by):
 
 
 @intrinsic
-def pass_rows(typingctx, wf, wo, nch, xf, xo, rf, p0, cstride, lam, coefs):
-    """One pass of the sample update over ``nch`` chunks of ``U`` lanes, in vectors.
+def pass_row(typingctx, wf, wo, nch, xf, xo, pf, p0, lam):
+    """One sample's output and update over ``nch`` chunks of ``U`` lanes, in vectors.
 
-    For chunk ``c`` and lane ``l`` (``i = c U + l``): ``acc += wf[wo+i] *
-    xf[xo+i]`` with the weights as on entry, then ``wf[wo+i] = lam * wf[wo+i] +
-    sum_r coefs[r] * rf[p0 + c cstride + r U + l]`` (``r < len(coefs)``, rows in
-    four partial sums). Returns ``acc`` (the lanes summed in order).
-
-    Written in LLVM IR because numba's loops cannot say it: each chunk of a
-    history row is one aligned vector at a constant offset from one base
-    pointer (the chunked history layout, see :func:`_update_sample`), so the
-    16 rows of a pass cost one address register, not 16, and no load splits
-    a cache line. ``xo``, ``p0`` and ``cstride`` are multiples of ``U``; the
-    weight row is read and written unaligned. The coefficients are one
-    tuple of the state dtype (their broadcasts stay in registers).
+    For ``i < nch U``: ``acc += wf[wo+i] * xf[xo+i]`` with the weights as on
+    entry, then ``wf[wo+i] = lam * wf[wo+i] + pf[p0+i]`` (one fused
+    multiply-add; ``pf`` holds the sample's sum over the mics, from
+    :func:`gradient_tile`). Returns ``acc`` (the lanes summed in order).
+    ``xo`` and ``p0`` are multiples of ``U``; the weight row is read and written
+    unaligned (it is shifted by the sample's place in its chunk).
     """
-    nrows = coefs.count
-
     def codegen(context, builder, sig, args):
         wfa = context.make_array(sig.args[0])(context, builder, args[0])
         xfa = context.make_array(sig.args[3])(context, builder, args[3])
-        rfa = context.make_array(sig.args[5])(context, builder, args[5])
-        wo_, nch_, xo_, p0_, cs_, lam_, co_ = (args[1], args[2], args[4], args[6], args[7],
-                                                args[8], args[9])
+        pfa = context.make_array(sig.args[5])(context, builder, args[5])
+        wo_, nch_, xo_, p0_, lam_ = args[1], args[2], args[4], args[6], args[7]
         elt = context.get_value_type(sig.args[0].dtype)
         width = 512 // sig.args[0].dtype.bitwidth
         vec = ir.VectorType(elt, width)
@@ -339,53 +281,34 @@ def pass_rows(typingctx, wf, wo, nch, xf, xo, rf, p0, cstride, lam, coefs):
         zeros = ir.Constant(ir.VectorType(i32, width), [0] * width)
         undef = ir.Constant(vec, ir.Undefined)
 
-        def bcast(v):
-            v = builder.insert_element(undef, v, ir.Constant(i32, 0))
-            return builder.shuffle_vector(v, undef, zeros)
-
         def at(ary, off):
             return builder.bitcast(builder.gep(ary.data, [off]), vptr)
 
-        lamv = bcast(lam_)
-        av = [bcast(builder.extract_value(co_, r)) for r in range(nrows)]
+        lamv = builder.insert_element(undef, context.cast(builder, lam_, sig.args[7],
+                                                          sig.args[0].dtype),
+                                      ir.Constant(i32, 0))
+        lamv = builder.shuffle_vector(lamv, undef, zeros)
         accp = cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * width))
         al = sig.args[0].dtype.bitwidth // 8
         nc = context.cast(builder, nch_, sig.args[2], types.int64)
         wo64 = context.cast(builder, wo_, sig.args[1], types.int64)
         xo64 = context.cast(builder, xo_, sig.args[4], types.int64)
         p064 = context.cast(builder, p0_, sig.args[6], types.int64)
-        cs64 = context.cast(builder, cs_, sig.args[7], types.int64)
         with cgutils.for_range(builder, nc) as loop:
             lane0 = builder.mul(loop.index, ir.Constant(i64, width))
             wp = at(wfa, builder.add(wo64, lane0))
             wv = builder.load(wp, align=al)
             xv = builder.load(at(xfa, builder.add(xo64, lane0)), align=al)
             builder.store(builder.call(fma, [wv, xv, builder.load(accp)]), accp)
-            base = builder.add(p064, builder.mul(loop.index, cs64))
-            rows = [builder.load(at(rfa, builder.add(base, ir.Constant(i64, width * r))),
-                                 align=al) for r in range(nrows)]
-            parts = []
-            for g in range(min(4, nrows)):
-                acc = None
-                for r in range(g, nrows, 4):
-                    acc = (builder.fmul(av[r], rows[r]) if acc is None
-                           else builder.call(fma, [av[r], rows[r], acc]))
-                parts.append(acc)
-            t = builder.call(fma, [lamv, wv, parts[0]])
-            if len(parts) > 1:
-                t = builder.fadd(t, parts[1])
-            if len(parts) > 3:
-                t = builder.fadd(t, builder.fadd(parts[2], parts[3]))
-            elif len(parts) > 2:
-                t = builder.fadd(t, parts[2])
-            builder.store(t, wp, align=al)
+            pv = builder.load(at(pfa, builder.add(p064, lane0)), align=al)
+            builder.store(builder.call(fma, [lamv, wv, pv]), wp, align=al)
         accv = builder.load(accp)
         out = builder.extract_element(accv, ir.Constant(i32, 0))
         for i in range(1, width):
             out = builder.fadd(out, builder.extract_element(accv, ir.Constant(i32, i)))
         return out
 
-    return wf.dtype(wf, wo, nch, xf, xo, rf, p0, cstride, lam, coefs), codegen
+    return wf.dtype(wf, wo, nch, xf, xo, pf, p0, lam), codegen
 
 
 @intrinsic
@@ -471,18 +394,6 @@ def gradient_tile(typingctx, rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf,
         return context.get_dummy_value()
 
     return types.void(rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf, q0), codegen
-
-
-@njit(**JIT_INLINE)
-def _coefs16(cf, c):
-    return (cf[c], cf[c + 1], cf[c + 2], cf[c + 3], cf[c + 4], cf[c + 5], cf[c + 6], cf[c + 7],
-            cf[c + 8], cf[c + 9], cf[c + 10], cf[c + 11], cf[c + 12], cf[c + 13], cf[c + 14],
-            cf[c + 15])
-
-
-@njit(**JIT_INLINE)
-def _coefs8(cf, c):
-    return (cf[c], cf[c + 1], cf[c + 2], cf[c + 3], cf[c + 4], cf[c + 5], cf[c + 6], cf[c + 7])
 
 
 # ipar slots
@@ -736,7 +647,7 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     :func:`gradient_tile` first forms each sample's sum over the mics,
     ``sum_m c_m(b) r_m``, over the ``Lp + U`` entries from that boundary, each
     history vector loaded once for the four samples; then, sample by sample, a
-    one-row :func:`pass_rows` gives the output with the weights as on entry
+    one-row :func:`pass_row` gives the output with the weights as on entry
     and the update ``w = lambda_b w + sum``, the weight row shifted by ``b mod
     U`` into its guard taps (read and written unaligned). The guard and
     padding taps are zeroed again after each sample (they are zero whenever
@@ -749,7 +660,6 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     row per pair read unaligned, 110 to 72.5 for ``paper-broadband``.)
     """
     zero = par[P_ZERO]
-    one = par[P_ONE]
     ll = ipar[I_L]
     h0 = ipar[I_H0]
     tr = rh.shape[2]
@@ -773,7 +683,6 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     wf = w.reshape(w.size)
     cf = cbuf[t]
     lam = lamb[t]
-    one1 = (one,)
     for jl in range(nj):
         j = srcs[so + jl]
         yj = y[j]
@@ -792,8 +701,8 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
                 gradient_tile(rf, p, cs, nch, cf, b * mp, mp, be - b, mp, cf, pq0)
                 for bb in range(b, be):
                     sh = bb & (lanes - 1)
-                    acc = pass_rows(wf, base + lanes - sh, nch, xf, xo + bb - sh, cf,
-                                    pq0 + (bb - b) * nch * lanes, lanes, lam[bb], one1)
+                    acc = pass_row(wf, base + lanes - sh, nch, xf, xo + bb - sh, cf,
+                                   pq0 + (bb - b) * nch * lanes, lam[bb])
                     fill(wf, base, lanes + lp - ll, zero)
                     fill(wf, base + lanes + lp, lanes, zero)
                     yj[bb] += acc
