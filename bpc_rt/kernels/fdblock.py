@@ -122,10 +122,12 @@ def _power_sums(xh, xr, dg, zq, nb, ll, ii, psum):
     sum_{b<B} p(a+b)``). ``dg`` is ``D'`` packed (G I (I+1) / 2,): group ``g``'s row
     ``i`` (its lags ``tau < I - i``) at ``g I (I+1) / 2 + i I - i (i-1) / 2``.
 
-    Flat arrays and unsigned offsets: with the three sums as rows of one array and
-    the history as another, the compiler's vector loops need no gathers (numba's
-    negative-index wrap, for signed sums of indices) and no more overlap checks than
-    it makes (three arrays written in one loop were a scalar loop: 5x slower).
+    Flat arrays and unsigned offsets: the three sums as rows of one flat array, the
+    history as another, indexed by unsigned offsets (signed index sums make numba
+    wrap negative indices, which LLVM turns into gathers). The loops before, on rows
+    and slices of 2-D arrays, compiled to scalar multiply-adds (seen in the assembly):
+    100 us a call at I = L = B = 256 and two groups, against 60 now (a jitted loop
+    of 200 calls, fastest of five).
     """
     kk, n = xh.shape
     n_groups = psum.shape[0]

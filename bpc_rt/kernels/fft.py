@@ -269,10 +269,13 @@ def _lane_op(n_in, n_out, n_par, math, name):
     p_{n_par-1}, nl)``: for every lane ``c < nl``, ``out_j[c] = math(in_*[c], p_*)_j``,
     on 1-D rows of one float dtype (parameters cast to it), in vectors.
 
-    Written in LLVM IR because numba's loops over the lanes did not vectorise: with the
+    Written in LLVM IR because numba's loops over the lanes vectorised badly: with the
     rows written also read (in place), or many rows in one loop, the compiler's overlap
-    checks exceed its limit and it keeps the scalar loop (measured: a lane FFT's passes
-    1.1-1.6x faster for 32 lanes, its real split and unsplit 2-3x). Every input of a lane
+    checks exceed its limit and it keeps the scalar loop. Measured at 32 lanes (jitted
+    loops, one process): a forward and inverse pair of the complex passes 1.1-1.6x
+    faster (N = 512 and 1024, float32 and float64); the real split 1.40x and 1.60x in
+    float32 (N = 512, 1024), 1.17x and 0.94x in float64; ``rfft_lanes`` as a whole,
+    float32, 25.1 -> 21.1 us (N = 512) and 60.5 -> 47.2 us (1024). Every input of a lane
     vector is loaded before any output is stored, so outputs may be input rows (in
     place), and inputs may repeat (a zero row), as may outputs (a junk row). Full vectors
     of 512 bits, then (float32) one of 256, then single lanes; rows whose inner stride is
