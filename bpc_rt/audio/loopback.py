@@ -21,7 +21,6 @@ waits.
 
 from __future__ import annotations
 
-import hashlib
 import threading
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 from numba import njit
 
 from ..kernels._atomics import load_seqcst, pause, store_seqcst
+from ..kernels._stamp import files_stamp
 from . import mimo_fir
 from .mimo_fir import MimoFir
 from .plant import PlantModel
@@ -59,12 +59,9 @@ def _make_card_kernels():
     global _fir_run, _fir_now, _card_block
     _fir_run = mimo_fir._run
     _fir_now = mimo_fir.run_now
-    h = hashlib.sha256()
     here = Path(mimo_fir.__file__)
-    for f in (here, here.with_name("lane_fft.py"),
-              here.parent.parent / "kernels" / "_atomics.py"):
-        h.update(f.read_bytes())
-    stamp = int(h.hexdigest()[:15], 16)
+    stamp = files_stamp(here, here.with_name("lane_fft.py"),
+                        here.parent.parent / "kernels" / "_atomics.py")
 
     @njit(cache=True, nogil=True, _nrt=False)
     def card_block(fifo, slot_out, outdata, slot_in, field, indata, noise, k_noise, fir_args,

@@ -67,12 +67,12 @@ everything in float32 (its constants too) to about 1e-7 (the test holds
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 from numba import njit
 
+from ..kernels._stamp import files_stamp
 from .lane_fft import forward, inverse_add, tables
 
 __all__ = ["MimoFir", "default_partition", "check_fir", "check_block"]
@@ -158,8 +158,7 @@ def _lane_fft_stamp() -> int:
     """A hash of ``lane_fft.py``: recompiles the kernels when the FFT changes (numba's
     disk cache keys a function on its own file only; see ``SOURCE_STAMP`` in
     ``bpc_rt/kernels/fxlms.py``)."""
-    return int(hashlib.sha256(Path(__file__).with_name("lane_fft.py").read_bytes())
-               .hexdigest()[:15], 16)
+    return files_stamp(Path(__file__).with_name("lane_fft.py"))
 
 
 def _make_kernels():

@@ -81,11 +81,11 @@ N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int6
 beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
 """
 
-import hashlib
 from pathlib import Path
 
 from numba import njit, uint64
 
+from ._stamp import files_stamp
 from .fft import irfft_lanes, rfft, rfft_lanes
 
 FASTMATH = {"reassoc", "contract", "nsz"}
@@ -380,17 +380,13 @@ def _make_fd_block():
 
 def _fft_stamp() -> int:
     """A 62-bit hash of ``fft.py``'s source (the only other file :data:`fd_block` uses)."""
-    return int(hashlib.sha256(Path(__file__).with_name("fft.py").read_bytes())
-               .hexdigest()[:15], 16)
+    return files_stamp(Path(__file__).with_name("fft.py"))
 
 
 def _source_stamp() -> int:
     """A 62-bit hash of this module's and ``fft.py``'s source, for jitted callers in
     other modules (``engine_io.control_block_fd``), as ``fxlms.SOURCE_STAMP``."""
-    h = hashlib.sha256()
-    for f in (Path(__file__), Path(__file__).with_name("fft.py")):
-        h.update(f.read_bytes())
-    return int(h.hexdigest()[:15], 16)
+    return files_stamp(Path(__file__), Path(__file__).with_name("fft.py"))
 
 
 fd_block = _make_fd_block()

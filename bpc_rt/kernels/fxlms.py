@@ -86,7 +86,6 @@ rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
   block) and ``move`` (set for one block when the ring wraps).
 """
 
-import hashlib
 from pathlib import Path
 
 from llvmlite import ir
@@ -95,6 +94,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ._atomics import load_acquire, pause, store_release
+from ._stamp import files_stamp
 
 FASTMATH = {"reassoc", "contract", "nsz"}
 JIT = dict(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy", _nrt=False)
@@ -826,13 +826,6 @@ C_SEQ, C_NB, C_DONE = 0, 1, 8
 
 
 @njit(**JIT)
-def pause_loop(n):
-    """Spin ``n`` pause instructions (used to calibrate spin limits)."""
-    for _ in range(n):
-        pause()
-
-
-@njit(**JIT)
 def _run_row(th, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
              par, ipar):
     for s in range(order.shape[1]):
@@ -840,20 +833,6 @@ def _run_row(th, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, 
         if t >= 0:
             run_task(t, nb, x, e, y, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
                      par, ipar)
-
-
-@njit(**JIT)
-def par_wait(ctrl, n_workers, spins):
-    """Spin until every worker finished the current block; False after ``spins`` pauses."""
-    seq = ctrl[C_SEQ]
-    for wk in range(n_workers):
-        n = 0
-        while load_acquire(ctrl, C_DONE * (wk + 1)) != seq:
-            pause()
-            n += 1
-            if n > spins:
-                return False
-    return True
 
 
 @njit(**JIT)
@@ -866,68 +845,110 @@ def par_end(nb, y, sy, xh, ipar):
             y[j, b] = sy[j, b]
 
 
-@njit(**JIT)
-def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
-              order, par, ipar, ctrl, spins):
-    """One block on several threads (the caller's share, then a bounded wait).
+def _make_pool_kernels():
+    """The worker pool's kernels, which inline the atomics of ``_atomics.py``: each
+    closes over that file's stamp (:mod:`bpc_rt.kernels._stamp`), so that an edit of
+    the atomics recompiles them. ``par_wait`` is reached by ``par_block`` as a global
+    (a dispatcher in a closure cell misses numba's cache)."""
+    global _par_wait
+    stamp = files_stamp(Path(__file__).with_name("_atomics.py"))
 
-    Stages ``x`` and ``e`` into ``sx``/``se`` (K|M, Bmax), publishes the block
-    to the workers, runs row 0 of ``order`` and waits for the workers. Returns
-    True when the block is complete (``y`` written); False if the workers did
-    not finish within ``spins`` pauses, in which case the caller must wake
-    them, :func:`par_wait` again and then call :func:`par_end`.
-    """
-    nb = x.shape[1]
-    for k in range(x.shape[0]):
-        for b in range(nb):
-            sx[k, b] = x[k, b]
-    for m in range(e.shape[0]):
-        for b in range(nb):
-            se[m, b] = e[m, b]
-    _x_append(nb, sx, xh, ipar[I_H0])
-    _ring_begin(nb, w, rh, ipar)
-    ctrl[C_NB] = nb
-    store_release(ctrl, C_SEQ, ctrl[C_SEQ] + 1)
-    _run_row(0, nb, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
-             par, ipar)
-    if not par_wait(ctrl, order.shape[0] - 1, spins):
-        return False
-    par_end(nb, y, sy, xh, ipar)
-    return True
-
-
-@njit(**JIT)
-def worker_loop(wk, ctrl, spins, spins_next, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb,
-                tasks, srcs, mics, order, par, ipar):
-    """Worker ``wk``: run row ``wk + 1`` of ``order`` for each published block.
-
-    Spins at most ``spins`` pauses for the first block, then at most
-    ``spins_next`` for each next one, so that blocks that come back to back
-    never leave this loop (nor need the GIL). Returns -1 when told to stop
-    (sequence number -1), else the number of blocks run before a wait ran
-    out (0: none came); the caller then naps or sleeps (``controller._Pool``).
-    """
-    done = C_DONE * (wk + 1)
-    last = ctrl[done]
-    lim = spins
-    count = 0
-    while True:
-        n = 0
-        seq = load_acquire(ctrl, C_SEQ)
-        while seq == last:
+    @njit(**JIT)
+    def pause_loop(n):
+        """Spin ``n`` pause instructions (used to calibrate spin limits)."""
+        if stamp < 0:  # never: keeps _atomics.py in the cache key
+            return
+        for _ in range(n):
             pause()
-            n += 1
-            if n > lim:
-                return count
-            seq = load_acquire(ctrl, C_SEQ)
-        if seq < 0:
+
+    @njit(**JIT)
+    def par_wait(ctrl, n_workers, spins):
+        """Spin until every worker finished the current block; False after ``spins`` pauses."""
+        if stamp < 0:  # never: keeps _atomics.py in the cache key
+            return False
+        seq = ctrl[C_SEQ]
+        for wk in range(n_workers):
+            n = 0
+            while load_acquire(ctrl, C_DONE * (wk + 1)) != seq:
+                pause()
+                n += 1
+                if n > spins:
+                    return False
+        return True
+
+    _par_wait = par_wait
+
+    @njit(**JIT)
+    def par_block(x, e, y, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics,
+                  order, par, ipar, ctrl, spins):
+        """One block on several threads (the caller's share, then a bounded wait).
+
+        Stages ``x`` and ``e`` into ``sx``/``se`` (K|M, Bmax), publishes the block
+        to the workers, runs row 0 of ``order`` and waits for the workers. Returns
+        True when the block is complete (``y`` written); False if the workers did
+        not finish within ``spins`` pauses, in which case the caller must wake
+        them, :func:`par_wait` again and then call :func:`par_end`.
+        """
+        if stamp < 0:  # never: keeps _atomics.py in the cache key
+            return False
+        nb = x.shape[1]
+        for k in range(x.shape[0]):
+            for b in range(nb):
+                sx[k, b] = x[k, b]
+        for m in range(e.shape[0]):
+            for b in range(nb):
+                se[m, b] = e[m, b]
+        _x_append(nb, sx, xh, ipar[I_H0])
+        _ring_begin(nb, w, rh, ipar)
+        ctrl[C_NB] = nb
+        store_release(ctrl, C_SEQ, ctrl[C_SEQ] + 1)
+        _run_row(0, nb, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks, srcs, mics, order,
+                 par, ipar)
+        if not _par_wait(ctrl, order.shape[0] - 1, spins):
+            return False
+        par_end(nb, y, sy, xh, ipar)
+        return True
+
+    @njit(**JIT)
+    def worker_loop(wk, ctrl, spins, spins_next, sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb,
+                    tasks, srcs, mics, order, par, ipar):
+        """Worker ``wk``: run row ``wk + 1`` of ``order`` for each published block.
+
+        Spins at most ``spins`` pauses for the first block, then at most
+        ``spins_next`` for each next one, so that blocks that come back to back
+        never leave this loop (nor need the GIL). Returns -1 when told to stop
+        (sequence number -1), else the number of blocks run before a wait ran
+        out (0: none came); the caller then naps or sleeps (``controller._Pool``).
+        """
+        if stamp < 0:  # never: keeps _atomics.py in the cache key
             return -1
-        _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks,
-                 srcs, mics, order, par, ipar)
-        store_release(ctrl, done, seq)
-        last = seq
-        count += 1
-        lim = spins_next
+        done = C_DONE * (wk + 1)
+        last = ctrl[done]
+        lim = spins
+        count = 0
+        while True:
+            n = 0
+            seq = load_acquire(ctrl, C_SEQ)
+            while seq == last:
+                pause()
+                n += 1
+                if n > lim:
+                    return count
+                seq = load_acquire(ctrl, C_SEQ)
+            if seq < 0:
+                return -1
+            _run_row(wk + 1, ctrl[C_NB], sx, se, sy, xh, gt, rout, rh, w, sh, cbuf, lamb, tasks,
+                     srcs, mics, order, par, ipar)
+            store_release(ctrl, done, seq)
+            last = seq
+            count += 1
+            lim = spins_next
+
+    return pause_loop, par_wait, par_block, worker_loop
+
+
+_par_wait = None
+pause_loop, par_wait, par_block, worker_loop = _make_pool_kernels()
 
 
 def _source_stamp() -> int:
@@ -939,11 +960,8 @@ def _source_stamp() -> int:
     cache otherwise (closing over the dispatcher itself missed the cache on
     every run: its pickle differs between processes).
     """
-    h = hashlib.sha256()
-    for f in (Path(__file__), Path(__file__).with_name("_simd.py"),
-              Path(__file__).with_name("_atomics.py")):
-        h.update(f.read_bytes())
-    return int(h.hexdigest()[:15], 16)
+    here = Path(__file__)
+    return files_stamp(here, here.with_name("_simd.py"), here.with_name("_atomics.py"))
 
 
 SOURCE_STAMP = _source_stamp()
