@@ -308,11 +308,12 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
                    if max(x["callback_ms_before"] or 0.0, x["callback_ms"] or 0.0)
                    >= 0.5 * period]
     fig["xruns_after_long_callback"] = len(long_before)
+    def fmt(v):
+        return "?" if v is None else f"{v:.3f}"
+
     for x in fig["xrun_log"]:
-        before, at = x["callback_ms_before"], x["callback_ms"]
-        fmt = lambda v: "?" if v is None else f"{v:.3f}"        # noqa: E731
         print(f"xrun told at block {x['block']} (t = {x['t_s']:.2f} s): callback before it "
-              f"{fmt(before)} ms, its own {fmt(at)} ms")
+              f"{fmt(x['callback_ms_before'])} ms, its own {fmt(x['callback_ms'])} ms")
     if fig["xruns"]:
         print(f"xruns after a callback of half the period or more: "
               f"{len(long_before)} of {fig['xruns']}")

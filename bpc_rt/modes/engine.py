@@ -353,15 +353,16 @@ class Engine:
         was woken late, or the server missed its cycle)."""
         n_t = self.timing.shape[0]
         done = self.blocks_done()
+
+        def ms(b):
+            return (1e3 * float(self.timing[b & self._tmask])
+                    if 0 <= b < done and done - b <= n_t else None)
+
         out = []
         for k in self.xrun_at:
             if k < 0:
                 break
             k = int(k)
-
-            def ms(b):
-                return (1e3 * float(self.timing[b & self._tmask])
-                        if 0 <= b < done and done - b <= n_t else None)
             out.append({"block": k, "t_s": k * self.plan.block / self.plan.fs,
                         "callback_ms_before": ms(k - 1), "callback_ms": ms(k)})
         return out
