@@ -1,10 +1,10 @@
 #!/usr/bin/env python
 """Benchmark the closed loop on the loopback card: controller + plant + bookkeeping.
 
-Usage: ``python tools/bench_loop.py [--runs N] [--seconds S] [--json FILE]
+Usage: ``python tools/bench_loop.py [--runs N] [--config FILE] [--seconds S] [--json FILE]
 [--aspsim-examples DIR [--aspsim-seconds S]]``
 
-Scenarios from configs/loopback-broadband.yaml (30 x 30, I = L = 90, fs 2048,
+Scenarios from configs/loopback-broadband.yaml (or ``--config``; 30 x 30, I = L = 90, fs 2048,
 block 32, broadband primary), the card as configured by default (plant in
 float32, its run-ahead part in a thread beside the callback when the process
 has 2 CPUs): ``full`` (one group, full coupling), ``grouped`` (the paper's
@@ -54,20 +54,28 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 QUOTED_ASPSIM_S_PER_S = 2.07     # issue 14's text, an earlier session's figure
+CONFIG = ROOT / "configs" / "loopback-broadband.yaml"
+FULL = "full"   # one group over every mic and source (see make_cfg)
 SCENARIOS = {
-    "full": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]}},
+    "full": {"geometry": {"groups": FULL}},
     "grouped": {},
-    "full-serial": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]},
-                    "loopback": {"plant_thread": "off"}},
-    "full-f64-serial": {"geometry": {"groups": [{"mics": "1-30", "sources": "1-30"}]},
+    "full-serial": {"geometry": {"groups": FULL}, "loopback": {"plant_thread": "off"}},
+    "full-f64-serial": {"geometry": {"groups": FULL},
                         "loopback": {"plant_dtype": "float64", "plant_thread": "off"}},
 }
 
 
 def make_cfg(name: str, seconds: float):
+    """Scenario ``name`` of the set-up in ``CONFIG`` (``--config``): ``groups: FULL`` is
+    one group of all its mics and sources."""
     from bpc_rt.config import validate_data
-    data = yaml.safe_load((ROOT / "configs" / "loopback-broadband.yaml").read_text())
+    from bpc_rt.geometry import build_geometry
+    data = yaml.safe_load(Path(CONFIG).read_text())
     for sec, upd in SCENARIOS[name].items():
+        if upd == FULL or (isinstance(upd, dict) and upd.get("groups") == FULL):
+            geo = build_geometry(validate_data(data).geometry)
+            upd = {"groups": [{"mics": f"1-{len(geo.mics)}",
+                               "sources": f"1-{len(geo.sources)}"}]}
         data.setdefault(sec, {}).update(upd)
     data["control"].update({"duration_s": seconds, "off_s": 1.0, "fade_s": 0.5,
                             "measure_s": 1.0})
@@ -178,14 +186,18 @@ def run_aspsim(examples: Path, seconds: float) -> float:
 
 
 def main(argv=None) -> int:
+    global CONFIG
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--config", type=Path, default=CONFIG,
+                    help="the set-up (default configs/loopback-broadband.yaml)")
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--json")
     ap.add_argument("--aspsim-examples", type=Path,
                     help="aspsim's examples/ folder (anc_processors.py), to run its FxLMS")
     ap.add_argument("--aspsim-seconds", type=float, default=2.0)
     a = ap.parse_args(argv)
+    CONFIG = a.config
     res = {}
     runs = {name: [] for name in SCENARIOS}
     asp = None
