@@ -321,3 +321,13 @@ def test_history_ring_wraps_and_moves_exactly(parallel):
                         max_block=64)
     np.testing.assert_array_equal(run(b, x[:, :n16], e[:, :n16], [32, 16, 64, 16] * 2 +
                                       [16] * ((n16 - 256) // 16)), a)
+
+
+def test_gradient_tile_fits_the_target_registers():
+    """3 chunks a pass on AVX-512 (32 x 512 bit), 1 on AVX2 (16 x 256) and below."""
+    from bpc_rt.kernels.fxlms import tile_columns
+
+    assert tile_columns("+sse2,+avx,+avx2,+fma,+avx512f,+avx512bw") == 3
+    assert tile_columns("+sse2,+avx,+avx2,+fma,-avx512f") == 1
+    assert tile_columns("+sse2,-avx") == 1
+    assert tile_columns("") == 1

@@ -311,6 +311,39 @@ def pass_row(typingctx, wf, wo, nch, xf, xo, pf, p0, lam):
     return wf.dtype(wf, wo, nch, xf, xo, pf, p0, lam), codegen
 
 
+def _target_features(context):
+    """The CPU feature string numba compiles for (its cache is keyed on it too)."""
+    try:
+        return context.codegen()._get_host_cpu_features()
+    except AttributeError:  # pragma: no cover - another numba's internals
+        import llvmlite.binding as ll
+
+        return ll.get_host_cpu_features().flatten()
+
+
+def tile_columns(features: str) -> int:
+    """Chunks per :func:`gradient_tile` pass that fit the target's vector registers.
+
+    A pass keeps ``4 n`` sums of 512 bits and ``n`` history rows in registers,
+    plus a broadcast coefficient: ``5 n v + 1`` registers, with ``v`` the
+    registers a 512-bit vector takes. AVX-512 (32 registers of 512 bits)
+    takes 3; AVX2 (16 of 256 bits, ``v = 2``) only 1, where 3 spilled the
+    sums to the stack on every multiply-add: on an AMD EPYC (Zen 3, AVX2) the
+    update stage of ``paper-broadband`` took 216-242 us a block with 3 chunks,
+    173-177 with 2 and 99-100 with 1 (``tools/bench_kernel_parts.py``).
+    Three is the most: it was the best on an AVX-512 machine.
+    """
+    feats = set(features.split(","))
+    if "+avx512f" in feats:
+        regs, bits = 32, 512
+    elif "+avx" in feats:
+        regs, bits = 16, 256
+    else:
+        regs, bits = 16, 128  # SSE (and NEON's 32 registers counted as 16: safe)
+    v = 512 // bits
+    return max(1, min(3, (regs - 1) // (5 * v)))
+
+
 @intrinsic
 def gradient_tile(typingctx, rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf, q0):
     """The update's sums for up to four consecutive samples at once, in vectors.
@@ -323,9 +356,11 @@ def gradient_tile(typingctx, rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf,
     tiling, so the results do not depend on how a block is split.
 
     The samples of a tile share their chunks (their chunk boundary is the
-    same), so each history vector loaded serves four samples: four
-    coefficient broadcasts and three row loads feed twelve multiply-adds
-    (the one-sample pass needs a load per multiply-add, and was bound by them).
+    same), so each history vector loaded serves four samples. A pass takes
+    :func:`tile_columns` chunks (3 on AVX-512: four coefficient broadcasts
+    and three row loads feed twelve multiply-adds; 1 on AVX2, whose 16
+    registers hold no more without spilling); the one-sample pass needed a
+    load per multiply-add, and was bound by them.
     """
     def codegen(context, builder, sig, args):
         rfa = context.make_array(sig.args[0])(context, builder, args[0])
@@ -385,10 +420,11 @@ def gradient_tile(typingctx, rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf,
                         builder.add(builder.mul(ir.Constant(i64, q), nch_), col), W))
                     builder.store(builder.load(accs[q][cc]), at(pfa, off), align=al)
 
-        n3 = builder.sdiv(nch_, ir.Constant(i64, 3))
+        nt = tile_columns(_target_features(context))
+        n3 = builder.sdiv(nch_, ir.Constant(i64, nt))
         with cgutils.for_range(builder, n3) as loop:
-            tile(builder.mul(loop.index, ir.Constant(i64, 3)), 3)
-        rest0 = builder.mul(n3, ir.Constant(i64, 3))
+            tile(builder.mul(loop.index, ir.Constant(i64, nt)), nt)
+        rest0 = builder.mul(n3, ir.Constant(i64, nt))
         with cgutils.for_range(builder, builder.sub(nch_, rest0)) as loop:
             tile(builder.add(rest0, loop.index), 1)
         return context.get_dummy_value()
