@@ -109,3 +109,20 @@ def test_divergence_trips_fades_out_and_keeps_the_report(tmp_path):
 def test_bad_duration(capsys):
     assert main(["control", "--duration", "1"]) == 1
     assert "--duration: 1 s leaves no time to adapt" in capsys.readouterr().err
+
+
+def test_rolling_window_keeps_the_last_samples_in_order():
+    """The measuring windows are rings: after any pushes, the last N samples, oldest first."""
+    from bpc_rt.modes.control import _Window
+
+    rng = np.random.default_rng(1)
+    for size in (1, 7, 16):
+        for _ in range(100):
+            w = _Window(np.zeros((2, size)), rolling=True)
+            ref = np.zeros((2, 0))
+            for _ in range(int(rng.integers(1, 12))):
+                blk = rng.standard_normal((2, int(rng.integers(0, 2 * size + 3))))
+                w.push(blk)
+                ref = np.concatenate((ref, blk), axis=1)[:, -size:]
+                assert np.array_equal(w.get(), ref)
+                assert w.filled == ref.shape[1]
