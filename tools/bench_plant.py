@@ -58,7 +58,8 @@ CONFIGS = ("loopback.yaml", "loopback-broadband.yaml", "loopback-48k.yaml")
 
 def load_cfg(name: str, **control):
     from bpc_rt.config import validate_data
-    data = yaml.safe_load((ROOT / "configs" / name).read_text())
+    path = Path(name) if Path(name).is_file() else ROOT / "configs" / name
+    data = yaml.safe_load(path.read_text())
     data["control"].update(control)
     return validate_data(data)
 
@@ -132,7 +133,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--blocks", type=int, default=2000)
     ap.add_argument("--partitions", default="", help="extra partitions to time, e.g. 4,8,16")
-    ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--configs", default=",".join(CONFIGS),
+                    help="comma-separated: names in configs/, or paths to YAML files")
     ap.add_argument("--control", action="store_true",
                     help="also time the controller's callback on each config")
     ap.add_argument("--json")
