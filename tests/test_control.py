@@ -29,6 +29,9 @@ def test_tonal_300hz_converges(tmp_path, capsys):
     rep = json.loads(report.read_text())
     assert rep["paths"].startswith("from-plant")
     assert rep["duration_s"] == pytest.approx(20.0, abs=0.05)
+    # the stream played in wall_s: the run and its fade-out (at most 0.2 s, and two blocks)
+    fade = (int(0.2 * rep["fs"] / rep["block"]) + 2) * rep["block"] / rep["fs"]
+    assert rep["stream_s"] == pytest.approx(rep["duration_s"] + fade)
     assert rep["mean_attenuation_mics_db"] >= 30.0
     assert len(rep["attenuation_mics_db"]) == 30
     assert rep["interior_mic_names"] == ["centre", "mid-radius"]

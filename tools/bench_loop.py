@@ -16,7 +16,10 @@ all. The scenarios run interleaved, round by round
 one process:
 ``loop_s_per_s`` the wall time of ``run_control`` on the unpaced loopback
 card per simulated second (the loop only: warm-up and the report excluded,
-from the report's ``wall_s``), ``kernel_s_per_s`` the same controller's
+from the report's ``wall_s`` over its ``stream_s``, the stream time played in
+it, the end's fade-out included: until 2026-12 it was over ``duration_s``,
+which leaves the fade-out's blocks out, 0.22 s here, and so overstated the
+loop's cost by about 3 % at 8 s), ``kernel_s_per_s`` the same controller's
 ``process`` alone on the same number of blocks of random data (the loop's
 floor; ``(median)`` from its median block, less sensitive to a loaded
 machine), ``callback_s_per_s`` the engine callback's own time (the report's
@@ -116,12 +119,13 @@ def run_one(name: str, seconds: float) -> dict:
     from bpc_rt.modes.control import run_control
     cfg = make_cfg(name, seconds)
     rep = run_control(cfg, out=lambda s: None).report
-    n_blocks = int(round(rep["duration_s"] * cfg.fs / cfg.audio.block))
+    stream = rep["stream_s"]          # what the card played in wall_s: the fade-out too
+    n_blocks = int(round(stream * cfg.fs / cfg.audio.block))
     k, k_med = kernel_only(cfg, n_blocks)
     cb_total = rep["callback_ms"]["median"] * 1e-3 * n_blocks
-    return {"loop_s_per_s": rep["wall_s"] / rep["duration_s"],
-            "card_s_per_s": max(rep["wall_s"] - cb_total, 0.0) / rep["duration_s"],
-            "kernel_s_per_s": k / rep["duration_s"],
+    return {"loop_s_per_s": rep["wall_s"] / stream,
+            "card_s_per_s": max(rep["wall_s"] - cb_total, 0.0) / stream,
+            "kernel_s_per_s": k / stream,
             "kernel_median_s_per_s": k_med / (rep["block_period_ms"] * 1e-3),
             "callback_s_per_s": rep["callback_ms"]["median"] / rep["block_period_ms"],
             "loop/kernel": rep["wall_s"] / k}

@@ -561,7 +561,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         run.engine.stop_control()
         rep = build_report(cfg, plan, run.engine, run.primary, run.off_win.get(), run.on_win.get(),
                       run.model_label, duration_done=info.blocks * plan.block / plan.fs,
-                      wall=info.wall_s, warm_s=run.warm_s, lost=run.ring.lost,
+                      wall=info.wall_s, stream_s=info.stream_blocks * plan.block / plan.fs,
+                      warm_s=run.warm_s, lost=run.ring.lost,
                       backend=be.describe(), tripped=run.tripped, g_hat=run.g_hat)
         rep["stopped_by"] = info.signal
         rep["warm_start"] = None if warm is None else warm["path"]

@@ -117,7 +117,7 @@ def save_weights(path: Path, ctl, rep) -> None:
 
 
 def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, wall, warm_s,
-            lost, backend, tripped, g_hat) -> dict:
+            lost, backend, tripped, g_hat, stream_s=None) -> dict:
     fs, B = plan.fs, plan.block
     M, Q = plan.n_mics, plan.n_interior
     mic_sl, int_sl = slice(1, 1 + M), slice(1 + M, 1 + M + Q)
@@ -155,6 +155,8 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
         "off_s": off.shape[1] / fs,
         "on_window_s": on.shape[1] / fs,
         "wall_s": wall,
+        # the stream time the callback ran within wall_s: duration_s and the fade-out
+        "stream_s": duration_done if stream_s is None else stream_s,
         "warm_up_s": warm_s,
         "attenuation_mics_db": att[mic_sl],
         "mean_attenuation_mics_db": headline,

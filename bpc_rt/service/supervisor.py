@@ -99,7 +99,8 @@ class StopInfo:
     def __init__(self):
         self.signal: str | None = None       # SIGTERM / SIGINT, if one stopped it
         self.blocks = 0                      # blocks of the run (the stop's fade-out not counted)
-        self.wall_s = 0.0
+        self.wall_s = 0.0                    # wall time of the loop, the fade-out included
+        self.stream_blocks = 0               # blocks the callback ran in wall_s (fade-out too)
         self.stop_s = 0.0                    # wall time from the stop request to the end
         self.checkpoint: str | None = None
 
@@ -207,6 +208,7 @@ class Supervisor:
             finally:
                 be.stop()
             self.info.wall_s = time.monotonic() - t0
+            self.info.stream_blocks = eng.blocks_done()
             self.info.stop_s = time.monotonic() - t_stop
         return self.info
 
