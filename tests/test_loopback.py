@@ -148,11 +148,13 @@ def test_card_inputs_bit_for_bit_the_same_for_any_block_size(dtype):
 
 
 @pytest.mark.parametrize("block, lat, paced", [(16, 1, False), (64, 2, False),
-                                               (16, 1, True)])
+                                               (48, 1, False), (16, 1, True)])
 def test_plant_thread_gives_the_same_bits(block, lat, paced):
-    """The plant in the worker thread, beside the callback: the card's inputs are
-    bit-for-bit the serial card's, unpaced (the worker spinning) and paced (the worker
-    asleep between blocks, woken by each request); the thread ends with the card."""
+    """The plant split between the card's thread and the worker, beside the callback: the
+    card's inputs are bit-for-bit the serial card's, unpaced (the worker spinning) and
+    paced (the worker asleep between blocks, woken by each request), blocks of a power of
+    two and not (48: boundaries of several levels inside each block, the worker's share);
+    the thread ends with the card."""
     import threading
     cfg, geo, plan = _setup(lat)
     plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))

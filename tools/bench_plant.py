@@ -27,11 +27,11 @@ Measured on the development machine (2 cores, ``python tools/bench_plant.py
 (33 x 31 x 1024, B = 256, 48 kHz): float32 1.82 / 1.94 ms, float64 2.47 /
 2.63, old 0.94 / 1.04 (the exact zero-latency levels cost more per sample
 than one overlap-save partition over the card's block). In the loopback
-card a worker thread plays the plant (``loopback.plant_thread``): it makes a
-block's inputs on request (``run_now``: the direct head and the boundaries
-inside the block, 34 us of 120 at 2048 Hz run alone) and then runs the rest
-(``run_ahead``: the levels' work at the block's last boundary) beside the
-engine's callback. Where a block's
+card a worker thread plays the plant (``loopback.plant_thread``): on request
+it runs the levels' boundaries inside a block (``levels_now``) while the
+card's thread runs the direct head (``head``; the two are ``run_now``, 34 us
+of 120 at 2048 Hz run alone), and then the rest (``run_ahead``: the levels'
+work at the block's last boundary) beside the engine's callback. Where a block's
 work goes at 2048 Hz (an earlier session, float64, hot caches): the direct
 head about 30 us, the FFT levels' transforms 27 us, their spectral products
 77 us, of which the two largest levels' stream their transfer functions

@@ -11,9 +11,10 @@ card's own sample format: its rounding stays below 1e-6 of the signal
 of float64, which bounds the plant's speed (``tools/bench_plant.py``);
 float64 is there for studies that want the plant exact to 1e-15.
 Unpaced it runs as fast as the CPU allows (CI), in the caller's thread, inside
-:meth:`advance` (with ``plant_thread``, a worker thread plays the plant: it
-makes each block's inputs on request, then runs the rest of the block's plant
-work, about three quarters of it, beside the callback: ``_PlantWorker``);
+:meth:`advance` (with ``plant_thread``, a worker thread plays the plant: on
+each request it runs the levels' part of the block's inputs while the card's
+thread runs the direct part, then the rest of the block's plant work, about
+three quarters of it at blocks of 32, beside the callback: ``_PlantWorker``);
 paced, it is a card of its own: a thread calls the callback at the block rate
 in real time, as PortAudio's audio thread would, and :meth:`advance` only
 waits.
@@ -40,11 +41,12 @@ _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
 
 
 # --- the plant worker: a thread that plays the card's acoustics beside the CPU -------------
-# ``ctrl`` (int64, 16): [R_REQ] the block requested, [R_DONE] the block whose inputs are
-# ready, [R_ASLEEP] 1 while the worker blocks in Python, [R_STOP] 1: end, [R_SLOT_OUT],
-# [R_SLOT_IN], [R_NOISE] the request's FIFO slots and noise block. Sequentially consistent
-# loads and stores (the request and the worker's asleep flag are a Dekker pair).
-R_REQ, R_DONE, R_ASLEEP, R_STOP, R_SLOT_OUT, R_SLOT_IN, R_NOISE = 0, 8, 9, 10, 1, 2, 3
+# ``ctrl`` (int64, 16): [R_REQ] the block requested, [R_N0], [R_NB] its first sample and
+# length, [R_DONE] the block whose levels' part is done, [R_ASLEEP] 1 while the worker blocks
+# in Python, [R_STOP] 1: end. Sequentially consistent loads and stores (the request and the
+# worker's asleep flag are a Dekker pair).
+R_REQ, R_DONE, R_ASLEEP, R_STOP = 0, 8, 9, 10
+R_N0, R_NB = 4, 5
 
 
 def _make_card_kernels():
@@ -56,43 +58,49 @@ def _make_card_kernels():
     key, so an edit of those files recompiles them. The plant's kernels and
     ``card_block`` are reached as globals (a dispatcher in a closure cell
     misses numba's cache)."""
-    global _fir_run, _fir_now, _card_block
+    global _fir_run, _card_block, _store_out, _to_indata
+    global _fir_ingest, _fir_head, _fir_combine, _fir_levels
     _fir_run = mimo_fir._run
-    _fir_now = mimo_fir.run_now
+    _fir_ingest, _fir_head = mimo_fir.ingest, mimo_fir.head
+    _fir_combine, _fir_levels = mimo_fir.combine, mimo_fir.levels_now
     here = Path(mimo_fir.__file__)
     stamp = files_stamp(here, here.with_name("lane_fft.py"),
                         here.parent.parent / "kernels" / "_atomics.py")
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def card_block(fifo, slot_out, outdata, slot_in, field, indata, noise, k_noise, fir_args,
-                   whole):
-        """The card's block around the engine's callback, in one call.
-
-        Stores the engine's last output block (``outdata``, (B, n_out) float32)
-        in the latency FIFO at ``slot_out`` (if >= 0), runs the plant on the
-        FIFO's ``slot_in`` into ``field`` (n_in, B): the whole block if
-        ``whole``, else all but its run-ahead part (``mimo_fir.run_now``: the
-        plant worker runs the rest beside the callback), and writes ``indata``
-        (B, n_in) float32 = the field plus the sensor noise block ``k_noise`` (if
-        ``noise`` has blocks), rounded as numpy's ``copyto`` and ``+=`` would.
-        """
+    def store_out(fifo, slot_out, outdata):
+        """The engine's last output block (``outdata``, (B, n_out) float32) into the
+        latency FIFO at ``slot_out`` (if >= 0)."""
         n_blk, n_o = outdata.shape
         if slot_out >= 0 and stamp >= 0:
             for j in range(n_blk):
                 for o in range(n_o):
                     fifo[slot_out, o, j] = outdata[j, o]
-        if whole:
-            _fir_run(fifo[slot_in], field, *fir_args)
-        else:
-            _fir_now(fifo[slot_in], field, *fir_args)
-        n_i = field.shape[0]
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def to_indata(field, indata, noise, k_noise):
+        """``indata`` (B, n_in) float32 = the ``field`` (n_in, B) plus the sensor noise block
+        ``k_noise`` (if ``noise`` has blocks), rounded as numpy's ``copyto`` and ``+=``
+        would."""
+        n_i, n_blk = field.shape
         for j in range(n_blk):
             for i in range(n_i):
                 indata[j, i] = np.float32(field[i, j])
-        if noise.shape[0] > 0:
+        if noise.shape[0] > 0 and stamp >= 0:
             for j in range(n_blk):
                 for i in range(n_i):
                     indata[j, i] += noise[k_noise, j, i]
+
+    _store_out, _to_indata = store_out, to_indata
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def card_block(fifo, slot_out, outdata, slot_in, field, indata, noise, k_noise, fir_args):
+        """The card's block around the engine's callback, in one call: the last output
+        into the FIFO, the whole plant on the FIFO's ``slot_in`` into ``field`` (n_in, B),
+        then ``indata``."""
+        _store_out(fifo, slot_out, outdata)
+        _fir_run(fifo[slot_in], field, *fir_args)
+        _to_indata(field, indata, noise, k_noise)
 
     _card_block = card_block
 
@@ -106,41 +114,49 @@ def _make_card_kernels():
             store_seqcst(ctrl, i, v)
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def post(ctrl, k, slot_out, slot_in, k_noise):
-        """The card's request for block ``k`` (its FIFO slots, its noise block); returns 1
-        if the worker is asleep (the caller then wakes it)."""
-        ctrl[R_SLOT_OUT] = slot_out
-        ctrl[R_SLOT_IN] = slot_in
-        ctrl[R_NOISE] = k_noise
+    def post(ctrl, k, fifo, slot_out, outdata, slot_in, fir_args):
+        """The card's side of block ``k``, first half: the last output into the FIFO, the
+        FIFO's ``slot_in`` into the plant's input ring, then the request (the worker runs
+        the levels' boundaries inside the block); returns 1 if the worker is asleep (the
+        caller then wakes it)."""
+        _store_out(fifo, slot_out, outdata)
+        ctrl[R_N0] = _fir_ingest(fifo[slot_in], fir_args[0], fir_args[1])
+        ctrl[R_NB] = outdata.shape[0]
         if stamp >= 0:
             store_seqcst(ctrl, R_REQ, k)
         return load_seqcst(ctrl, R_ASLEEP)
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def wait_done(ctrl, k, spins):
-        """Spin (nogil) until block ``k``'s inputs are ready; False after ``spins`` pauses."""
+    def finish(ctrl, k, spins, field, indata, noise, k_noise, fir_args):
+        """The card's side of block ``k``, second half: the plant's direct part (its head,
+        beside the worker's levels), a spin (nogil) until the worker's part is done
+        (False after ``spins`` pauses: call again), then ``field`` = the two, and
+        ``indata``."""
+        n0 = ctrl[R_N0]
+        _fir_head(n0, field.shape[1], fir_args[1], fir_args[3], fir_args[4], fir_args[5])
         n = 0 if stamp >= 0 else spins
         while load_seqcst(ctrl, R_DONE) != k:
             pause()
             n += 1
             if n > spins:
                 return False
+        _fir_combine(n0, field, fir_args[2], fir_args[3])
+        _to_indata(field, indata, noise, k_noise)
         return True
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def serve(ctrl, spins, fifo, outdata, field, indata, noise, fir_args):
-        """The worker's loop (nogil): for each requested block, the card's block without
-        the plant's run-ahead part (``card_block``), then ``done``, then the run-ahead
-        part while the engine's callback runs. Returns -1 on stop, 0 after ``spins``
-        pauses with no request (the caller then blocks until woken)."""
+    def serve(ctrl, spins, fir_args):
+        """The worker's loop (nogil): for each requested block, the plant's levels inside
+        it (``mimo_fir.levels_now``), then ``done``, then the run-ahead part while the
+        engine's callback runs. Returns -1 on stop, 0 after ``spins`` pauses with no
+        request (the caller then blocks until woken)."""
         n = 0 if stamp >= 0 else spins
         while True:
             if load_seqcst(ctrl, R_STOP) != 0:
                 return -1
             req = load_seqcst(ctrl, R_REQ)
             if req != load_seqcst(ctrl, R_DONE):
-                _card_block(fifo, ctrl[R_SLOT_OUT], outdata, ctrl[R_SLOT_IN], field, indata,
-                            noise, ctrl[R_NOISE], fir_args, False)
+                _fir_levels(ctrl[R_NB], *fir_args)
                 store_seqcst(ctrl, R_DONE, req)
                 _fir_ahead(*fir_args)
                 n = 0
@@ -150,30 +166,35 @@ def _make_card_kernels():
             if n > spins:
                 return 0
 
-    return card_block, ctrl_get, ctrl_set, post, wait_done, serve
+    return card_block, ctrl_get, ctrl_set, post, finish, serve
 
 
-_fir_run = _fir_now = _card_block = None
+_fir_run = _card_block = _store_out = _to_indata = None
+_fir_ingest = _fir_head = _fir_combine = _fir_levels = None
 _fir_ahead = mimo_fir.run_ahead
-card_block, _ctrl_get, _ctrl_set, _post, _wait_done, _serve = _make_card_kernels()
+card_block, _ctrl_get, _ctrl_set, _post, _finish, _serve = _make_card_kernels()
 
 
 class _PlantWorker:
     """A thread that runs the card's plant while the engine's callback runs, as a real
-    card's acoustics run beside the CPU: on a request it makes the block's inputs (the
-    plant without its run-ahead part, which the inputs do not need), reports them done,
-    then runs the run-ahead part (``mimo_fir.run_ahead``: the levels' work at the block's
-    last boundary) beside the callback. Its data stay in its core's cache, away from
-    the controller's. Hand-overs are atomic flags, spun on for a bounded time
-    (``SPINS`` pauses, about 1 ms here), after which the worker blocks on an event
-    (set by the next request); the results are bit-for-bit the serial card's."""
+    card's acoustics run beside the CPU. A block is split between the card's thread and
+    the worker: the card's thread stores the last output and feeds the plant's input
+    ring, then requests the block; the worker runs the levels' boundaries inside the
+    block (``mimo_fir.levels_now``) while the card's thread runs the direct head
+    (``mimo_fir.head``); the card's thread adds the two when the worker reports its part
+    done, and the worker goes on with the run-ahead part (``mimo_fir.run_ahead``: the
+    levels' work at the block's last boundary) beside the callback. The levels' data
+    stay in the worker's core's cache, away from the controller's. Hand-overs are atomic
+    flags, spun on for a bounded time (``SPINS`` pauses, about 1 ms here), after which
+    the worker blocks on an event (set by the next request); the results are bit-for-bit
+    the serial card's."""
 
     SPINS = 50_000    # pauses: 0.95-1.00 ms on the development machine (fxlms.pause_loop)
 
     def __init__(self, fifo, outdata, field, indata, noise, fir_args):
         self.ctrl = np.zeros(16, np.int64)
         self.ctrl[R_REQ] = self.ctrl[R_DONE] = -1          # nothing requested yet
-        self._args = (fifo, outdata, field, indata, noise, fir_args)
+        self._card = (fifo, outdata, field, indata, noise, fir_args)
         self._wake = threading.Event()
         self._k = -1
         self._thread = threading.Thread(target=self._loop, name="bpc-loopback-plant",
@@ -181,9 +202,9 @@ class _PlantWorker:
         self._thread.start()
 
     def _loop(self) -> None:
-        ctrl = self.ctrl
+        ctrl, fir_args = self.ctrl, self._card[-1]
         while True:
-            if _serve(ctrl, self.SPINS, *self._args) < 0:
+            if _serve(ctrl, self.SPINS, fir_args) < 0:
                 return
             self._wake.clear()
             _ctrl_set(ctrl, R_ASLEEP, 1)
@@ -193,12 +214,14 @@ class _PlantWorker:
             _ctrl_set(ctrl, R_ASLEEP, 0)
 
     def block(self, slot_out, slot_in, k_noise) -> None:
-        """Request the next block's inputs and wait for them (the worker then goes on
+        """Make the next block's inputs, the worker running its share (it then goes on
         with the run-ahead part of the plant)."""
         self._k += 1
-        if _post(self.ctrl, self._k, slot_out, slot_in, k_noise):
+        fifo, outdata, field, indata, noise, fir_args = self._card
+        if _post(self.ctrl, self._k, fifo, slot_out, outdata, slot_in, fir_args):
             self._wake.set()
-        while not _wait_done(self.ctrl, self._k, self.SPINS):
+        while not _finish(self.ctrl, self._k, self.SPINS, field, indata, noise, k_noise,
+                          fir_args):
             if not self._thread.is_alive():
                 raise RuntimeError("the loopback card's plant worker died")
             self._wake.set()
@@ -298,9 +321,9 @@ class LoopbackBackend:
             if w is None:
                 card_block(self._fifo, self._pending, self._outdata, slot, self._field,
                            self._indata, self._card_noise, self._k % _NOISE_BLOCKS,
-                           self._fir.args, True)
-            else:                           # the worker makes the inputs, then goes on
-                w.block(self._pending, slot, self._k % _NOISE_BLOCKS)   # with the rest
+                           self._fir.args)
+            else:                           # the inputs made with the worker, which then
+                w.block(self._pending, slot, self._k % _NOISE_BLOCKS)   # goes on alone
             self._callback(self._indata, self._outdata, self.block, None, 0)
             self._pending = slot
             self._k += 1

@@ -35,7 +35,9 @@ and ``process`` do both): the levels' boundaries inside the block and the
 head, which its outputs need, and the levels' work at its last boundary,
 which only adds to later outputs and may run at any time before the next
 block (the loopback card runs it in a thread beside the engine's callback).
-Every sample receives its terms in one order whatever the blocks: the
+:func:`run_now` splits again, between two threads: the levels' boundaries
+inside the block (:func:`levels_now`) and the head (:func:`head`), which
+reads only the input ring; :func:`combine` adds them. Every sample receives its terms in one order whatever the blocks: the
 levels' parts from the largest level down (a sample's boundary in a larger
 level is never later than in a smaller one, and a card block runs its levels
 largest first), then the direct part; and every level's FFT runs at a fixed
@@ -162,7 +164,7 @@ def _lane_fft_stamp() -> int:
 
 
 def _make_kernels():
-    global _level, _boundaries, _run_now, _run_ahead
+    global _level, _boundaries, _run_now, _run_ahead, _ingest, _head, _combine
     # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
     # key and a dispatcher pickles differently in every process; the int stamp is a
     # cell in both functions, so both recompile when lane_fft.py changes
@@ -272,34 +274,15 @@ def _make_kernels():
 
     _run_ahead = run_ahead
 
-    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
-    def run_now(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni,
-                lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
-        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on,
-        leaving the work at the block's last boundary to :func:`run_ahead`.
-
-        The last block's :func:`run_ahead` first, if it is pending; the block
-        enters the input ring; the levels, largest first, add their outputs for
-        the boundaries in ``(n0, n0 + B)`` (their inputs are all in) into the
-        output ring ``acc``; then each output sample is its ``acc`` plus the
-        direct part ``sum_t sum_i hd[t, i] x_i(n - t)`` (``t < P`` in fours, then
-        ``i``; four samples share each row of ``hd``). A level's part for a sample
-        comes from its last boundary at or before the sample, and a larger level's
-        boundary is never the later one, so every sample gets its terms in one
-        order (levels from the largest, then the head) whatever the blocks and
-        whenever the run-ahead part runs. ``fastmath`` only to contract
-        multiply-adds (no reassociation), the same in every call.
-        """
+    @njit(cache=True, nogil=True, _nrt=False)
+    def ingest(x, state, buf):
+        """The block ``x`` (n_in, B) into the (mirrored) input ring from sample ``state[0]``
+        on; returns that sample index. (It may run while the last block's
+        :func:`run_ahead` does: that reads the ring only before ``state[0]``, and the
+        ring holds more than its largest window and a block.)"""
         n_in, nb = x.shape
-        n_out = out.shape[0]
-        co = acc.shape[1]
         cap = buf.shape[0] // 2
         mask = cap - 1
-        lmask = acc.shape[0] - 1
-        p_len = hd.shape[0]                          # P, rounded up to 4
-        nh = hin.shape[0]
-        _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
-                   hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         n0 = state[0]
         for j in range(nb):
             q = (n0 + j) & mask
@@ -307,12 +290,25 @@ def _make_kernels():
                 v = x[i, j]
                 buf[q, i] = v
                 buf[q + cap, i] = v
-        _boundaries(n0, n0 + nb, False, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
-                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
-        for j0 in range(0, nb, 4):                   # four samples at a time, always: the
-            for jj in range(4):                      # sums of samples past the block unused
+        return n0
+
+    _ingest = ingest
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def head(n0, nb, buf, hz, hd, hin):
+        """The direct part of samples ``n0 .. n0 + nb - 1``: ``hz[j, o] = sum_t sum_i
+        hd[t, i, o] x_i(n0 + j - t)`` (``t < P`` in fours, then ``i``; four samples share
+        each row of ``hd``, and ``hz`` has rows for ``nb`` rounded up to four: the sums of
+        samples past the block unused). It reads the input ring only, so it may run
+        beside the levels' work."""
+        co = hz.shape[1]
+        mask = buf.shape[0] // 2 - 1
+        p_len = hd.shape[0]                          # P, rounded up to 4
+        nh = hin.shape[0]
+        for j0 in range(0, nb, 4):
+            for jj in range(4):
                 for o in range(co):
-                    hz[jj, o] = 0.0
+                    hz[j0 + jj, o] = 0.0
             for t in range(0, p_len, 4):             # taps in fours (hd zero-padded to them)
                 r0 = (n0 + j0 - t - 3) & mask        # sample n - t - 3; the mirror: r0 + 6 < 2 cap
                 for ii in range(nh):
@@ -329,16 +325,70 @@ def _make_kernels():
                         h1 = hd[t + 1, ii, o]
                         h2 = hd[t + 2, ii, o]
                         h3 = hd[t + 3, ii, o]
-                        hz[0, o] += (h0 * x3 + h1 * x2) + (h2 * x1 + h3 * x0)
-                        hz[1, o] += (h0 * x4 + h1 * x3) + (h2 * x2 + h3 * x1)
-                        hz[2, o] += (h0 * x5 + h1 * x4) + (h2 * x3 + h3 * x2)
-                        hz[3, o] += (h0 * x6 + h1 * x5) + (h2 * x4 + h3 * x3)
-            for jj in range(min(4, nb - j0)):
-                q = (n0 + j0 + jj) & lmask
-                for o in range(n_out):
-                    out[o, j0 + jj] = acc[q, o] + hz[jj, o]
-                for o in range(co):
-                    acc[q, o] = 0.0
+                        hz[j0, o] += (h0 * x3 + h1 * x2) + (h2 * x1 + h3 * x0)
+                        hz[j0 + 1, o] += (h0 * x4 + h1 * x3) + (h2 * x2 + h3 * x1)
+                        hz[j0 + 2, o] += (h0 * x5 + h1 * x4) + (h2 * x3 + h3 * x2)
+                        hz[j0 + 3, o] += (h0 * x6 + h1 * x5) + (h2 * x4 + h3 * x3)
+
+    _head = head
+
+    @njit(cache=True, nogil=True, _nrt=False)
+    def combine(n0, out, acc, hz):
+        """``out[o, j] = acc + hz`` for samples ``n0 + j`` (the levels' parts, then the
+        direct part), and those rows of the output ring cleared."""
+        n_out, nb = out.shape
+        co = acc.shape[1]
+        lmask = acc.shape[0] - 1
+        for j in range(nb):
+            q = (n0 + j) & lmask
+            for o in range(n_out):
+                out[o, j] = acc[q, o] + hz[j, o]
+            for o in range(co):
+                acc[q, o] = 0.0
+
+    _combine = combine
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def levels_now(nb, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni,
+                   lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """The levels' part of :func:`run_now` for a block of ``nb`` samples already in the
+        ring (:func:`ingest`): the last block's :func:`run_ahead` if pending, the
+        boundaries inside the block, and ``state[0]`` advanced. With :func:`head` and
+        :func:`combine` (which may run in another thread meanwhile) it is
+        :func:`run_now`, bit for bit: the loopback card's plant worker runs it while the
+        card's thread does the head."""
+        _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                   hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+        n0 = state[0]
+        _boundaries(n0, n0 + nb, False, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+        state[0] = n0 + nb
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def run_now(x, out, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni,
+                lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """Filter ``x`` (n_in, B) into ``out`` (n_out, B), sample index ``state[0]`` on,
+        leaving the work at the block's last boundary to :func:`run_ahead`.
+
+        The last block's :func:`run_ahead` first, if it is pending; the block
+        enters the input ring; the levels, largest first, add their outputs for
+        the boundaries in ``(n0, n0 + B)`` (their inputs are all in) into the
+        output ring ``acc``; then each output sample is its ``acc`` plus the
+        direct part (:func:`head`). A level's part for a sample comes from its
+        last boundary at or before the sample, and a larger level's boundary is
+        never the later one, so every sample gets its terms in one order (levels
+        from the largest, then the head) whatever the blocks and whenever the
+        run-ahead part runs. ``fastmath`` only to contract multiply-adds (no
+        reassociation), the same in every call.
+        """
+        nb = x.shape[1]
+        _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                   hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+        n0 = _ingest(x, state, buf)
+        _boundaries(n0, n0 + nb, False, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
+                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+        _head(n0, nb, buf, hz, hd, hin)
+        _combine(n0, out, acc, hz)
         state[0] = n0 + nb
 
     _run_now = run_now
@@ -352,11 +402,11 @@ def _make_kernels():
         _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
 
-    return run, run_now, run_ahead
+    return run, run_now, run_ahead, ingest, head, combine, levels_now
 
 
-_level = _boundaries = _run_now = _run_ahead = None
-_run, run_now, run_ahead = _make_kernels()
+_level = _boundaries = _run_now = _run_ahead = _ingest = _head = _combine = None
+_run, run_now, run_ahead, ingest, head, combine, levels_now = _make_kernels()
 
 
 class MimoFir:
@@ -487,7 +537,7 @@ class MimoFir:
         cap = 1 << (max(2 * bmax, p_len) + max_block + 4).bit_length()
         self._buf = np.zeros((2 * cap, ci), dt)             # mirrored: windows contiguous
         self._acc = np.zeros((1 << (bmax + max_block).bit_length(), co), dt)   # output ring
-        self._hz = np.zeros((4, co), dt)             # the head's sums
+        self._hz = np.zeros((-(-max_block // 4) * 4, co), dt)   # the head's sums, a block
         self._xr = np.zeros((max(xoff, 1), ci), dt)          # the levels' delay lines
         self._xi = np.zeros((max(xoff, 1), ci), dt)
         self._yr = np.zeros((gmax * (bmax + 1), co), dt)
