@@ -129,3 +129,38 @@ def test_rolling_window_keeps_the_last_samples_in_order():
                 ref = np.concatenate((ref, blk), axis=1)[:, -size:]
                 assert np.array_equal(w.get(), ref)
                 assert w.filled == ref.shape[1]
+
+
+@pytest.mark.parametrize("thread", ["on", "off"])
+def test_jitted_block_loop_gives_the_same_run(monkeypatch, thread):
+    """The unpaced card's runs of blocks in one jitted call (``loopback.run_blocks``) give the
+    run that block-by-block Python gives, bit for bit; with a plant worker that falls asleep
+    between blocks (a spin limit of 20 pauses), the loop's returns to wake it too."""
+    from bpc_rt.audio import loopback
+    from bpc_rt.audio.factory import make_backend
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.signals import make_primary
+
+    monkeypatch.setattr(loopback._PlantWorker, "SPINS", 20)
+    cfg = _cfg("loopback-broadband.yaml", control={"duration_s": 2.0, "off_s": 0.5,
+                                                   "measure_s": 0.5, "fade_s": 0.25},
+               loopback={"plant_thread": thread})
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    reps, cards = [], []
+    for loop in (True, False):
+        monkeypatch.setattr(loopback.LoopbackBackend, "BLOCK_LOOP", loop)
+        be = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+        reps.append(run_control(cfg, backend=be, out=lambda s: None).report)
+        cards.append(be)
+    fast, slow = reps
+    assert fast["backend"]["block_loop"] and not slow["backend"]["block_loop"]
+    assert cards[0].loop_blocks == round(fast["stream_s"] * plan.fs / plan.block)
+    assert cards[1].loop_blocks == 0
+    if thread == "on":
+        assert cards[0].plant_thread and cards[0].loop_wakes > 0
+    for key in ("attenuation_mics_db", "attenuation_interior_db", "mean_attenuation_mics_db",
+                "stream_s", "xruns"):
+        assert np.array_equal(fast[key], slow[key]), key
+    assert fast["callback_ms"]["window_blocks"] == slow["callback_ms"]["window_blocks"]

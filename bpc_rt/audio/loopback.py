@@ -15,9 +15,11 @@ Unpaced it runs as fast as the CPU allows (CI), in the caller's thread, inside
 each request it runs the levels' part of the block's inputs while the card's
 thread runs the direct part, then the rest of the block's plant work, about
 three quarters of it at blocks of 32, beside the callback: ``_PlantWorker``);
-paced, it is a card of its own: a thread calls the callback at the block rate
-in real time, as PortAudio's audio thread would, and :meth:`advance` only
-waits.
+where the callback is the engine's one jitted call, a run of blocks is one
+jitted loop of the card's blocks and the callback (``run_blocks``), the same
+bits as block by block in Python. Paced, it is a card of its own: a thread
+calls the callback at the block rate in real time, as PortAudio's audio thread
+would, and :meth:`advance` only waits.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ import numpy as np
 from numba import njit
 
 from ..kernels._atomics import load_seqcst, pause, store_seqcst
+from ..kernels._clock import monotonic_ns
+from ..kernels.engine_io import C_BLOCKS
 from ..kernels._stamp import files_stamp
 from . import mimo_fir
 from .mimo_fir import MimoFir
@@ -175,6 +179,65 @@ _fir_ahead = mimo_fir.run_ahead
 card_block, _ctrl_get, _ctrl_set, _post, _finish, _serve = _make_card_kernels()
 
 
+def _make_block_loop():
+    """``run_blocks``: the unpaced card's blocks and the engine's callback in one jitted
+    loop (per block: the card's half before the callback, ``engine_io.control_block``
+    timed as the engine's callback times itself, then the output pending for the FIFO).
+    In Python each block cost three dispatches (about 12 us of argument unboxing for
+    their 60-odd arrays) and the Python around them; here a run of blocks costs one.
+    It closes over the stamp of every file whose jitted code it links (see
+    ``_make_card_kernels``)."""
+    global _control_block
+    from ..kernels import engine_io
+    _control_block = engine_io.control_block
+    here = Path(mimo_fir.__file__)
+    kern = here.parent.parent / "kernels"
+    stamp = files_stamp(here, here.with_name("lane_fft.py"),
+                        *(kern / f for f in ("_atomics.py", "_clock.py", "engine_io.py",
+                                             "fxlms.py", "_simd.py")))
+
+    @njit(cache=True, nogil=True)
+    def run_blocks(n, k0, kw0, posted, lat, ctrl, spins, fifo, pending, outdata, field,
+                   indata, noise, fir_args, eng_args, timing, tmax):
+        """Blocks ``k0 .. k0 + n - 1`` of the card, each with the engine's callback.
+
+        With a plant worker (``ctrl`` its hand-over flags, ``kw0`` its number of block
+        ``k0``; an empty ``ctrl``: the serial card), a block is posted to it and
+        finished as ``_PlantWorker.block`` does. Returns (blocks done, posted): posted
+        is True when block ``k0 + done`` is posted but its worker is asleep or late (the
+        caller wakes it and calls again with ``posted``, which skips that post)."""
+        tmask = timing.shape[0] - 1
+        counters = eng_args[7]
+        threaded = ctrl.shape[0] > 0
+        for i in range(n):
+            k = k0 + i
+            slot = k % lat
+            kn = k % _NOISE_BLOCKS
+            if threaded:
+                if not (posted and i == 0):
+                    if _post(ctrl, kw0 + i, fifo, pending, outdata, slot, fir_args):
+                        return i, True
+                if not _finish(ctrl, kw0 + i, spins, field, indata, noise, kn, fir_args):
+                    return i, True
+            else:
+                _card_block(fifo, pending, outdata, slot, field, indata, noise, kn, fir_args)
+            t0 = monotonic_ns()
+            _control_block(indata, outdata, *eng_args)
+            dt = (monotonic_ns() - t0) * 1e-9
+            timing[(counters[C_BLOCKS] - 1) & tmask] = dt
+            if dt > tmax[0] and stamp >= 0:
+                tmax[0] = dt
+            pending = slot
+        return n, False
+
+    return run_blocks
+
+
+_control_block = None
+run_blocks = _make_block_loop()
+_NO_CTRL = np.zeros(0, np.int64)
+
+
 class _PlantWorker:
     """A thread that runs the card's plant while the engine's callback runs, as a real
     card's acoustics run beside the CPU. A block is split between the card's thread and
@@ -236,10 +299,11 @@ class LoopbackBackend:
     """A simulated duplex card playing ``plant`` between its outputs and inputs."""
 
     name = "loopback"
+    BLOCK_LOOP = True   # unpaced runs of blocks in one jitted call (``run_blocks``)
 
     def __init__(self, plant: PlantModel, *, fs: float, block: int, latency_blocks: int = 1,
                  paced: bool = False, seed: int = 1, faults=None, dtype=np.float32,
-                 plant_thread: bool = False):
+                 plant_thread: bool = False, block_loop: bool | None = None):
         if latency_blocks < 1:
             raise ValueError("latency_blocks must be >= 1: an output cannot reach the "
                              "input of the same callback")
@@ -278,11 +342,40 @@ class LoopbackBackend:
         self.plant_thread = bool(plant_thread) and self.faults is None
         self._worker = None
         self._error = None
+        # unpaced, with no faults: runs of blocks in one jitted call with the engine's
+        # callback (``run_blocks``), where the callback is the engine's one call
+        if block_loop is None:
+            block_loop = self.BLOCK_LOOP
+        self.block_loop = bool(block_loop) and self.faults is None and not self.paced
+        self._jit = None
+        self.loop_blocks = 0        # blocks run in the jitted loop
+        self.loop_wakes = 0         # its returns to Python to wake the plant worker
 
     @property
     def realtime(self) -> bool:
         """Stream time is wall time (paced)."""
         return self.paced
+
+    def _jit_block(self, callback):
+        """The engine's ``jit_block`` behind ``callback`` (its bound ``callback``), or None."""
+        if not self.block_loop:
+            return None
+        owner = getattr(callback, "__self__", None)
+        get = getattr(owner, "jit_block", None)
+        if get is None or getattr(callback, "__func__", None) is not type(owner).callback:
+            return None
+        return get if get() is not None else None
+
+    def prepare(self, callback) -> None:
+        """Compile (or load from numba's cache) the jitted block loop for ``callback``'s
+        engine before the stream starts, so that its first run of blocks does not: a run of
+        no blocks, which touches nothing."""
+        get = self._jit_block(callback)
+        if get is not None:
+            eng_args, timing, tmax = get()
+            run_blocks(0, 0, 0, False, self.latency_blocks, _NO_CTRL, 0, self._fifo, -1,
+                       self._outdata, self._field, self._indata, self._card_noise,
+                       self._fir.args, eng_args, timing, tmax)
 
     def start(self, callback) -> None:
         self._callback = callback
@@ -290,6 +383,7 @@ class LoopbackBackend:
         if self.plant_thread and self._worker is None:
             self._worker = _PlantWorker(self._fifo, self._outdata, self._field, self._indata,
                                         self._card_noise, self._fir.args)
+        self._jit = self._jit_block(callback)
         if self.paced:
             self._running = True
             self._thread = threading.Thread(target=self._card, name="bpc-loopback-card",
@@ -348,6 +442,32 @@ class LoopbackBackend:
         self._fifo[slot] = self._outdata.T
         self._k += 1
 
+    def _run_blocks(self, n: int) -> None:
+        """``n`` blocks in the jitted loop (``run_blocks``), the same bits as ``n`` calls of
+        :meth:`_one_block`; back in Python only to wake the plant worker."""
+        eng_args, timing, tmax = self._jit()
+        w = self._worker
+        ctrl, spins = (_NO_CTRL, 0) if w is None else (w.ctrl, w.SPINS)
+        posted = False
+        while n > 0:
+            kw = 0 if w is None else w._k + 1
+            done, posted = run_blocks(n, self._k, kw, posted, self.latency_blocks, ctrl,
+                                      spins, self._fifo, self._pending, self._outdata,
+                                      self._field, self._indata, self._card_noise,
+                                      self._fir.args, eng_args, timing, tmax)
+            if done:
+                self._k += done
+                self._pending = (self._k - 1) % self.latency_blocks
+                if w is not None:
+                    w._k += done
+            n -= done
+            self.loop_blocks += done
+            if posted:                  # the worker is asleep, or late: wake it
+                self.loop_wakes += 1
+                if not w._thread.is_alive():
+                    raise RuntimeError("the loopback card's plant worker died")
+                w._wake.set()
+
     def _flush(self) -> None:
         """Store the last callback's output if the jitted path left it pending."""
         if self._pending >= 0:
@@ -359,6 +479,9 @@ class LoopbackBackend:
         if self._callback is None:
             raise RuntimeError("start() first")
         if not self.paced:
+            if self._jit is not None:
+                self._run_blocks(int(n_blocks))
+                return
             for _ in range(int(n_blocks)):
                 self._one_block()
             return
@@ -379,6 +502,7 @@ class LoopbackBackend:
             self._thread.join(timeout=5.0)
         self._thread = None
         self._callback = None
+        self._jit = None
         if self._worker is not None:
             self._worker.close()
             self._worker = None
@@ -387,5 +511,5 @@ class LoopbackBackend:
         return {"backend": "loopback", "latency_blocks": self.latency_blocks,
                 "paced": self.paced, "plant_speed_of_sound_m_s": self.plant.speed_of_sound,
                 "plant_taps": int(self.plant.h.shape[-1]), "plant_dtype": self.dtype.name,
-                "plant_thread": self.plant_thread,
+                "plant_thread": self.plant_thread, "block_loop": self.loop_blocks > 0,
                 "sensor_noise_rms": float(np.max(self.plant.noise_rms, initial=0.0))}

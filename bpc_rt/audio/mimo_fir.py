@@ -37,10 +37,11 @@ which only adds to later outputs and may run at any time before the next
 block (the loopback card runs it in a thread beside the engine's callback).
 :func:`run_now` splits again, between two threads: the levels' boundaries
 inside the block (:func:`levels_now`) and the head (:func:`head`), which
-reads only the input ring; :func:`combine` adds them. Every sample receives its terms in one order whatever the blocks: the
-levels' parts from the largest level down (a sample's boundary in a larger
-level is never later than in a smaller one, and a card block runs its levels
-largest first), then the direct part; and every level's FFT runs at a fixed
+reads only the input ring; :func:`combine` adds them. Every sample receives
+its terms in one order whatever the blocks: the levels' parts from the
+largest level down (a sample's boundary in a larger level is never later
+than in a smaller one, and a card block runs its levels largest first), then
+the direct part; and every level's FFT runs at a fixed
 absolute sample index on the same window with the same code. Per sample and
 per path the work is ``P`` multiply-adds plus about one complex
 multiply-add per level (``log2(N / P)`` levels), and the FFTs.

@@ -555,6 +555,11 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             out(f"warm start from {warm['path']} (saved {warm.get('date', '?')}, "
                 f"{warm.get('mean_attenuation_mics_db', float('nan')):.1f} dB, step "
                 f"{warm.get('step', float('nan')):g})")
+        prepare = getattr(be, "prepare", None)      # the loopback card's block loop
+        if prepare is not None:
+            with SlowNotice("compiling the loopback card's block loop (first run after an "
+                            "install or an edit)", after_s=2.0):
+                prepare(run.engine.callback)
         sup = Supervisor(be, run, svc, log=out, reload=load_config)
         with audio_thread_first(realtime=cfg.audio.backend == "device"):
             info = sup.run_loop()

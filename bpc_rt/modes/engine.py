@@ -326,6 +326,23 @@ class Engine:
         if dt > self.tmax[0]:
             self.tmax[0] = dt
 
+    def jit_block(self):
+        """The callback as one jitted call, for a card that runs its blocks in a jitted loop
+        of its own (the unpaced loopback card, ``audio.loopback.run_blocks``): ``(args,
+        timing, tmax)``, ``args`` those of :func:`~bpc_rt.kernels.engine_io.control_block`
+        after ``indata, outdata``, and the timing ring and all-time maximum the loop
+        writes each block's time into (as :meth:`callback` does); None where the callback
+        is not that one call (a parallel or fd-block controller, or a subclass's own
+        callback). Taken afresh before each run of blocks: the output limit is in it."""
+        if (self._kargs is None or self._cblock is not control_block
+                or type(self).callback is not Engine.callback):
+            return None
+        p = self.plan
+        return ((self.cmd, self.x, self.e, self._e0, self.y, self.rec, self.blockstat,
+                 self.counters, self.gain, self.ref_in, p.mic_in, p.int_in, p.src_out,
+                 self._pri_out, self._kind, self._table, self.sig, self._fn, self._lvl,
+                 self._limit, self._kargs, self._sargs, self._targs), self.timing, self.tmax)
+
     # --- main-thread controls -------------------------------------------------
     def blocks_done(self) -> int:
         return int(self.counters[C_BLOCKS])
