@@ -297,6 +297,8 @@ def test_parallel_workers_nap_between_paced_blocks_and_sleep_when_idle():
     e = rng.normal(size=(60, 4, 16))
     ys, yp = np.empty((4, 16)), np.empty((4, 16))
     worker = par._pool.threads[0]
+    ser.warm_up()                 # compiles (a cold cache) before the pacing, not in it:
+    par.warm_up()                 # blocks late by a compile come back to back, unpaced
     period = 0.01
     t_next = time.perf_counter()
     for i in range(60):
