@@ -172,6 +172,29 @@ def test_plant_thread_gives_the_same_bits(block, lat, paced):
     assert not any(t.name == "bpc-loopback-plant" for t in threading.enumerate())
 
 
+@pytest.mark.parametrize("block", [16, 48])
+def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block):
+    """A worker that has not taken a block when the card's thread has run its head
+    (descheduled, or asleep: here it sleeps after 1 pause of spinning, so nearly every
+    block) loses it to the card's thread, which runs the block's whole plant itself: the
+    card's inputs are still bit-for-bit the serial card's."""
+    from bpc_rt.audio import loopback
+    monkeypatch.setattr(loopback._PlantWorker, "SPINS", 1)
+    cfg, geo, plan = _setup(1)
+    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    rng = np.random.default_rng(8)
+    n = 64 * 30
+    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
+    serial = LoopbackBackend(plant, fs=plan.fs, block=block)
+    threaded = LoopbackBackend(plant, fs=plan.fs, block=block, plant_thread=True)
+    a = _record(serial, plan.n_in, plan.n_out, n, drive)
+    b = _record(threaded, plan.n_in, plan.n_out, n, drive)
+    assert np.abs(a).max() > 0.01
+    assert np.array_equal(a, b)
+    assert 0 < threaded.plant_takeovers <= n // block
+    assert threaded.describe()["plant_takeovers"] == threaded.plant_takeovers
+
+
 def test_plant_thread_config_and_faults():
     """auto follows the CPUs the process may use and is off for a light callback and a
     paced card; a card with faults stays serial."""

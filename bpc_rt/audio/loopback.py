@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from ..kernels._atomics import load_seqcst, pause, store_seqcst
+from ..kernels._atomics import cas_seqcst, load_seqcst, pause, store_seqcst
 from ..kernels._clock import monotonic_ns
 from ..kernels.engine_io import C_BLOCKS
 from ..kernels._stamp import files_stamp
@@ -47,10 +47,13 @@ _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
 # --- the plant worker: a thread that plays the card's acoustics beside the CPU -------------
 # ``ctrl`` (int64, 16): [R_REQ] the block requested, [R_N0], [R_NB] its first sample and
 # length, [R_DONE] the block whose levels' part is done, [R_ASLEEP] 1 while the worker blocks
-# in Python, [R_STOP] 1: end. Sequentially consistent loads and stores (the request and the
-# worker's asleep flag are a Dekker pair).
+# in Python, [R_STOP] 1: end, [R_CLAIM] the last block whose levels' part a thread took,
+# [R_AHEAD] the last block whose run-ahead part is done, [R_TAKEN] the blocks the card's
+# thread took over. Sequentially consistent loads and stores (the request and the worker's
+# asleep flag are a Dekker pair); a block's part goes to the thread that wins the claim.
 R_REQ, R_DONE, R_ASLEEP, R_STOP = 0, 8, 9, 10
 R_N0, R_NB = 4, 5
+R_CLAIM, R_AHEAD, R_TAKEN = 12, 13, 14
 
 
 def _make_card_kernels():
@@ -135,11 +138,25 @@ def _make_card_kernels():
         """The card's side of block ``k``, second half: the plant's direct part (its head,
         beside the worker's levels), a spin (nogil) until the worker's part is done
         (False after ``spins`` pauses: call again), then ``field`` = the two, and
-        ``indata``."""
+        ``indata``. A worker that has not taken the block by the end of the head (it
+        takes a request within a microsecond when it runs: here it is descheduled, or
+        asleep) and has finished the last block's run-ahead loses the block: the card's
+        thread runs its levels' part, and after ``indata`` its run-ahead part too, as
+        the serial card does (the same functions, so the same bits)."""
         n0 = ctrl[R_N0]
         _fir_head(n0, field.shape[1], fir_args[1], fir_args[3], fir_args[4], fir_args[5])
         n = 0 if stamp >= 0 else spins
         while load_seqcst(ctrl, R_DONE) != k:
+            if (load_seqcst(ctrl, R_CLAIM) == k - 1 and load_seqcst(ctrl, R_AHEAD) == k - 1
+                    and cas_seqcst(ctrl, R_CLAIM, k - 1, k)):
+                _fir_levels(ctrl[R_NB], *fir_args)
+                _fir_combine(n0, field, fir_args[2], fir_args[3])
+                _to_indata(field, indata, noise, k_noise)
+                _fir_ahead(*fir_args)
+                store_seqcst(ctrl, R_DONE, k)
+                store_seqcst(ctrl, R_AHEAD, k)
+                ctrl[R_TAKEN] += 1
+                return True
             pause()
             n += 1
             if n > spins:
@@ -150,19 +167,22 @@ def _make_card_kernels():
 
     @njit(cache=True, nogil=True, _nrt=False)
     def serve(ctrl, spins, fir_args):
-        """The worker's loop (nogil): for each requested block, the plant's levels inside
-        it (``mimo_fir.levels_now``), then ``done``, then the run-ahead part while the
-        engine's callback runs. Returns -1 on stop, 0 after ``spins`` pauses with no
-        request (the caller then blocks until woken)."""
+        """The worker's loop (nogil): for each requested block it wins the claim of (see
+        ``finish``), the plant's levels inside it (``mimo_fir.levels_now``), then
+        ``done``, then the run-ahead part while the engine's callback runs. Returns -1
+        on stop, 0 after ``spins`` pauses with no request (the caller then blocks until
+        woken)."""
         n = 0 if stamp >= 0 else spins
         while True:
             if load_seqcst(ctrl, R_STOP) != 0:
                 return -1
             req = load_seqcst(ctrl, R_REQ)
             if req != load_seqcst(ctrl, R_DONE):
-                _fir_levels(ctrl[R_NB], *fir_args)
-                store_seqcst(ctrl, R_DONE, req)
-                _fir_ahead(*fir_args)
+                if cas_seqcst(ctrl, R_CLAIM, req - 1, req):
+                    _fir_levels(ctrl[R_NB], *fir_args)
+                    store_seqcst(ctrl, R_DONE, req)
+                    _fir_ahead(*fir_args)
+                    store_seqcst(ctrl, R_AHEAD, req)
                 n = 0
                 continue
             pause()
@@ -249,14 +269,17 @@ class _PlantWorker:
     levels' work at the block's last boundary) beside the callback. The levels' data
     stay in the worker's core's cache, away from the controller's. Hand-overs are atomic
     flags, spun on for a bounded time (``SPINS`` pauses, about 1 ms here), after which
-    the worker blocks on an event (set by the next request); the results are bit-for-bit
-    the serial card's."""
+    the worker blocks on an event (set by the next request). A worker that has not taken
+    a block by the time the card's thread has run the head (descheduled: a virtual
+    machine's stolen time, or asleep) loses it to the card's thread, which runs the
+    block's whole plant as the serial card does, instead of waiting (``finish``); the
+    results are bit-for-bit the serial card's either way."""
 
     SPINS = 50_000    # pauses: 0.95-1.00 ms on the development machine (fxlms.pause_loop)
 
     def __init__(self, fifo, outdata, field, indata, noise, fir_args):
         self.ctrl = np.zeros(16, np.int64)
-        self.ctrl[R_REQ] = self.ctrl[R_DONE] = -1          # nothing requested yet
+        self.ctrl[[R_REQ, R_DONE, R_CLAIM, R_AHEAD]] = -1   # nothing requested yet
         self._card = (fifo, outdata, field, indata, noise, fir_args)
         self._wake = threading.Event()
         self._k = -1
@@ -350,6 +373,7 @@ class LoopbackBackend:
         self._jit = None
         self.loop_blocks = 0        # blocks run in the jitted loop
         self.loop_wakes = 0         # its returns to Python to wake the plant worker
+        self.plant_takeovers = 0    # blocks whose worker's part the card's thread ran
 
     @property
     def realtime(self) -> bool:
@@ -505,6 +529,7 @@ class LoopbackBackend:
         self._jit = None
         if self._worker is not None:
             self._worker.close()
+            self.plant_takeovers += int(self._worker.ctrl[R_TAKEN])
             self._worker = None
 
     def describe(self) -> dict:
@@ -512,4 +537,5 @@ class LoopbackBackend:
                 "paced": self.paced, "plant_speed_of_sound_m_s": self.plant.speed_of_sound,
                 "plant_taps": int(self.plant.h.shape[-1]), "plant_dtype": self.dtype.name,
                 "plant_thread": self.plant_thread, "block_loop": self.loop_blocks > 0,
+                "plant_takeovers": self.plant_takeovers,
                 "sensor_noise_rms": float(np.max(self.plant.noise_rms, initial=0.0))}

@@ -3,7 +3,8 @@
 The hand-overs between threads that run jitted code without the GIL: the
 FXLMS kernel's worker pool (release/acquire on sequence numbers) and the
 loopback card's plant worker (sequentially consistent flags: its request and
-the worker's asleep flag are a Dekker pair). numba has no atomics of its own,
+the worker's asleep flag are a Dekker pair; a compare-and-swap decides which
+thread runs a block's part). numba has no atomics of its own,
 so these are LLVM IR. Jitted code in other files that uses them must hash
 this file into its numba cache key (``fxlms.SOURCE_STAMP``, the loopback
 card's stamp): they are inlined into the caller's machine code.
@@ -18,7 +19,8 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["load_acquire", "store_release", "load_seqcst", "store_seqcst", "pause"]
+__all__ = ["cas_seqcst", "load_acquire", "store_release", "load_seqcst", "store_seqcst",
+           "pause"]
 
 _X86 = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
 
@@ -49,6 +51,20 @@ def _store(ordering: str):
         return types.void(arr, types.intp, val), codegen
     store.__doc__ = f"``arr[idx] = val`` (int64), an atomic store with {ordering} ordering."
     return store
+
+
+@intrinsic
+def cas_seqcst(typingctx, arr, idx, expected, new):
+    """``arr[idx] = new`` if it holds ``expected`` (int64), atomically, sequentially
+    consistent: True if it did (a compare-and-swap: of two threads that race for one
+    element, exactly one wins)."""
+    def codegen(context, builder, sig, args):
+        ptr = _item_ptr(context, builder, sig, args)
+        old = context.cast(builder, args[2], sig.args[2], types.int64)
+        val = context.cast(builder, args[3], sig.args[3], types.int64)
+        res = builder.cmpxchg(ptr, old, val, "seq_cst", "seq_cst")
+        return builder.extract_value(res, 1)
+    return types.boolean(arr, types.intp, expected, new), codegen
 
 
 load_acquire = _load("acquire")
