@@ -26,7 +26,9 @@ machine), ``callback_s_per_s`` the engine callback's own time (the report's
 median callback time per block period), and ``loop/kernel`` the ratio: the
 rest (plant, Python per block) is ``loop/kernel - 1`` of the kernel;
 ``card_s_per_s`` the loopback card's own share (loop minus the callback's total
-time: the plant and the per-block Python around the callback).
+time: the plant and the per-block Python around the callback); ``plant_takeovers``
+the blocks whose plant worker had not taken them by the end of the card's head
+(descheduled: on a virtual machine, stolen time) and lost them to the card's thread.
 
 The peer: aspsim's FxLMS. No installable aspsim (0.0.1, 0.0.2) or aspcore
 (0.0.1-0.0.5) contains an FxLMS processor: it is ``examples/anc_processors.py``
@@ -128,7 +130,9 @@ def run_one(name: str, seconds: float) -> dict:
             "kernel_s_per_s": k / stream,
             "kernel_median_s_per_s": k_med / (rep["block_period_ms"] * 1e-3),
             "callback_s_per_s": rep["callback_ms"]["median"] / rep["block_period_ms"],
-            "loop/kernel": rep["wall_s"] / k}
+            "loop/kernel": rep["wall_s"] / k,
+            # blocks whose plant the card's thread ran itself, its worker late (descheduled)
+            "plant_takeovers": rep["backend"].get("plant_takeovers", 0)}
 
 
 def run_aspsim(examples: Path, seconds: float) -> float:
@@ -219,6 +223,10 @@ def main(argv=None) -> int:
               f"{med['kernel_s_per_s']:10.4f} "
               f"{med['kernel_median_s_per_s']:9.4f} "
               f"{med['callback_s_per_s']:12.4f} {med['loop/kernel']:11.2f}", flush=True)
+    took = {name: [r["plant_takeovers"] for r in runs[name]] for name in SCENARIOS
+            if runs[name][0]["plant_takeovers"] or "serial" not in name}
+    print("blocks whose plant worker was late and lost them to the card's thread, per run: "
+          + ", ".join(f"{name} {v}" for name, v in took.items()))
     loop = res["full"]["median"]["loop_s_per_s"]
     if asp is not None:
         res["aspsim"] = {"s_per_s": asp, "aspsim/loop": asp / loop}
