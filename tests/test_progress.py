@@ -1,7 +1,12 @@
-"""Progress lines: the remaining-time estimate and the notice for slow work."""
+"""Progress lines: the remaining-time estimate and the notice for slow work; the
+benchmarks' meter of the host's stolen CPU time."""
 
 import io
+import sys
 import time
+from pathlib import Path
+
+import pytest
 
 from bpc_rt.progress import Progress, SlowNotice
 
@@ -28,3 +33,20 @@ def test_progress_says_the_time_left():
     line = s.getvalue().strip()
     assert line.startswith("solving: 50%, ~") and line.endswith(" s left")
     assert float(line.split("~")[1].split()[0]) >= 0
+
+
+def test_steal_meter_is_the_stolen_share_of_all_cpu_time(tmp_path, monkeypatch):
+    """tools/hoststeal.py: stolen / total CPU time between two reads of /proc/stat (guest
+    time, counted in user already, left out); None without the file."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import hoststeal
+    stat = tmp_path / "stat"
+    #                  user nice sys idle iowait irq softirq steal guest guest_nice
+    stat.write_text("cpu  100 0 50 800 0 0 0 50 30 0\ncpu0 1 2 3\n")
+    monkeypatch.setattr(hoststeal, "_STAT", stat)
+    m = hoststeal.StealMeter()
+    stat.write_text("cpu  160 0 70 900 0 0 0 70 90 0\ncpu0 1 2 3\n")
+    assert m.share() == pytest.approx(20 / 200)
+    assert m.text() == "host's stolen CPU time 10.0 %"
+    monkeypatch.setattr(hoststeal, "_STAT", tmp_path / "missing")
+    assert m.share() is None and "unknown" in m.text()

@@ -206,6 +206,8 @@ def main(argv=None) -> int:
     ap.add_argument("--aspsim-seconds", type=float, default=2.0)
     a = ap.parse_args(argv)
     CONFIG = a.config
+    from hoststeal import StealMeter      # tools/, this script's folder
+    steal = StealMeter()
     res = {}
     runs = {name: [] for name in SCENARIOS}
     asp = None
@@ -243,6 +245,9 @@ def main(argv=None) -> int:
               f" against the issue's QUOTED {QUOTED_ASPSIM_S_PER_S} s/s (an earlier session's"
               f" figure, not measured here) the full loop is "
               f"{QUOTED_ASPSIM_S_PER_S / loop:.1f}x faster (criterion: >= 80x)")
+    res["steal_share"] = steal.share()
+    print(f"{steal.text()} over the runs (a virtual machine's hypervisor; the loop's two "
+          f"threads feel it more than aspsim's one)")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
     return 0

@@ -75,6 +75,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bpc_rt.audio.jackd import JackServer, unique_server_name  # noqa: E402
+from hoststeal import StealMeter  # noqa: E402  (tools/, this script's folder)
+
+_STEAL = None       # the host's stolen CPU time over the run (hoststeal.StealMeter)
 
 PLANT = ROOT / "tools" / "jack_plant.py"
 BASE = ROOT / "configs" / "jack-loopback.yaml"
@@ -167,6 +170,8 @@ def main(argv=None) -> int:
     report, ident_rep = out / "control.json", out / "identify.json"
     paths_id, paths = out / "paths-identified.npz", out / "paths.npz"
     t0 = time.monotonic()
+    global _STEAL
+    _STEAL = StealMeter()
     plant = None
     with JackServer(unique_server_name("bpc48k"), fs=args.fs, period=args.block,
                     n_capture=34, n_playback=31) as srv:
@@ -287,6 +292,7 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
         "plant": {k: plant_stats.get(k) for k in ("callbacks", "xruns", "xruns_since_wired")
                   if k in plant_stats},
         "wall_s": time.monotonic() - t0, "load_avg": os.getloadavg(),
+        "steal_share": None if _STEAL is None else _STEAL.share(),
     }
     outcome = "n/a (no plant: silent error inputs)" if alone else fig["outcome"]
     print(f"controller: {fig['seconds']:.1f} s, outcome {outcome}, trips "
@@ -319,7 +325,8 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
               f"{len(long_before)} of {fig['xruns']}")
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
     print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
-          f"load average {fig['load_avg'][0]:.2f}")
+          f"load average {fig['load_avg'][0]:.2f}; "
+          + (_STEAL.text() if _STEAL is not None else ""))
     if args.json:
         Path(args.json).write_text(json.dumps(fig, indent=1))
     return 0
