@@ -143,6 +143,7 @@ class Engine:
                  timing_seconds: float = 64.0, target=None, error_gain=None,
                  play_primary: bool = True):
         B = plan.block
+        self._cargs = None      # control_block's arguments (``_bind``), once they all exist
         self.plan = plan
         self.ctl = controller
         self.primary = primary
@@ -204,6 +205,17 @@ class Engine:
         self._sargs = (self.det, self.detp, self.emic, self.offmic, self.ysrc, self.srcclip,
                        self._esq, self._ysq, self.wstage)
         self._targs = (self.tgt, self.egain)
+        self._bind()
+
+    def _bind(self) -> None:
+        """``_cargs``: the arguments of the fused block kernel after ``indata, outdata``,
+        one tuple for :meth:`callback` and :meth:`jit_block` (its scalars are fixed but
+        the output limit, whose setter binds again)."""
+        p = self.plan
+        self._cargs = (self.cmd, self.x, self.e, self._e0, self.y, self.rec, self.blockstat,
+                       self.counters, self.gain, self.ref_in, p.mic_in, p.int_in, p.src_out,
+                       self._pri_out, self._kind, self._table, self.sig, self._fn, self._lvl,
+                       self._limit, self._kargs, self._sargs, self._targs)
 
     # --- safety settings (main thread) -----------------------------------------
     @property
@@ -217,6 +229,8 @@ class Engine:
         if not (0.0 < v <= 1.0):
             raise ValueError(f"output limit must be in (0, 1] (full scale), got {v}")
         self._limit = v
+        if self._cargs is not None:
+            self._bind()
 
     def set_safety(self, *, short_s=0.05, long_s=1.0, fast_db=20.0, mic_db=30.0,
                    slow_db=0.0, slow_s=3.0, clip_s=0.05, trip_fade_s=0.01) -> None:
@@ -300,11 +314,7 @@ class Engine:
         # off, the controller still runs on a zero error: its reference and
         # filtered-reference histories are full when adaptation starts
         if self._kargs is not None:
-            self._cblock(indata, outdata, self.cmd, self.x, self.e, self._e0, self.y,
-                          self.rec, self.blockstat, c, self.gain, self.ref_in, p.mic_in,
-                          p.int_in, p.src_out, self._pri_out, self._kind, self._table,
-                          self.sig, self._fn, self._lvl, self._limit, self._kargs, self._sargs,
-                          self._targs)
+            self._cblock(indata, outdata, *self._cargs)
         else:
             load_staged(c, self.wstage, self._wtarget)
             bad = io_in(indata, self.cmd, self.x, self.e, self.rec, c, self.ref_in, p.mic_in,
@@ -337,11 +347,7 @@ class Engine:
         if (self._kargs is None or self._cblock is not control_block
                 or type(self).callback is not Engine.callback):
             return None
-        p = self.plan
-        return ((self.cmd, self.x, self.e, self._e0, self.y, self.rec, self.blockstat,
-                 self.counters, self.gain, self.ref_in, p.mic_in, p.int_in, p.src_out,
-                 self._pri_out, self._kind, self._table, self.sig, self._fn, self._lvl,
-                 self._limit, self._kargs, self._sargs, self._targs), self.timing, self.tmax)
+        return self._cargs, self.timing, self.tmax
 
     # --- main-thread controls -------------------------------------------------
     def blocks_done(self) -> int:
