@@ -146,23 +146,24 @@ def _make_card_kernels():
         n0 = ctrl[R_N0]
         _fir_head(n0, field.shape[1], fir_args[1], fir_args[3], fir_args[4], fir_args[5])
         n = 0 if stamp >= 0 else spins
+        taken = False
         while load_seqcst(ctrl, R_DONE) != k:
             if (load_seqcst(ctrl, R_CLAIM) == k - 1 and load_seqcst(ctrl, R_AHEAD) == k - 1
                     and cas_seqcst(ctrl, R_CLAIM, k - 1, k)):
-                _fir_levels(ctrl[R_NB], *fir_args)
-                _fir_combine(n0, field, fir_args[2], fir_args[3])
-                _to_indata(field, indata, noise, k_noise)
-                _fir_ahead(*fir_args)
-                store_seqcst(ctrl, R_DONE, k)
-                store_seqcst(ctrl, R_AHEAD, k)
-                ctrl[R_TAKEN] += 1
-                return True
+                _fir_levels(ctrl[R_NB], *fir_args)      # the worker's part, here
+                taken = True
+                break
             pause()
             n += 1
             if n > spins:
                 return False
         _fir_combine(n0, field, fir_args[2], fir_args[3])
         _to_indata(field, indata, noise, k_noise)
+        if taken:
+            _fir_ahead(*fir_args)
+            store_seqcst(ctrl, R_DONE, k)
+            store_seqcst(ctrl, R_AHEAD, k)
+            ctrl[R_TAKEN] += 1
         return True
 
     @njit(cache=True, nogil=True, _nrt=False)
@@ -178,12 +179,14 @@ def _make_card_kernels():
                 return -1
             req = load_seqcst(ctrl, R_REQ)
             if req != load_seqcst(ctrl, R_DONE):
-                if cas_seqcst(ctrl, R_CLAIM, req - 1, req):
+                n = 0
+                if load_seqcst(ctrl, R_CLAIM) == req:       # the card's thread took it
+                    pause()
+                elif cas_seqcst(ctrl, R_CLAIM, req - 1, req):
                     _fir_levels(ctrl[R_NB], *fir_args)
                     store_seqcst(ctrl, R_DONE, req)
                     _fir_ahead(*fir_args)
                     store_seqcst(ctrl, R_AHEAD, req)
-                n = 0
                 continue
             pause()
             n += 1
@@ -308,9 +311,13 @@ class _PlantWorker:
             self._wake.set()
         while not _finish(self.ctrl, self._k, self.SPINS, field, indata, noise, k_noise,
                           fir_args):
-            if not self._thread.is_alive():
-                raise RuntimeError("the loopback card's plant worker died")
-            self._wake.set()
+            self.nudge()
+
+    def nudge(self) -> None:
+        """Wake the worker (asleep, or late for a block); raise if its thread died."""
+        if not self._thread.is_alive():
+            raise RuntimeError("the loopback card's plant worker died")
+        self._wake.set()
 
     def close(self) -> None:
         _ctrl_set(self.ctrl, R_STOP, 1)
@@ -326,7 +333,7 @@ class LoopbackBackend:
 
     def __init__(self, plant: PlantModel, *, fs: float, block: int, latency_blocks: int = 1,
                  paced: bool = False, seed: int = 1, faults=None, dtype=np.float32,
-                 plant_thread: bool = False, block_loop: bool | None = None):
+                 plant_thread: bool = False):
         if latency_blocks < 1:
             raise ValueError("latency_blocks must be >= 1: an output cannot reach the "
                              "input of the same callback")
@@ -367,9 +374,7 @@ class LoopbackBackend:
         self._error = None
         # unpaced, with no faults: runs of blocks in one jitted call with the engine's
         # callback (``run_blocks``), where the callback is the engine's one call
-        if block_loop is None:
-            block_loop = self.BLOCK_LOOP
-        self.block_loop = bool(block_loop) and self.faults is None and not self.paced
+        self.block_loop = self.BLOCK_LOOP and self.faults is None and not self.paced
         self._jit = None
         self.loop_blocks = 0        # blocks run in the jitted loop
         self.loop_wakes = 0         # its returns to Python to wake the plant worker
@@ -488,9 +493,7 @@ class LoopbackBackend:
             self.loop_blocks += done
             if posted:                  # the worker is asleep, or late: wake it
                 self.loop_wakes += 1
-                if not w._thread.is_alive():
-                    raise RuntimeError("the loopback card's plant worker died")
-                w._wake.set()
+                w.nudge()
 
     def _flush(self) -> None:
         """Store the last callback's output if the jitted path left it pending."""
