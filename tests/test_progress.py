@@ -47,6 +47,6 @@ def test_steal_meter_is_the_stolen_share_of_all_cpu_time(tmp_path, monkeypatch):
     m = hoststeal.StealMeter()
     stat.write_text("cpu  160 0 70 900 0 0 0 70 90 0\ncpu0 1 2 3\n")
     assert m.share() == pytest.approx(20 / 200)
-    assert m.text() == "host's stolen CPU time 10.0 %"
+    assert hoststeal.steal_text(m.share()) == "host's stolen CPU time 10.0 %"
     monkeypatch.setattr(hoststeal, "_STAT", tmp_path / "missing")
-    assert m.share() is None and "unknown" in m.text()
+    assert m.share() is None and "unknown" in hoststeal.steal_text(m.share())

@@ -206,7 +206,7 @@ def main(argv=None) -> int:
     ap.add_argument("--aspsim-seconds", type=float, default=2.0)
     a = ap.parse_args(argv)
     CONFIG = a.config
-    from hoststeal import StealMeter      # tools/, this script's folder
+    from hoststeal import StealMeter, steal_text      # tools/, this script's folder
     steal = StealMeter()
     res = {}
     runs = {name: [] for name in SCENARIOS}
@@ -225,10 +225,9 @@ def main(argv=None) -> int:
               f"{med['kernel_s_per_s']:10.4f} "
               f"{med['kernel_median_s_per_s']:9.4f} "
               f"{med['callback_s_per_s']:12.4f} {med['loop/kernel']:11.2f}", flush=True)
-    took = {name: [r["plant_takeovers"] for r in runs[name]] for name in SCENARIOS
-            if runs[name][0]["plant_takeovers"] or "serial" not in name}
     print("blocks whose plant worker was late and lost them to the card's thread, per run: "
-          + ", ".join(f"{name} {v}" for name, v in took.items()))
+          + ", ".join(f"{name} {[r['plant_takeovers'] for r in runs[name]]}"
+                      for name in SCENARIOS if "serial" not in name))
     loop = res["full"]["median"]["loop_s_per_s"]
     if asp is not None:
         res["aspsim"] = {"s_per_s": asp, "aspsim/loop": asp / loop}
@@ -246,8 +245,7 @@ def main(argv=None) -> int:
               f" figure, not measured here) the full loop is "
               f"{QUOTED_ASPSIM_S_PER_S / loop:.1f}x faster (criterion: >= 80x)")
     res["steal_share"] = steal.share()
-    print(f"{steal.text()} over the runs (a virtual machine's hypervisor; the loop's two "
-          f"threads feel it more than aspsim's one)")
+    print(f"{steal_text(res['steal_share'])} over the runs (a virtual machine's hypervisor)")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
     return 0

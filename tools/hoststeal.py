@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["StealMeter"]
+__all__ = ["StealMeter", "steal_text"]
 
 _STAT = Path("/proc/stat")
 
@@ -29,14 +29,11 @@ def _cpu_times() -> list[int] | None:
 
 
 class StealMeter:
-    """The share of all CPU time stolen since it was made (or since :meth:`restart`)."""
+    """The share of all CPU time stolen since it was made."""
 
     STEAL = 7        # the column of steal in the cpu line (after user .. softirq)
 
     def __init__(self):
-        self.restart()
-
-    def restart(self) -> None:
         self._t0 = _cpu_times()
 
     def share(self) -> float | None:
@@ -50,7 +47,9 @@ class StealMeter:
         total = sum(d)
         return d[self.STEAL] / total if total > 0 else None
 
-    def text(self) -> str:
-        s = self.share()
-        return "host's stolen CPU time unknown" if s is None else \
-            f"host's stolen CPU time {100 * s:.1f} %"
+
+
+def steal_text(share: float | None) -> str:
+    """A :meth:`StealMeter.share` in words, for the tools' output."""
+    return ("host's stolen CPU time unknown" if share is None
+            else f"host's stolen CPU time {100 * share:.1f} %")

@@ -75,9 +75,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bpc_rt.audio.jackd import JackServer, unique_server_name  # noqa: E402
-from hoststeal import StealMeter  # noqa: E402  (tools/, this script's folder)
-
-_STEAL = None       # the host's stolen CPU time over the run (hoststeal.StealMeter)
+from hoststeal import StealMeter, steal_text  # noqa: E402  (tools/, this script's folder)
 
 PLANT = ROOT / "tools" / "jack_plant.py"
 BASE = ROOT / "configs" / "jack-loopback.yaml"
@@ -170,8 +168,7 @@ def main(argv=None) -> int:
     report, ident_rep = out / "control.json", out / "identify.json"
     paths_id, paths = out / "paths-identified.npz", out / "paths.npz"
     t0 = time.monotonic()
-    global _STEAL
-    _STEAL = StealMeter()
+    steal = StealMeter()
     plant = None
     with JackServer(unique_server_name("bpc48k"), fs=args.fs, period=args.block,
                     n_capture=34, n_playback=31) as srv:
@@ -237,7 +234,7 @@ def main(argv=None) -> int:
             plant_log.close()
             tail = srv.log_tail(200)
             (out / "jackd.log").write_text(tail if isinstance(tail, str) else "\n".join(tail))
-    return _summary(args, out, report, ident_rep, run, peak, cut, alone, t0)
+    return _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal)
 
 
 def _unnormalised_step(data, paths, n_taps):
@@ -256,7 +253,7 @@ def _unnormalised_step(data, paths, n_taps):
                                                    n_taps)
 
 
-def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
+def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> int:
     plant_stats = {}
     for line in (out / "plant.log").read_text().splitlines()[::-1]:
         if line.startswith("{"):
@@ -292,7 +289,7 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
         "plant": {k: plant_stats.get(k) for k in ("callbacks", "xruns", "xruns_since_wired")
                   if k in plant_stats},
         "wall_s": time.monotonic() - t0, "load_avg": os.getloadavg(),
-        "steal_share": None if _STEAL is None else _STEAL.share(),
+        "steal_share": steal.share(),
     }
     outcome = "n/a (no plant: silent error inputs)" if alone else fig["outcome"]
     print(f"controller: {fig['seconds']:.1f} s, outcome {outcome}, trips "
@@ -325,8 +322,7 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
               f"{len(long_before)} of {fig['xruns']}")
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
     print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
-          f"load average {fig['load_avg'][0]:.2f}; "
-          + (_STEAL.text() if _STEAL is not None else ""))
+          f"load average {fig['load_avg'][0]:.2f}; {steal_text(fig['steal_share'])}")
     if args.json:
         Path(args.json).write_text(json.dumps(fig, indent=1))
     return 0
