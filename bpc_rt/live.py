@@ -194,7 +194,8 @@ function show(s) {
   set('xruns', s.xruns === undefined || s.xruns === null ? '-' : String(s.xruns));
   const cb = s.callback_ms || {};
   set('callback', 'median ' + fmt(cb.median, 3) + ' ms, p99.9 ' + fmt(cb.p999, 3) +
-      ' ms, max ' + fmt(cb.max, 3) + ' ms of ' + fmt(s.block_period_ms, 2) + ' ms');
+      ' ms, max ' + fmt(cb.max, 3) + ' ms of ' + fmt(s.block_period_ms, 2) +
+      ' ms; CPU p99.9 ' + fmt((cb.cpu || {}).p999, 3) + ' ms');
   set('checkpoint_age_s', fmt(s.checkpoint_age_s, 0, ' s'));
   const inter = document.getElementById('interior');
   inter.replaceChildren();

@@ -47,6 +47,8 @@ def test_tonal_300hz_converges(tmp_path, capsys):
     for k in ("median", "p99"):
         assert 0 < rep["callback_ms"][k] < rep["block_period_ms"]
     assert 0 < rep["callback_ms"]["median"] <= rep["callback_ms"]["max"]
+    cpu = rep["callback_ms"]["cpu"]         # the audio thread's CPU time in the callback
+    assert 0 < cpu["median"] <= rep["callback_ms"]["median"] and cpu["max"] > 0
     w = np.load(tmp_path / "r.weights.npz")["weights"]
     assert w.shape == (30, 1, 10) and np.abs(w).max() > 0
     out = capsys.readouterr().out
@@ -165,3 +167,5 @@ def test_jitted_block_loop_gives_the_same_run(monkeypatch, thread):
                 "stream_s", "xruns"):
         assert np.array_equal(fast[key], slow[key]), key
     assert fast["callback_ms"]["window_blocks"] == slow["callback_ms"]["window_blocks"]
+    for rep in reps:                        # both paths time the thread's CPU too
+        assert 0 < rep["callback_ms"]["cpu"]["median"] <= rep["callback_ms"]["median"]

@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 
@@ -80,8 +81,60 @@ def test_xrun_log_names_the_blocks_and_their_callback_times():
         k = x["block"]
         assert x["callback_ms"] == 1e3 * eng.timing[k & eng._tmask] > 0.0
         assert x["callback_ms_before"] == 1e3 * eng.timing[(k - 1) & eng._tmask] > 0.0
+        assert x["cpu_ms"] == 1e3 * eng.cpu_timing[k & eng._tmask] > 0.0
+        assert x["cpu_ms"] <= x["callback_ms"]          # the CPU clock read inside the wall's
     eng.warm_up()                                        # a reset forgets them
     assert eng.xrun_log() == []
+
+
+class _SlowCtl(_Ctl):
+    """A stand-in whose ``process`` sleeps or works for a set time in chosen blocks."""
+
+    def __init__(self):
+        super().__init__(0.1)
+        self.k = 0
+        self.plan = {}          # block -> ("sleep" | "work", seconds)
+
+    def process(self, x, e, out):
+        how, s = self.plan.get(self.k, ("", 0.0))
+        self.k += 1
+        if how == "sleep":
+            time.sleep(s)
+        elif how == "work":
+            u = time.thread_time()
+            while time.thread_time() - u < s:
+                pass
+        out[...] = self.value
+
+
+def test_callback_cpu_time_tells_work_from_not_running():
+    # the callback times itself on the wall clock and on its thread's CPU clock; an
+    # xrun is put down to the controller's work only when a callback's CPU time reached
+    # half the period, to the thread not running when only its wall time did
+    cfg = loads_config("geometry: {n_mics: 4, mic_layout: fibonacci}\naudio: {block: 8}")
+    plan = make_plan(cfg, build_geometry(cfg.geometry))
+    ctl = _SlowCtl()
+    eng = Engine(plan, ctl, make_primary(cfg.signal, plan.fs))
+    half = 0.5 * plan.block / plan.fs
+    ind = np.zeros((8, plan.n_in), np.float32)
+    outd = np.zeros((8, plan.n_out), np.float32)
+    eng.callback(ind, outd, 8, None, 0)                  # compiles the I/O kernels
+    eng.warm_up()
+    ctl.k = 0
+    ctl.plan = {4: ("sleep", 2.0 * half), 7: ("work", 1.5 * half)}
+    flags = [0, 0, 1, 0, 0, 1, 0, 0, 1, 0]               # told at blocks 2, 5 and 8
+    for f in flags:
+        eng.callback(ind, outd, 8, None, f)
+    log = eng.xrun_log()
+    assert [x["block"] for x in log] == [2, 5, 8]
+    assert [x["cause"] for x in log] == ["late wake", "not running", "work"]
+    slept, worked = log[1], log[2]
+    assert slept["callback_ms_before"] >= 2e3 * half > 10 * slept["cpu_ms_before"]
+    assert worked["cpu_ms_before"] >= 1.5e3 * half
+    t = eng.timing_ms()
+    assert t["cpu"]["max"] >= 1.5e3 * half and t["max"] >= 2e3 * half
+    for k in ("median", "p99", "p999", "max"):
+        assert 0.0 < t["cpu"][k] <= t[k]
 
 
 def test_io_kernels_allocate_nothing_per_block():

@@ -54,6 +54,15 @@ finished, state = Triggered": its thread was woken too late to run, not late
 in its work. The kernel alone, paced at the period (``tools/bench_kernel.py
 --only 48k-fd-nlms-f32``, its ``rtf_pace``), takes the callback's median: the
 kernel's work with a cold cache; the tail is the machine's.
+
+The callback also times its thread's CPU time (``callback_ms.cpu``; the KVM
+guest's CPU clock leaves out stolen time), and each xrun gets a cause from the
+wall and CPU times of the two callbacks around it (``Engine.xrun_log``). On
+2026-12-20, at 5.4 % of the host's CPU time stolen over the run: 89 xruns, of
+the first 64 none from the controller's work, 23 with its thread descheduled
+inside a callback, 41 after two short callbacks (woken late); wall p99.9 6.13 ms
+(2.30 of half the period), CPU p99.9 1.92 ms (0.72). The tool prints both
+verdicts: the criterion as written, and the same on the controller's own work.
 """
 
 from __future__ import annotations
@@ -282,7 +291,10 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> 
         "block_period_ms": period,
         "callback_ms": {k: cb[k] for k in ("median", "p99", "p999", "max")},
         "p999_over_half_period": cb["p999"] / (0.5 * period),
+        "cpu_ms": {k: cb["cpu"][k] for k in ("median", "p99", "p999", "max")},
+        "cpu_p999_over_half_period": cb["cpu"]["p999"] / (0.5 * period),
         "xrun_log": rep.get("xrun_log", []),
+        "xrun_causes": rep.get("xrun_causes", {}),
         "attenuation_mics_db": None if alone else rep["mean_attenuation_mics_db"],
         "tone_attenuation_mics_db": None if alone else
         (rep.get("tone") or {}).get("mean_attenuation_mics_db"),
@@ -298,31 +310,41 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> 
     print(f"callback: p50 {cb['median']:.3f} ms, p99 {cb['p99']:.3f}, p99.9 {cb['p999']:.3f}, "
           f"max {cb['max']:.3f} ms; block period {period:.3f} ms (half: {period / 2:.3f}); "
           f"p99.9 / half period = {fig['p999_over_half_period']:.2f}")
+    cpu = fig["cpu_ms"]
+    print(f"its thread's CPU time: p50 {cpu['median']:.3f} ms, p99 {cpu['p99']:.3f}, p99.9 "
+          f"{cpu['p999']:.3f}, max {cpu['max']:.3f} ms; p99.9 / half period = "
+          f"{fig['cpu_p999_over_half_period']:.2f} (wall minus CPU: the thread not running)")
     if not alone:
         tone = fig["tone_attenuation_mics_db"]
         print(f"attenuation at the error mics: {fig['attenuation_mics_db']:.1f} dB broadband"
               + (f", {tone:.1f} dB at the tone" if tone is not None else ""))
     if fig["plant"]:
         print(f"plant client: {fig['plant']}")
-    # an xrun after callbacks within the budget was not the controller's work running
-    # late: the audio thread was woken late (the server's "client not finished, state =
-    # Triggered"), which the report cannot tell from a long callback otherwise
-    long_before = [x for x in fig["xrun_log"]
-                   if max(x["callback_ms_before"] or 0.0, x["callback_ms"] or 0.0)
-                   >= 0.5 * period]
-    fig["xruns_after_long_callback"] = len(long_before)
+    # each xrun's cause, from the wall and CPU times of the callbacks around it
+    # (Engine.xrun_log): the controller's work ran over half the period ("work"), its
+    # thread was descheduled inside a callback ("not running"), or both callbacks were
+    # short and the thread was woken late ("late wake": jackd's "client not finished,
+    # state = Triggered")
     def fmt(v):
         return "?" if v is None else f"{v:.3f}"
 
     for x in fig["xrun_log"]:
         print(f"xrun told at block {x['block']} (t = {x['t_s']:.2f} s): callback before it "
-              f"{fmt(x['callback_ms_before'])} ms, its own {fmt(x['callback_ms'])} ms")
+              f"{fmt(x['callback_ms_before'])} ms (CPU {fmt(x.get('cpu_ms_before'))}), its "
+              f"own {fmt(x['callback_ms'])} ms (CPU {fmt(x.get('cpu_ms'))}): {x.get('cause')}")
     if fig["xruns"]:
-        print(f"xruns after a callback of half the period or more: "
-              f"{len(long_before)} of {fig['xruns']}")
+        logged = len(fig["xrun_log"])
+        print(f"xrun causes (the first {logged} of {fig['xruns']}): "
+              + ", ".join(f"{c} {n}" for c, n in fig["xrun_causes"].items()))
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
     print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
           f"load average {fig['load_avg'][0]:.2f}; {steal_text(fig['steal_share'])}")
+    # the same on the controller's own account: no xrun from its work, and its thread's
+    # CPU time in the callback under half the period (what is left is the host's)
+    own = fig["xrun_causes"].get("work", 0) == 0 and cpu["p999"] < 0.5 * period
+    fig["criterion_met"], fig["own_work_met"] = ok, own
+    print(f"on the controller's own work (no xrun caused by work, CPU p99.9 < half the "
+          f"period): {'met' if own else 'NOT met'}")
     if args.json:
         Path(args.json).write_text(json.dumps(fig, indent=1))
     return 0

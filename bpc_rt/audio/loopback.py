@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from ..kernels._atomics import cas_seqcst, load_seqcst, pause, store_seqcst
-from ..kernels._clock import monotonic_ns
+from ..kernels._clock import monotonic_ns, thread_cpu_ns
 from ..kernels.engine_io import C_BLOCKS
 from ..kernels._stamp import files_stamp
 from . import mimo_fir
@@ -221,7 +221,7 @@ def _make_block_loop():
 
     @njit(cache=True, nogil=True)
     def run_blocks(n, k0, kw0, posted, lat, ctrl, spins, fifo, pending, outdata, field,
-                   indata, noise, fir_args, eng_args, timing, tmax):
+                   indata, noise, fir_args, eng_args, times):
         """Blocks ``k0 .. k0 + n - 1`` of the card, each with the engine's callback.
 
         With a plant worker (``ctrl`` its hand-over flags, ``kw0`` its number of block
@@ -229,6 +229,7 @@ def _make_block_loop():
         finished as ``_PlantWorker.block`` does. Returns (blocks done, posted): posted
         is True when block ``k0 + done`` is posted but its worker is asleep or late (the
         caller wakes it and calls again with ``posted``, which skips that post)."""
+        timing, cpu_timing, tmax = times
         tmask = timing.shape[0] - 1
         counters = eng_args[7]
         threaded = ctrl.shape[0] > 0
@@ -245,11 +246,17 @@ def _make_block_loop():
             else:
                 _card_block(fifo, pending, outdata, slot, field, indata, noise, kn, fir_args)
             t0 = monotonic_ns()
+            u0 = thread_cpu_ns()
             _control_block(indata, outdata, *eng_args)
+            du = (thread_cpu_ns() - u0) * 1e-9
             dt = (monotonic_ns() - t0) * 1e-9
-            timing[(counters[C_BLOCKS] - 1) & tmask] = dt
+            ts = (counters[C_BLOCKS] - 1) & tmask
+            timing[ts] = dt
+            cpu_timing[ts] = du
             if dt > tmax[0] and stamp >= 0:
                 tmax[0] = dt
+            if du > tmax[1]:
+                tmax[1] = du
             pending = slot
         return n, False
 
@@ -401,10 +408,10 @@ class LoopbackBackend:
         no blocks, which touches nothing."""
         get = self._jit_block(callback)
         if get is not None:
-            eng_args, timing, tmax = get()
+            eng_args, times = get()
             run_blocks(0, 0, 0, False, self.latency_blocks, _NO_CTRL, 0, self._fifo, -1,
                        self._outdata, self._field, self._indata, self._card_noise,
-                       self._fir.args, eng_args, timing, tmax)
+                       self._fir.args, eng_args, times)
 
     def start(self, callback) -> None:
         self._callback = callback
@@ -474,7 +481,7 @@ class LoopbackBackend:
     def _run_blocks(self, n: int) -> None:
         """``n`` blocks in the jitted loop (``run_blocks``), the same bits as ``n`` calls of
         :meth:`_one_block`; back in Python only to wake the plant worker."""
-        eng_args, timing, tmax = self._jit()
+        eng_args, times = self._jit()
         w = self._worker
         ctrl, spins = (_NO_CTRL, 0) if w is None else (w.ctrl, w.SPINS)
         posted = False
@@ -483,7 +490,7 @@ class LoopbackBackend:
             done, posted = run_blocks(n, self._k, kw, posted, self.latency_blocks, ctrl,
                                       spins, self._fifo, self._pending, self._outdata,
                                       self._field, self._indata, self._card_noise,
-                                      self._fir.args, eng_args, timing, tmax)
+                                      self._fir.args, eng_args, times)
             if done:
                 self._k += done
                 self._pending = (self._k - 1) % self.latency_blocks

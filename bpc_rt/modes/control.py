@@ -455,6 +455,14 @@ def _replace_control(cfg, new_c, names):
     return dataclasses.replace(cfg, control=c)
 
 
+def _xrun_causes(rep: dict) -> str:
+    """`` (work 0, not running 3, late wake 1)``: the logged xruns by cause, or nothing."""
+    causes = rep.get("xrun_causes") or {}
+    if not rep["xruns"] or not any(causes.values()):
+        return ""
+    return " (" + ", ".join(f"{c} {n}" for c, n in causes.items()) + ")"
+
+
 def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:
     """Say so when the signal's band holds a Dirichlet eigenfrequency of this geometry."""
     from ..acoustics import sphere_eigenfrequencies
@@ -605,8 +613,10 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             + "; interior: "
             + ", ".join(f"{nm} {a:.1f} dB" for nm, a in zip(names, rep["attenuation_interior_db"],
                                                              strict=True))
-            + f"; xruns {rep['xruns']}; callback median {rep['callback_ms']['median']:.3f} ms, "
-            f"p99.9 {rep['callback_ms']['p999']:.3f} ms of {rep['block_period_ms']:.2f} ms"
+            + f"; xruns {rep['xruns']}" + _xrun_causes(rep)
+            + f"; callback median {rep['callback_ms']['median']:.3f} ms, "
+            f"p99.9 {rep['callback_ms']['p999']:.3f} ms (CPU "
+            f"{rep['callback_ms']['cpu']['p999']:.3f}) of {rep['block_period_ms']:.2f} ms"
             + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
     if rep["outcome"] in ("tripped", "diverged"):
         raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}; control stopped after "

@@ -11,7 +11,7 @@ The callback (:meth:`Engine.callback`) is the real-time path. Its contract:
 - it takes no lock, logs nothing, touches no file, and talks to the main
   thread only through preallocated counters and ring buffers (one writer
   per element: the callback writes ``counters``, ``rec``, ``blockstat`` and
-  ``timing``; the main thread writes the adapt flag and the gain target);
+  the timing rings; the main thread writes the adapt flag and the gain target);
 - it does not raise: a bad block (wrong size) is silenced and counted.
 
 Honest limits: a Python callback holds the GIL while it runs, and Python
@@ -162,8 +162,10 @@ class Engine:
         self.blockstat = np.zeros((self.n_slots, 2))
         n_t = 1 << max(4, int(np.ceil(np.log2(max(16.0, timing_seconds * plan.fs / B)))))
         self.timing = np.zeros(n_t)          # seconds per callback, block k in slot k % n_t
+        self.cpu_timing = np.zeros(n_t)      # the audio thread's CPU seconds in it, likewise
         self._tmask = n_t - 1
-        self.tmax = np.zeros(1)              # all-time longest callback, s
+        self.tmax = np.zeros(2)              # all-time longest callback, s: wall, CPU
+        self._times = (self.timing, self.cpu_timing, self.tmax)
         # the blocks whose callback was told of an xrun (the first XRUN_LOG of them)
         self.xrun_at = np.full(XRUN_LOG, -1, np.int64)
         self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
@@ -192,6 +194,7 @@ class Engine:
         self._fn = float(primary.freq_norm)
         self._lvl = float(primary.level)
         self._clock = time.perf_counter
+        self._cpu_clock = time.thread_time
         self.first_status = None
         # a serial FxlmsController runs inside the engine's one jitted call; others
         # (parallel, or a stand-in) through their process() between two kernel calls
@@ -292,12 +295,14 @@ class Engine:
         self.rec[:] = 0.0
         self.y[:] = 0.0
         self.timing[:] = 0.0
+        self.cpu_timing[:] = 0.0
         self.tmax[:] = 0.0
         self.xrun_at[:] = -1
 
     def callback(self, indata, outdata, frames, time_info, status) -> None:
         """One block: the real-time path (see the module docstring for its contract)."""
         t0 = self._clock()
+        u0 = self._cpu_clock()
         c = self.counters
         if status:
             if c[C_XRUN] == 0:
@@ -331,54 +336,77 @@ class Engine:
                              self.detp[P_TRIP_STEP])
             detect_block(c, frames, bad, clipped, self.x, self.det, self.detp, self.emic,
                          self.offmic, self.ysrc, self._esq, self._ysq, self.e)
+        du = self._cpu_clock() - u0
         dt = self._clock() - t0
-        self.timing[(c[C_BLOCKS] - 1) & self._tmask] = dt
+        slot = (c[C_BLOCKS] - 1) & self._tmask
+        self.timing[slot] = dt
+        self.cpu_timing[slot] = du
         if dt > self.tmax[0]:
             self.tmax[0] = dt
+        if du > self.tmax[1]:
+            self.tmax[1] = du
 
     def jit_block(self):
         """The callback as one jitted call, for a card that runs its blocks in a jitted loop
         of its own (the unpaced loopback card, ``audio.loopback.run_blocks``): ``(args,
-        timing, tmax)``, ``args`` those of :func:`~bpc_rt.kernels.engine_io.control_block`
-        after ``indata, outdata``, and the timing ring and all-time maximum the loop
-        writes each block's time into (as :meth:`callback` does); None where the callback
+        times)``, ``args`` those of :func:`~bpc_rt.kernels.engine_io.control_block`
+        after ``indata, outdata``, and ``times`` the wall and CPU timing rings and their
+        all-time maxima, which the loop writes each block's times into (as
+        :meth:`callback` does); None where the callback
         is not that one call (a parallel or fd-block controller, or a subclass's own
         callback). Taken afresh before each run of blocks: the output limit is in it."""
         if (self._kargs is None or self._cblock is not control_block
                 or type(self).callback is not Engine.callback):
             return None
-        return self._cargs, self.timing, self.tmax
+        return self._cargs, self._times
 
     # --- main-thread controls -------------------------------------------------
     def blocks_done(self) -> int:
         return int(self.counters[C_BLOCKS])
 
     def timing_ms(self) -> dict:
-        """Callback time over the timing ring (median, p99, p99.9) and all time (max), ms."""
+        """Callback time over the timing ring (median, p99, p99.9) and all time (max), ms;
+        under ``"cpu"`` the same of the audio thread's CPU time in the callback. Wall time
+        minus CPU time is the time the thread did not run inside its callback: preempted,
+        or its (virtual) CPU stolen by the host. The CPU time is the controller's own
+        work; the wall time is what the deadline sees."""
         n = min(self.blocks_done(), self.timing.shape[0])
-        v = self.timing[:n] if n < self.timing.shape[0] else self.timing
-        v = v[v > 0]
+        keep = self.timing[:n] > 0
+        v, u = self.timing[:n][keep], self.cpu_timing[:n][keep]
         if v.size == 0:
             return {"median": None, "p99": None, "p999": None, "max": None,
-                    "window_blocks": 0}
-        ms = 1e3 * v
-        return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
-                "p999": float(np.percentile(ms, 99.9)), "max": 1e3 * float(self.tmax[0]),
-                "window_blocks": int(v.size)}
+                    "window_blocks": 0,
+                    "cpu": {"median": None, "p99": None, "p999": None, "max": None}}
+
+        def figures(x, top):
+            ms = 1e3 * x
+            return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
+                    "p999": float(np.percentile(ms, 99.9)), "max": 1e3 * float(top)}
+
+        out = figures(v, self.tmax[0])
+        out["window_blocks"] = int(v.size)
+        out["cpu"] = figures(u, self.tmax[1])
+        return out
 
     def xrun_log(self) -> list[dict]:
         """The first ``XRUN_LOG`` xruns: for each, the block whose callback was told of it
-        (PortAudio reports a missed cycle at the next callback), and the callback times of
-        that block and of the one before it, ms (None once the timing ring has moved on).
+        (PortAudio reports a missed cycle at the next callback), the wall and CPU times of
+        that block's callback and of the one before it, ms (None once the timing ring has
+        moved on), and its ``cause``, read from those four times against half the block
+        period (the callback's budget):
 
-        Whether the controller caused an xrun shows here: a callback before it that ran
-        for most of a period, against one that took its usual time (the audio thread
-        was woken late, or the server missed its cycle)."""
+        - ``"work"``: a callback's CPU time reached the budget: the controller's own work;
+        - ``"not running"``: a callback's wall time reached it but its CPU time did not:
+          its thread was descheduled inside it (preempted, or its CPU stolen by the host);
+        - ``"late wake"``: both callbacks were short: the thread was woken late, or the
+          server missed its cycle;
+        - None: the times are gone from the ring."""
         n_t = self.timing.shape[0]
         done = self.blocks_done()
+        budget_ms = 0.5e3 * self.plan.block / self.plan.fs
 
-        def ms(b):
-            return (1e3 * float(self.timing[b & self._tmask])
+        def ms(ring, b):
+            return (1e3 * float(ring[b & self._tmask])
                     if 0 <= b < done and done - b <= n_t else None)
 
         out = []
@@ -386,8 +414,16 @@ class Engine:
             if k < 0:
                 break
             k = int(k)
-            out.append({"block": k, "t_s": k * self.plan.block / self.plan.fs,
-                        "callback_ms_before": ms(k - 1), "callback_ms": ms(k)})
+            x = {"block": k, "t_s": k * self.plan.block / self.plan.fs,
+                 "callback_ms_before": ms(self.timing, k - 1),
+                 "callback_ms": ms(self.timing, k),
+                 "cpu_ms_before": ms(self.cpu_timing, k - 1),
+                 "cpu_ms": ms(self.cpu_timing, k)}
+            wall = [t for t in (x["callback_ms_before"], x["callback_ms"]) if t is not None]
+            cpu = [t for t in (x["cpu_ms_before"], x["cpu_ms"]) if t is not None]
+            x["cause"] = (None if not wall else "work" if max(cpu) >= budget_ms
+                          else "not running" if max(wall) >= budget_ms else "late wake")
+            out.append(x)
         return out
 
     def mute(self) -> None:

@@ -136,6 +136,7 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
                 "attenuation_mics_db": t_att[mic_sl],
                 "mean_attenuation_mics_db": float(np.mean(t_att[mic_sl])),
                 "attenuation_interior_db": t_att[int_sl]}
+    xlog = engine.xrun_log()
     rep = {
         "bpc_rt_version": __version__,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -168,7 +169,9 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
             "block": int(engine.counters[C_FIRST_XRUN]),
             "t_s": float(engine.counters[C_FIRST_XRUN] * B / fs),
             "flags": str(engine.first_status)},
-        "xrun_log": engine.xrun_log(),
+        "xrun_log": xlog,
+        "xrun_causes": {c: sum(x["cause"] == c for x in xlog)
+                        for c in ("work", "not running", "late wake")},
         "bad_frames": int(engine.counters[C_BADFRAMES]),
         "recorder_lost_blocks": int(lost),
         "nan_trips": int(engine.counters[C_NAN]),

@@ -83,7 +83,8 @@ def status_rows(st: dict, age: float, state_dir) -> list[tuple[str, str]]:
         ("xruns", str(st.get("xruns"))),
         ("callback", f"median {_f(cb.get('median'), '{:.3f}')} ms, p99.9 "
                      f"{_f(cb.get('p999'), '{:.3f}')} ms, max {_f(cb.get('max'), '{:.3f}')} ms"
-                     f" of {_f(st.get('block_period_ms'), '{:.2f}')} ms"),
+                     f" of {_f(st.get('block_period_ms'), '{:.2f}')} ms; its thread's CPU"
+                     f" p99.9 {_f((cb.get('cpu') or {}).get('p999'), '{:.3f}')} ms"),
         ("checkpoint", f"{st.get('checkpoint') or '-'} "
                        f"({_f(st.get('checkpoint_age_s'), '{:.0f}', ' s old')})"),
     ]
