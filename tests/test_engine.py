@@ -238,3 +238,26 @@ def test_fused_block_equals_controller_process():
     np.testing.assert_array_equal(outs[0][0], outs[1][0])
     np.testing.assert_array_equal(outs[0][1], outs[1][1])
     assert np.abs(outs[0][1]).max() > 0
+
+
+def test_ring_reader_returns_the_blocks_in_order_across_the_wrap():
+    from bpc_rt.modes.engine import RingReader
+    rng = np.random.default_rng(3)
+    S, C, B = 8, 5, 4
+    rec = np.zeros((S, C, B), np.float32)
+    done = [0]
+    r = RingReader(rec, lambda: done[0])
+    written = []
+    for n in (3, 6, 0, 7, 11):                  # 11 > 8 slots: 3 blocks lost
+        for _ in range(n):
+            blk = rng.standard_normal((C, B)).astype(np.float32)
+            rec[done[0] % S] = blk
+            written.append(blk)
+            done[0] += 1
+        first, got = r.read()
+        kept = written[first:]
+        assert got.dtype == np.float64 and got.shape == (C, len(kept) * B)
+        want = np.concatenate(kept, axis=1) if kept else np.zeros((C, 0))
+        assert np.array_equal(got, want)
+        assert first == done[0] - len(kept)
+    assert r.lost == 3

@@ -352,6 +352,21 @@ def load_staged(counters, wstage, w):
 
 
 @njit(cache=True, nogil=True)
+def ring_read(rec, first, n, out):
+    """The main thread's read of the ring: blocks ``first .. first + n - 1`` of ``rec``
+    (slot = block % n_slots) into ``out`` (C, n * B) float64, in time order. One pass
+    over the blocks; as numpy (a fancy index, a transpose copy, a float64 copy) it cost
+    110-130 us a read of 6 blocks of 34 x 32 inside a control run (30-45 us here): the
+    ring's lines are cold after the callback's kernel work, and each copy met them."""
+    n_slots, n_ch, nb = rec.shape
+    for i in range(n):
+        s = (first + i) % n_slots
+        for c in range(n_ch):
+            for b in range(nb):
+                out[c, i * nb + b] = rec[s, c, b]
+
+
+@njit(cache=True, nogil=True)
 def io_play_record(indata, outdata, table, counters, src_out, rec_in, rec):
     """Identification: play the next block of ``table`` (J, N) on the sources, record.
 

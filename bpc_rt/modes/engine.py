@@ -34,7 +34,7 @@ from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_HOLD
                                  N_DET, N_DETP, P_A_LONG, P_A_SHORT, P_CEILING, P_CLIP_BLOCKS,
                                  P_FAST, P_MIC, P_OFF_RATIO, P_SLOW, P_SLOW_BLOCKS,
                                  P_TRIP_STEP, control_block, control_block_fd, detect_block,
-                                 io_in, io_out, load_staged, shape_errors)
+                                 io_in, io_out, load_staged, ring_read, shape_errors)
 from ..signals import PrimarySignal
 from .plan import Plan
 
@@ -113,10 +113,11 @@ class RingReader:
             self.lost += done - self.next - n_slots
             self.next = done - n_slots
         first = self.next
-        idx = np.arange(first, done) % n_slots
         self.next = done
         C, B = self.rec.shape[1:]
-        return first, self.rec[idx].transpose(1, 0, 2).reshape(C, -1).astype(np.float64)
+        out = np.empty((C, (done - first) * B))
+        ring_read(self.rec, first, done - first, out)
+        return first, out
 
 
 class Engine:
