@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Issue 14's JACK check: `bpc-rt control` on a real JACK dummy server at 48 kHz.
 
-    python tools/jack_48k.py [--seconds 60] [--fs 48000] [--block 256]
+    python tools/jack_48k.py [--seconds 60] [--config FILE] [--fs 48000] [--block 256]
         [--path-taps 256] [--filter-taps 256] [--variant fd-block]
         [--signal tone|noise] [--no-normalized] [--dtype float32|float64]
         [--controller-only]
@@ -20,8 +20,11 @@ floor that the server, the plant and the machine's load set without any
 controller.
 
 The set-up is ``configs/jack-loopback.yaml`` (30 x 30, the paper's two
-groups) with fs, block, I, L and the variant from the options; the plant's
-responses get ``acoustics.ir_taps`` for the flight plus the converters.
+groups), or ``--config FILE`` (any device config for JACK's ``system`` ports:
+its geometry, groups and channel map; the server gets as many ports as the
+map uses), with fs, block, I, L and the variant from the options; the plant's
+responses get ``acoustics.ir_taps`` for the flight plus the converters (the
+longest source-to-mic distance of the built geometry).
 
 The loop through PortAudio and JACK with an explicit block size is 2 blocks
 (tools/jack_plant.py), plus the converters and the flight: at 48 kHz and
@@ -78,12 +81,17 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bpc_rt.audio.jackd import JackServer, unique_server_name  # noqa: E402
+from bpc_rt.config.load import validate_data  # noqa: E402
+from bpc_rt.errors import ConfigError  # noqa: E402
+from bpc_rt.geometry import build_geometry  # noqa: E402
+from bpc_rt.modes.plan import make_plan  # noqa: E402
 from hoststeal import StealMeter, steal_text  # noqa: E402  (tools/, this script's folder)
 
 PLANT = ROOT / "tools" / "jack_plant.py"
@@ -96,12 +104,17 @@ def _pow2(n):
 
 def make_config(args) -> tuple[dict, int]:
     """The run's config (as data) and the latest main-peak delay of its loop, samples."""
-    data = yaml.safe_load(BASE.read_text())
+    data = yaml.safe_load(Path(args.config).read_text())
     fs, B = args.fs, args.block
-    g = data["geometry"]
-    c = data["acoustics"]["speed_of_sound"]
-    flight = (g["sphere_radius"] + g["source_radius"]) / c * fs
-    conv = data["loopback"]["converter_delay"]
+    cfg = validate_data(data)
+    if cfg.audio.backend != "device" or str(cfg.audio.host_api).upper() != "JACK":
+        raise ValueError(f"the set-up must stream through JACK (audio.backend: device, "
+                         f"audio.host_api: JACK; it has {cfg.audio.backend!r}, "
+                         f"{cfg.audio.host_api!r})")
+    geo = build_geometry(cfg.geometry)
+    far = np.linalg.norm(geo.sources[:, None, :] - geo.mics[None, :, :], axis=-1).max()
+    flight = far / cfg.acoustics.speed_of_sound * fs
+    conv = cfg.loopback.converter_delay
     peak = math.ceil(2 * B + conv + flight)             # 2 blocks: PortAudio + JACK
     ir = _pow2(conv + flight + 32)
     data["fs"] = fs
@@ -131,6 +144,10 @@ def make_config(args) -> tuple[dict, int]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="control run, s")
+    ap.add_argument("--config", default=str(BASE),
+                    help="the set-up: a device config on JACK's system ports (default "
+                         "configs/jack-loopback.yaml); fs, block, I, L, the signal and "
+                         "the variant come from the options")
     ap.add_argument("--fs", type=int, default=48000)
     ap.add_argument("--block", type=int, default=256, help="frames per callback = JACK period")
     ap.add_argument("--path-taps", type=int, default=256, help="I")
@@ -153,7 +170,14 @@ def main(argv=None) -> int:
         return 1
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="jack48k-"))
     out.mkdir(parents=True, exist_ok=True)
-    data, peak = make_config(args)
+    try:
+        data, peak = make_config(args)
+        cfg_run = validate_data(data)
+    except (OSError, ValueError, ConfigError) as exc:
+        print(f"--config {args.config}: {exc}", file=sys.stderr)
+        return 2
+    plan = make_plan(cfg_run, build_geometry(cfg_run.geometry))
+    n_groups = len(plan.groups)
     cut = peak + 8 > args.path_taps
     alone = args.controller_only or cut
     i_id = _pow2(peak + 8) if cut else args.path_taps
@@ -162,7 +186,8 @@ def main(argv=None) -> int:
     cfg_id, cfg = out / "identify.yaml", out / "control.yaml"
     cfg_id.write_text(yaml.safe_dump(ident_data, sort_keys=False))
     print(f"set-up: fs {args.fs} Hz, block {args.block} ({1e3 * args.block / args.fs:.3f} ms), "
-          f"30 x 30 in two groups, I = {args.path_taps}, L = {args.filter_taps}, "
+          f"{plan.n_mics} x {plan.n_sources} in {n_groups} group(s), "
+          f"I = {args.path_taps}, L = {args.filter_taps}, "
           f"{args.variant}{'' if not args.no_normalized else ' (not normalised)'} "
           f"{args.dtype}, "
           f"{args.signal}; files in {out}", flush=True)
@@ -180,7 +205,7 @@ def main(argv=None) -> int:
     steal = StealMeter()
     plant = None
     with JackServer(unique_server_name("bpc48k"), fs=args.fs, period=args.block,
-                    n_capture=34, n_playback=31) as srv:
+                    n_capture=plan.n_in, n_playback=plan.n_out) as srv:
         env = dict(srv.env(), PYTHONUNBUFFERED="1")
         plant_log = open(out / "plant.log", "w")
         plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name,
