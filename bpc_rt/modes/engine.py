@@ -353,9 +353,9 @@ class Engine:
         times)``, ``args`` those of :func:`~bpc_rt.kernels.engine_io.control_block`
         after ``indata, outdata``, and ``times`` the wall and CPU timing rings and their
         all-time maxima, which the loop writes each block's times into (as
-        :meth:`callback` does); None where the callback
-        is not that one call (a parallel or fd-block controller, or a subclass's own
-        callback). Taken afresh before each run of blocks: the output limit is in it."""
+        :meth:`callback` does); None where the callback is not that one call (a
+        parallel or fd-block controller, or a subclass's own callback). Taken afresh
+        before each run of blocks: the output limit is in it."""
         if (self._kargs is None or self._cblock is not control_block
                 or type(self).callback is not Engine.callback):
             return None
@@ -399,8 +399,9 @@ class Engine:
         - ``"work"``: a callback's CPU time reached the budget: the controller's own work;
         - ``"not running"``: a callback's wall time reached it but its CPU time did not:
           its thread was descheduled inside it (preempted, or its CPU stolen by the host);
-        - ``"late wake"``: both callbacks were short: the thread was woken late, or the
-          server missed its cycle;
+        - ``"late wake"``: both callbacks were short: the thread was woken late, it waited
+          for the GIL before the callback's first line (a Python callback's clocks start
+          there), or the server missed its cycle;
         - None: the times are gone from the ring."""
         n_t = self.timing.shape[0]
         done = self.blocks_done()
