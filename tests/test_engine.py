@@ -128,6 +128,7 @@ def test_callback_cpu_time_tells_work_from_not_running():
     log = eng.xrun_log()
     assert [x["block"] for x in log] == [2, 5, 8]
     assert [x["cause"] for x in log] == ["late wake", "not running", "work"]
+    assert list(eng.xrun_causes) == [1, 1, 1]          # counted by the callback too
     slept, worked = log[1], log[2]
     assert slept["callback_ms_before"] >= 2e3 * half > 10 * slept["cpu_ms_before"]
     assert worked["cpu_ms_before"] >= 1.5e3 * half

@@ -76,6 +76,9 @@ def test_control_on_jack_dummy_server(tmp_path):
     # 4-7 ms late, and the Python plant alone (no controller) takes about one xrun a
     # minute. So a stray xrun is tolerated here; more than two in 30 s is a fault.
     assert rep["xruns"] <= 2, (rep["first_xrun"], jack_log, plant_tail)
+    # the callback gives every xrun it is told of a cause (whole blocks, always timed)
+    assert sum(rep["xrun_causes"].values()) == rep["xruns"]
+    assert [x["cause"] for x in rep["xrun_log"]].count("work") == rep["xrun_causes"]["work"]
     assert rep["recorder_lost_blocks"] == 0
     assert rep["callback_ms"]["p999"] < 0.25 * rep["block_period_ms"]
     assert rep["mean_attenuation_mics_db"] >= 20.0

@@ -358,9 +358,8 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> 
               f"{fmt(x['callback_ms_before'])} ms (CPU {fmt(x.get('cpu_ms_before'))}), its "
               f"own {fmt(x['callback_ms'])} ms (CPU {fmt(x.get('cpu_ms'))}): {x.get('cause')}")
     if fig["xruns"]:
-        logged = len(fig["xrun_log"])
-        print(f"xrun causes (the first {logged} of {fig['xruns']}): "
-              + ", ".join(f"{c} {n}" for c, n in fig["xrun_causes"].items()))
+        print(f"xrun causes (all {fig['xruns']}; the first {len(fig['xrun_log'])} listed "
+              f"above): " + ", ".join(f"{c} {n}" for c, n in fig["xrun_causes"].items()))
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
     print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
           f"load average {fig['load_avg'][0]:.2f}; {steal_text(fig['steal_share'])}")

@@ -456,7 +456,7 @@ def _replace_control(cfg, new_c, names):
 
 
 def _xrun_causes(rep: dict) -> str:
-    """`` (work 0, not running 3, late wake 1)``: the logged xruns by cause, or nothing."""
+    """`` (work 0, not running 3, late wake 1)``: the xruns by cause, or nothing."""
     causes = rep.get("xrun_causes") or {}
     if not rep["xruns"] or not any(causes.values()):
         return ""

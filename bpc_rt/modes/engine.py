@@ -38,11 +38,19 @@ from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_HOLD
 from ..signals import PrimarySignal
 from .plan import Plan
 
-__all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "RingReader",
-           "audio_thread_first"]
+__all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "RingReader", "XRUN_CAUSES",
+           "audio_thread_first", "xrun_cause"]
 
 C_FIRST_XRUN = 7  # block of the first status flag
 XRUN_LOG = 64     # the xruns whose blocks the engine keeps (Engine.xrun_log)
+XRUN_CAUSES = ("work", "not running", "late wake")   # Engine.xrun_log's causes, in order
+
+
+def xrun_cause(wall_s: float, cpu_s: float, budget_s: float) -> int:
+    """Index in ``XRUN_CAUSES`` of an xrun whose two callbacks around it took at most
+    ``wall_s`` of wall time and ``cpu_s`` of their thread's CPU time, against the
+    callback's budget (see :meth:`Engine.xrun_log`)."""
+    return 0 if cpu_s >= budget_s else 1 if wall_s >= budget_s else 2
 
 
 
@@ -169,6 +177,8 @@ class Engine:
         self._times = (self.timing, self.cpu_timing, self.tmax)
         # the blocks whose callback was told of an xrun (the first XRUN_LOG of them)
         self.xrun_at = np.full(XRUN_LOG, -1, np.int64)
+        self.xrun_causes = np.zeros(len(XRUN_CAUSES), np.int64)   # every xrun's, counted
+        self._budget = 0.5 * B / plan.fs     # the callback's budget: half the period, s
         self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
         self.limit = output_limit
         M, J = plan.n_mics, plan.n_sources
@@ -299,6 +309,7 @@ class Engine:
         self.cpu_timing[:] = 0.0
         self.tmax[:] = 0.0
         self.xrun_at[:] = -1
+        self.xrun_causes[:] = 0
 
     def callback(self, indata, outdata, frames, time_info, status) -> None:
         """One block: the real-time path (see the module docstring for its contract)."""
@@ -346,6 +357,12 @@ class Engine:
             self.tmax[0] = dt
         if du > self.tmax[1]:
             self.tmax[1] = du
+        if status:                  # its cause, from this callback and the one before
+            if c[C_BLOCKS] > 1:
+                prev = (slot - 1) & self._tmask
+                dt = max(dt, self.timing[prev])
+                du = max(du, self.cpu_timing[prev])
+            self.xrun_causes[xrun_cause(dt, du, self._budget)] += 1
 
     def jit_block(self):
         """The callback as one jitted call, for a card that runs its blocks in a jitted loop
@@ -402,10 +419,12 @@ class Engine:
         - ``"late wake"``: both callbacks were short: the thread was woken late, it waited
           for the GIL before the callback's first line (a Python callback's clocks start
           there), or the server missed its cycle;
-        - None: the times are gone from the ring."""
+        - None: the times are gone from the ring.
+
+        The callback counts every xrun's cause the same way, in ``xrun_causes``
+        (``XRUN_CAUSES`` order), beyond the first ``XRUN_LOG`` too."""
         n_t = self.timing.shape[0]
         done = self.blocks_done()
-        budget_ms = 0.5e3 * self.plan.block / self.plan.fs
 
         def ms(ring, b):
             return (1e3 * float(ring[b & self._tmask])
@@ -423,8 +442,9 @@ class Engine:
                  "cpu_ms": ms(self.cpu_timing, k)}
             wall = [t for t in (x["callback_ms_before"], x["callback_ms"]) if t is not None]
             cpu = [t for t in (x["cpu_ms_before"], x["cpu_ms"]) if t is not None]
-            x["cause"] = (None if not wall else "work" if max(cpu) >= budget_ms
-                          else "not running" if max(wall) >= budget_ms else "late wake")
+            x["cause"] = (None if not wall else
+                          XRUN_CAUSES[xrun_cause(1e-3 * max(wall), 1e-3 * max(cpu),
+                                                 self._budget)])
             out.append(x)
         return out
 

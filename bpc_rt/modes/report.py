@@ -16,7 +16,7 @@ import numpy as np
 from .. import __version__
 from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
-from .engine import C_BADFRAMES, C_FIRST_XRUN, C_XRUN
+from .engine import C_BADFRAMES, C_FIRST_XRUN, C_XRUN, XRUN_CAUSES
 
 __all__ = ["History", "build_report", "outcome", "reproduction_fields", "save_weights"]
 
@@ -136,7 +136,6 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
                 "attenuation_mics_db": t_att[mic_sl],
                 "mean_attenuation_mics_db": float(np.mean(t_att[mic_sl])),
                 "attenuation_interior_db": t_att[int_sl]}
-    xlog = engine.xrun_log()
     rep = {
         "bpc_rt_version": __version__,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -169,9 +168,8 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
             "block": int(engine.counters[C_FIRST_XRUN]),
             "t_s": float(engine.counters[C_FIRST_XRUN] * B / fs),
             "flags": str(engine.first_status)},
-        "xrun_log": xlog,
-        "xrun_causes": {c: sum(x["cause"] == c for x in xlog)
-                        for c in ("work", "not running", "late wake")},
+        "xrun_log": engine.xrun_log(),
+        "xrun_causes": dict(zip(XRUN_CAUSES, map(int, engine.xrun_causes), strict=True)),
         "bad_frames": int(engine.counters[C_BADFRAMES]),
         "recorder_lost_blocks": int(lost),
         "nan_trips": int(engine.counters[C_NAN]),
