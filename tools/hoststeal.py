@@ -48,7 +48,6 @@ class StealMeter:
         return d[self.STEAL] / total if total > 0 else None
 
 
-
 def steal_text(share: float | None) -> str:
     """A :meth:`StealMeter.share` in words, for the tools' output."""
     return ("host's stolen CPU time unknown" if share is None

@@ -102,8 +102,9 @@ def _pow2(n):
     return 1 << max(0, int(math.ceil(math.log2(max(1, n)))))
 
 
-def make_config(args) -> tuple[dict, int]:
-    """The run's config (as data) and the latest main-peak delay of its loop, samples."""
+def make_config(args):
+    """The run's config (as data), the latest main-peak delay of its loop (samples), and
+    its geometry (which the options do not change)."""
     data = yaml.safe_load(Path(args.config).read_text())
     fs, B = args.fs, args.block
     cfg = validate_data(data)
@@ -138,7 +139,7 @@ def make_config(args) -> tuple[dict, int]:
         ctl["step"] = args.step
     data["identify"] = {"excitation": "noise", "duration_s": args.identify_s,
                         "repetitions": 2, "silence_s": 1.0}
-    return data, peak
+    return data, peak, geo
 
 
 def main(argv=None) -> int:
@@ -171,13 +172,12 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="jack48k-"))
     out.mkdir(parents=True, exist_ok=True)
     try:
-        data, peak = make_config(args)
+        data, peak, geo = make_config(args)
         cfg_run = validate_data(data)
     except (OSError, ValueError, ConfigError) as exc:
         print(f"--config {args.config}: {exc}", file=sys.stderr)
         return 2
-    plan = make_plan(cfg_run, build_geometry(cfg_run.geometry))
-    n_groups = len(plan.groups)
+    plan = make_plan(cfg_run, geo)
     cut = peak + 8 > args.path_taps
     alone = args.controller_only or cut
     i_id = _pow2(peak + 8) if cut else args.path_taps
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     cfg_id, cfg = out / "identify.yaml", out / "control.yaml"
     cfg_id.write_text(yaml.safe_dump(ident_data, sort_keys=False))
     print(f"set-up: fs {args.fs} Hz, block {args.block} ({1e3 * args.block / args.fs:.3f} ms), "
-          f"{plan.n_mics} x {plan.n_sources} in {n_groups} group(s), "
+          f"{plan.n_mics} x {plan.n_sources} in {len(plan.groups)} group(s), "
           f"I = {args.path_taps}, L = {args.filter_taps}, "
           f"{args.variant}{'' if not args.no_normalized else ' (not normalised)'} "
           f"{args.dtype}, "
@@ -345,11 +345,8 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> 
               + (f", {tone:.1f} dB at the tone" if tone is not None else ""))
     if fig["plant"]:
         print(f"plant client: {fig['plant']}")
-    # each xrun's cause, from the wall and CPU times of the callbacks around it
-    # (Engine.xrun_log): the controller's work ran over half the period ("work"), its
-    # thread was descheduled inside a callback ("not running"), or both callbacks were
-    # short and the thread was woken late ("late wake": jackd's "client not finished,
-    # state = Triggered")
+    # each xrun's cause: see Engine.xrun_log ("late wake" is jackd's "client not
+    # finished, state = Triggered")
     def fmt(v):
         return "?" if v is None else f"{v:.3f}"
 

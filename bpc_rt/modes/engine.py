@@ -53,7 +53,6 @@ def xrun_cause(wall_s: float, cpu_s: float, budget_s: float) -> int:
     return 0 if cpu_s >= budget_s else 1 if wall_s >= budget_s else 2
 
 
-
 def _main_thread_fifo(priority: int = 1):
     """Put the calling thread in SCHED_FIFO at ``priority``; return how to undo it, or None."""
     if not hasattr(os, "sched_setscheduler"):
