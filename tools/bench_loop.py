@@ -12,8 +12,9 @@ two groups); and ``full-serial`` (``full`` with ``loopback.plant_thread:
 off``: one thread, as aspsim) and ``full-f64-serial`` (that with the plant in
 float64 too: the card as it was before both). The controller is float64 in
 all. The scenarios run interleaved, round by round
-(the host's speed drifts), and aspsim's run sits amid them. For each run, in
-one process:
+(the host's speed drifts), and aspsim's run (with ``--aspsim-examples``) is one
+more scenario of every round, so that each round gives a ratio of two runs
+side by side. For each run, in one process:
 ``loop_s_per_s`` the wall time of ``run_control`` on the unpaced loopback
 card per simulated second (the loop only: warm-up and the report excluded,
 from the report's ``wall_s`` over its ``stream_s``, the stream time played in
@@ -41,7 +42,11 @@ L = 90, one reference (the primary command, electrically), per-sample output
 and update (block_size = update_block_size = 1, normalization "sample"); the
 figure is the wall time of ``run_simulation``'s loop per simulated second
 (its ``_prepare_simulation``, with aspcore's numba compiles, run and timed
-apart, as our warm-up is), and ``aspsim/loop`` the speed ratio. Without
+apart, as our warm-up is), and ``aspsim/loop`` the speed ratio: of the medians,
+and each round's (its aspsim run over its ``full`` run). Also printed, the
+ratio of aspsim to the ``full`` controller alone (``kernel s/s``): the most the
+loop could show on this host in this run, were the card and the Python per
+block free. Without
 it, the ratio printed is to the issue 14 text's quoted 2.07 s/s for aspsim's
 FxLMS on this set-up (a figure of an earlier session, labelled as such).
 """
@@ -210,12 +215,12 @@ def main(argv=None) -> int:
     steal = StealMeter()
     res = {}
     runs = {name: [] for name in SCENARIOS}
-    asp = None
-    for r in range(a.runs):                 # interleaved: the host's speed drifts
+    asps = []
+    for _ in range(a.runs):                 # interleaved: the host's speed drifts
         for name in SCENARIOS:
             runs[name].append(run_one(name, a.seconds))
-        if a.aspsim_examples is not None and r == (a.runs - 1) // 2:
-            asp = run_aspsim(a.aspsim_examples, a.aspsim_seconds)   # amid our runs
+            if name == "full" and a.aspsim_examples is not None:  # beside our full run
+                asps.append(run_aspsim(a.aspsim_examples, a.aspsim_seconds))
     print(f"{'scenario':13s} {'loop s/s':>9s} {'card s/s':>9s} {'kernel s/s':>10s} "
           f"{'(median)':>9s} {'callback s/s':>12s} {'loop/kernel':>11s}   (median of {a.runs})")
     for name in SCENARIOS:
@@ -229,10 +234,18 @@ def main(argv=None) -> int:
           + ", ".join(f"{name} {[r['plant_takeovers'] for r in runs[name]]}"
                       for name in SCENARIOS if "serial" not in name))
     loop = res["full"]["median"]["loop_s_per_s"]
-    if asp is not None:
-        res["aspsim"] = {"s_per_s": asp, "aspsim/loop": asp / loop}
-        print(f"aspsim FxLMS (full, same run, amid ours): {asp:.3f} s/s; the full loop is "
-              f"{asp / loop:.1f}x faster (criterion: >= 80x)")
+    if asps:
+        asp = float(np.median(asps))
+        paired = [s / r["loop_s_per_s"] for s, r in zip(asps, runs["full"], strict=True)]
+        ceiling = asp / res["full"]["median"]["kernel_s_per_s"]
+        res["aspsim"] = {"s_per_s": asp, "runs": asps, "aspsim/loop": asp / loop,
+                         "per_round": paired, "aspsim/kernel": ceiling}
+        print(f"aspsim FxLMS (full, beside ours in every round): {asp:.3f} s/s "
+              f"(rounds: {', '.join(f'{v:.3f}' for v in asps)}); the full loop is "
+              f"{asp / loop:.1f}x faster (criterion: >= 80x); per round "
+              f"{', '.join(f'{v:.1f}x' for v in paired)}")
+        print(f"  the full controller alone would be {ceiling:.1f}x (the loop's ceiling: "
+              f"the card and the per-block Python free)")
         for name in SCENARIOS:
             if name != "full" and name.startswith("full"):
                 lp = res[name]["median"]["loop_s_per_s"]
