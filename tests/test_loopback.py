@@ -172,6 +172,32 @@ def test_plant_thread_gives_the_same_bits(block, lat, paced):
     assert not any(t.name == "bpc-loopback-plant" for t in threading.enumerate())
 
 
+_WARM_CHECK = """
+import numpy as np
+from bpc_rt.audio import loopback as lb
+from bpc_rt.audio.plant import PlantModel
+fns = (lb._serve, lb._post, lb._finish, lb._ctrl_get, lb._ctrl_set)
+h = np.random.default_rng(0).standard_normal((3, 2, 40))
+plant = PlantModel(h=h, noise_rms=np.zeros(3), speed_of_sound=340.0)
+for dtype, thread in (("float32", True), ("float64", False)):
+    card = lb.LoopbackBackend(plant, fs=2000.0, block=16, dtype=dtype, plant_thread=thread)
+    card.prepare(lambda *a: None)
+    print(dtype, [len(f.signatures) for f in fns])
+"""
+
+
+def test_prepare_loads_the_plant_workers_functions():
+    """``prepare`` loads the plant worker's jitted functions before the stream (in a fresh
+    process: each is a dispatcher loaded at its first call, which would otherwise be the
+    worker's first block, inside the stream); a card without a worker loads none."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", _WARM_CHECK], capture_output=True, text=True,
+                         timeout=300, check=True).stdout.split("\n")
+    assert out[0] == "float32 [1, 1, 1, 1, 1]"
+    assert out[1] == "float64 [1, 1, 1, 1, 1]"          # no float64 worker: nothing more
+
+
 @pytest.mark.parametrize("block", [16, 48])
 def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block):
     """A worker that has not taken a block when the card's thread has run its head

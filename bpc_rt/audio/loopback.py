@@ -268,6 +268,27 @@ run_blocks = _make_block_loop()
 _NO_CTRL = np.zeros(0, np.int64)
 
 
+def _warm_worker(dtype) -> None:
+    """Load (or compile) the plant worker's jitted functions, on scratch arrays of the
+    card's types: each is a dispatcher of its own, loaded from numba's cache at its first
+    call, and that first call was in the stream: the worker's ``serve`` took 14 ms (and the
+    GIL) after its thread started, while the card's thread took the blocks over, so the
+    first run of a process ran the plant serially for its first 50-odd blocks."""
+    fir = MimoFir(np.ones((1, 1, 2)), 1, dtype=dtype)
+    args = fir.args
+    ctrl = np.zeros(16, np.int64)                   # R_DONE = 0: block 0's part is done
+    fifo = np.zeros((1, 1, 1), fir.dtype)
+    field = np.zeros((1, 1), fir.dtype)
+    outdata = np.zeros((1, 1), np.float32)
+    indata = np.zeros((1, 1), np.float32)
+    noise = np.zeros((0, 1, 1), np.float32)
+    _post(ctrl, 0, fifo, -1, outdata, 0, args)
+    _finish(ctrl, 0, 0, field, indata, noise, 0, args)
+    _ctrl_set(ctrl, R_STOP, 1)
+    _ctrl_get(ctrl, R_STOP)
+    _serve(ctrl, 0, args)                           # returns at once: stopped
+
+
 class _PlantWorker:
     """A thread that runs the card's plant while the engine's callback runs, as a real
     card's acoustics run beside the CPU. A block is split between the card's thread and
@@ -405,7 +426,10 @@ class LoopbackBackend:
     def prepare(self, callback) -> None:
         """Compile (or load from numba's cache) the jitted block loop for ``callback``'s
         engine before the stream starts, so that its first run of blocks does not: a run of
-        no blocks, which touches nothing."""
+        no blocks, which touches nothing; and the plant worker's functions
+        (:func:`_warm_worker`)."""
+        if self.plant_thread:
+            _warm_worker(self.dtype)
         get = self._jit_block(callback)
         if get is not None:
             eng_args, times = get()
