@@ -7,29 +7,54 @@ import time
 
 
 class Progress:
+    """A bar of ``done`` out of ``total``; with ``eta``, the time left.
+
+    The time left comes from the rate since the first update, not since the bar
+    was made: what ran before the first unit of work (a stream opening, kernels
+    loading from numba's cache) is not a rate of that work. Timed from the bar's
+    making, the first line of a 10 s solve said "~45 s left" and the measurement's
+    "~46 s" with 4 s to go. The first update has no rate yet, so it gives no time.
+    ``clock``: seconds (``time.monotonic``; tests give their own).
+    """
+
     def __init__(self, label: str, total: float, unit: str = "", stream=None, enabled=True,
-                 *, eta: bool = False):
+                 *, eta: bool = False, clock=time.monotonic):
         self.label, self.total, self.unit = label, float(max(total, 1e-12)), unit
         self.eta = eta
         self.stream = stream or sys.stderr
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.enabled = enabled
         self._last_tenth = -1
-        self._t0 = time.monotonic()
+        self._clock = clock
+        self._t0 = clock()
+        self._first = None          # (time, fraction) of the first update
+
+    def left_s(self, frac: float, now: float) -> float | None:
+        """Seconds left at ``frac`` done, from the rate since the first update; None
+        before there is one (the first update, or no progress since it)."""
+        if self._first is None:
+            self._first = (now, frac)
+            return None
+        t1, f1 = self._first
+        if frac <= f1:
+            return None
+        return (now - t1) * (1.0 - frac) / (frac - f1)
 
     def update(self, done: float) -> None:
         if not self.enabled:
             return
         frac = min(1.0, done / self.total)
+        now = self._clock()
         left = ""
-        if self.eta and frac > 0:
-            el = time.monotonic() - self._t0
-            left = f", ~{el * (1.0 - frac) / frac:.0f} s left"
+        if self.eta:
+            s = self.left_s(frac, now)
+            if s is not None:
+                left = f", ~{s:.0f} s left"
         if self.tty:
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
             self.stream.write(f"\r{self.label} [{bar}] {100 * frac:5.1f}%  "
                               f"{done:.1f}/{self.total:.1f}{self.unit}  "
-                              f"{time.monotonic() - self._t0:.1f} s{left}   ")
+                              f"{now - self._t0:.1f} s{left}   ")
             self.stream.flush()
         else:
             tenth = int(10 * frac)

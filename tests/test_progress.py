@@ -26,13 +26,22 @@ def test_slow_notice_speaks_only_when_slow():
 
 
 def test_progress_says_the_time_left():
+    """The time left comes from the rate since the first update: 10 s of set-up before
+    it (a stream opening) are not the work's rate. From the bar's making, the second
+    line would say 11 * 0.88 / 0.12 = 81 s; the work's rate says 8.8 s."""
     s = io.StringIO()
-    bar = Progress("solving", 1.0, stream=s, eta=True)
-    time.sleep(0.1)
-    bar.update(0.5)
-    line = s.getvalue().strip()
-    assert line.startswith("solving: 50%, ~") and line.endswith(" s left")
-    assert float(line.split("~")[1].split()[0]) >= 0
+    now = [100.0]
+    bar = Progress("solving", 1.0, stream=s, eta=True, clock=lambda: now[0])
+    now[0] = 110.0
+    bar.update(0.02)            # the first update: no rate yet, no time
+    now[0] = 111.0
+    bar.update(0.12)            # 10 % in 1 s
+    now[0] = 111.5
+    bar.update(0.15)            # the same tenth: no line
+    lines = s.getvalue().splitlines()
+    assert lines == ["solving: 2%", "solving: 12%, ~9 s left"]
+    assert bar.left_s(0.12, 111.0) == pytest.approx(8.8)
+    assert bar.left_s(0.02, 120.0) is None          # no progress since the first: no rate
 
 
 def test_steal_meter_is_the_stolen_share_of_all_cpu_time(tmp_path, monkeypatch):
