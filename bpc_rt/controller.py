@@ -212,7 +212,10 @@ def _layout(n_mics, n_src, n_refs, n_path, n_taps, groups, tasks, dtype, max_blo
     lanes = 64 // it
     ip = _ceil(n_path, 8)
     lp = _ceil(n_taps, 2 * lanes)
-    h0 = lp - 1 + _ceil(max(ip - lp, 0), lanes)
+    # the block's first sample at h0: the windows' Lp - 1 and Ip - 1 older samples before it,
+    # and U more, which the sample variant's weight row, shifted by up to U - 1 into its
+    # guard taps, reads against zero weights (fxlms._update_sample)
+    h0 = lanes + lp - 1 + _ceil(max(ip - lp, 0), lanes)
     cols, c = [], 0
     for g, _, ns in tasks:
         cols.append(c)

@@ -296,9 +296,10 @@ def test_more_pairs_than_one_product_tile(dtype):
 
 @pytest.mark.parametrize("parallel", [False, True])
 def test_history_ring_wraps_and_moves_exactly(parallel):
-    """The sample variant's history ring over many blocks: it wraps (blocks of a multiple
-    of the lanes) and moves entry by entry (after odd blocks); 20 mics in one group (a
-    16-row and an 8-row pass), 3 in another (one 8-row pass), K = 2."""
+    """The sample variant's history ring over many blocks: it wraps and moves back by
+    whole chunks, with its origin on a chunk or off it (after odd blocks), the same bits
+    whatever the blocks; 20 mics in one group (a 16-row and an 8-row pass), 3 in another
+    (one 8-row pass), K = 2."""
     rng = np.random.default_rng(13)
     M, J, K, n_path, L = 23, 4, 2, 9, 21
     blocks = [16] * 12 + [5, 16, 16, 3] + [8] * 9 + [1, 16, 16, 16, 16, 16, 2]
@@ -321,6 +322,14 @@ def test_history_ring_wraps_and_moves_exactly(parallel):
                         max_block=64)
     np.testing.assert_array_equal(run(b, x[:, :n16], e[:, :n16], [32, 16, 64, 16] * 2 +
                                       [16] * ((n16 - 256) // 16)), a)
+    # and the odd blocks' run, whose ring stood off its chunks: the same bits too
+    np.testing.assert_array_equal(y[:, :n16], a)
+    # the ring's origin goes on past a block of 5 (not back to the row's start, entry by
+    # entry, after every block that is not a multiple of the lanes)
+    from bpc_rt.kernels.fxlms import I_ORG
+    c.reset()
+    run(c, x[:, :10], e[:, :10], [5, 5])
+    assert c._ipar[I_ORG] == 10
 
 
 def test_gradient_tile_fits_the_target_registers():

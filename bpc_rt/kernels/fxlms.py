@@ -50,8 +50,10 @@ Internal layouts (set up by :class:`bpc_rt.controller.FxlmsController`)
 rounded up to 8, ``Lp`` is ``L`` rounded up to ``2U``.
 
 * ``xh`` (K, HX): reference history; ``xh[k, H0 + b]`` is block sample ``b``,
-  ``xh[k, H0 - d]`` is ``d`` samples before the block; ``H0 >= max(Ip, Lp) - 1``
-  with ``H0 - Lp + 1`` a multiple of ``U``.
+  ``xh[k, H0 - d]`` is ``d`` samples before the block; ``H0 >= max(Ip, Lp) - 1 +
+  U`` with ``H0 - Lp + 1`` a multiple of ``U`` (the ``U`` extra: the sample
+  variant's weight row, shifted into its guard taps, reads up to ``U - 1``
+  samples before its window, against zero weights).
 * Work is split in *tasks*, each a contiguous range of one group's sources;
   task ``t`` owns the pairs ``c0 + jl * nm + ml`` (mic ``ml``, source ``jl``
   of the task), ``nc`` columns once rounded up to ``U``.
@@ -549,16 +551,18 @@ def _ring_begin(nb, w, rh, ipar):
     """Start a block on the sample variant's history ring (the calling thread, before
     any task runs).
 
-    The block's sample ``b`` goes to entry ``org + Lp - 1 + b``, ``org`` a
-    multiple of ``U`` (so that a window's chunks sit as they would with no
-    ring, and the results do not depend on where the ring stands); a window
-    reads up to entry ``org + nb + Lp + U - 1``. When that would pass the
-    row's end ``TR``, or the last block left ``org`` off a multiple of ``U``,
-    the kept ``Lp - 1`` entries go back to the row's start (``ipar[I_MOVE]`` =
-    where they are: every task moves its own rows, :func:`_ring_move`) and
-    ``org`` is 0. With ``TR >= Lp + R Bmax + 2U`` and blocks of a multiple of
-    ``U`` that happens once in about ``R`` blocks; each move is the per-block
-    shift it replaces.
+    The block's sample ``b`` goes to entry ``org + Lp - 1 + b``; ``org`` is any
+    entry (it moves on by each block): the windows' chunks and the weight row's
+    shift follow ``org + b`` (:func:`_update_sample`), and the results do not
+    depend on where the ring stands. A window reads up to entry ``org + nb + Lp
+    + U - 1``; when that would pass the row's end ``TR``, the kept ``Lp - 1``
+    entries go back to the row's first chunk (``ipar[I_MOVE]`` = where they
+    are: every task moves its own rows, :func:`_ring_move`), ``org`` keeping its
+    place in its chunk (``org mod U``), so that the move is of whole chunks. With
+    ``TR >= Lp + R Bmax + 2U`` that happens once in about ``R`` blocks, of any
+    size; each move is the per-block shift it replaces. (Until 2026-12 ``org``
+    went back to 0 after every block that was not a multiple of ``U``, entry by
+    entry: at blocks of 36, f64, 30 x 30, that move cost 28 % of the kernel.)
     """
     ipar[I_MOVE] = -1
     if ipar[I_BLOCK] != 0:
@@ -566,9 +570,9 @@ def _ring_begin(nb, w, rh, ipar):
     lanes = 64 // w.itemsize
     lp = w.shape[2] - 2 * lanes
     org = ipar[I_ORG]
-    if (org & (lanes - 1)) != 0 or org + nb + lp + lanes > rh.shape[2]:
+    if org + nb + lp + lanes > rh.shape[2]:
         ipar[I_MOVE] = org
-        ipar[I_ORG] = 0
+        ipar[I_ORG] = org & (lanes - 1)
 
 
 @njit(**JIT)
@@ -581,30 +585,24 @@ def _ring_end(nb, ipar):
 
 @njit(**JIT)
 def _ring_move(t, lp, rh, tasks, ipar):
-    """Move the task's kept history entries to the start of their rows (see
-    :func:`_ring_begin`): whole chunks when they start on one, else entry by entry."""
+    """Move the task's kept history entries back to their rows' first chunk (see
+    :func:`_ring_begin`): from entry ``old`` to ``old mod U``, whole chunks."""
     old = ipar[I_MOVE]
-    if old <= 0:
+    if old < 0:
         return
     lanes = 64 // rh.itemsize
     lb = _lane_bits(rh.itemsize)
-    nm = tasks[t, T_NMIC]
-    mp = _padded_mics(nm)
+    mp = _padded_mics(tasks[t, T_NMIC])
     cs = mp * lanes
+    by = (old >> lb) * cs
+    if by == 0:
+        return
+    n_chunks = ((old & (lanes - 1)) + lp - 1 + lanes - 1) >> lb
     tr = rh.shape[2]
     rf = rh.reshape(rh.size)
     r0 = tasks[t, T_RC0]
     for q in range(tasks[t, T_NSRC] * rh.shape[1]):
-        ro = r0 + q * tr * mp
-        if (old & (lanes - 1)) == 0:
-            shift_left(rf, ro, ((lp - 1 + lanes - 1) >> lb) * cs, (old >> lb) * cs)
-        else:
-            for n in range(lp - 1):
-                a = _entry(ro, n, lb, cs)
-                m = old + n
-                f = _entry(ro, m, lb, cs)
-                for ml in range(nm):
-                    rf[a + ml * lanes] = rf[f + ml * lanes]
+        shift_left(rf, r0 + q * tr * mp, n_chunks * cs, by)
 
 
 @njit(**JIT)
@@ -678,14 +676,14 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
     mp U + ml U + n % U`` (``mp`` = the task's mics up to a multiple of 8,
     the extra rows kept at zero), so one chunk of ``U`` entries of all ``mp``
     mics is ``mp`` aligned vectors at constant offsets from one address.
-    Samples go in tiles of up to four (an aligned four of the ring position:
-    they share their chunk boundary ``b - b mod U``). For a tile,
-    :func:`gradient_tile` first forms each sample's sum over the mics,
-    ``sum_m c_m(b) r_m``, over the ``Lp + U`` entries from that boundary, each
-    history vector loaded once for the four samples; then, sample by sample, a
-    one-row :func:`pass_row` gives the output with the weights as on entry
-    and the update ``w = lambda_b w + sum``, the weight row shifted by ``b mod
-    U`` into its guard taps (read and written unaligned). The guard and
+    Samples go in tiles of up to four (an aligned four of the ring position
+    ``e = org + b``, any ``org``: they share their chunk boundary ``e - e mod
+    U``). For a tile, :func:`gradient_tile` first forms each sample's sum over
+    the mics, ``sum_m c_m(b) r_m``, over the ``Lp + U`` entries from that
+    boundary, each history vector loaded once for the four samples; then,
+    sample by sample, a one-row :func:`pass_row` gives the output with the
+    weights as on entry and the update ``w = lambda_b w + sum``, the weight row
+    shifted by ``e mod U`` into its guard taps (read and written unaligned). The guard and
     padding taps are zeroed again after each sample (they are zero whenever
     an output is computed). Each sum is one chain of fused multiply-adds over
     the mics in order whatever the tiling, so a block's split changes no bit.
@@ -730,13 +728,13 @@ def _update_sample(t, nb, y, xh, rh, w, cbuf, lamb, tasks, srcs, par, ipar):
             ro = r0 + (jl * kk + k) * tr * mp
             b = 0
             while b < nb:
-                # a tile: up to 4 samples of one aligned four (org is a multiple of U,
-                # so they share their chunk boundary), their sums over the mics first
-                be = min(nb, b + 4 - (b & 3))
+                # a tile: up to 4 samples of one aligned four of the ring's entries (so
+                # they share their chunk boundary), their sums over the mics first
+                be = min(nb, b + 4 - ((org + b) & 3))
                 p = ro + ((org + b) >> lb) * cs
                 gradient_tile(rf, p, cs, nch, cf, b * mp, mp, be - b, mp, cf, pq0)
                 for bb in range(b, be):
-                    sh = bb & (lanes - 1)
+                    sh = (org + bb) & (lanes - 1)
                     acc = pass_row(wf, base + lanes - sh, nch, xf, xo + bb - sh, cf,
                                    pq0 + (bb - b) * nch * lanes, lam[bb])
                     fill(wf, base, lanes + lp - ll, zero)
