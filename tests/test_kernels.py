@@ -294,12 +294,13 @@ def test_more_pairs_than_one_product_tile(dtype):
     assert rel(c.weights, wr) < tol
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
 @pytest.mark.parametrize("parallel", [False, True])
-def test_history_ring_wraps_and_moves_exactly(parallel):
+def test_history_ring_wraps_and_moves_exactly(parallel, dtype):
     """The sample variant's history ring over many blocks: it wraps and moves back by
     whole chunks, with its origin on a chunk or off it (after odd blocks), the same bits
     whatever the blocks; 20 mics in one group (a 16-row and an 8-row pass), 3 in another
-    (one 8-row pass), K = 2."""
+    (one 8-row pass), K = 2; in float64 (chunks of 8) and float32 (of 16)."""
     rng = np.random.default_rng(13)
     M, J, K, n_path, L = 23, 4, 2, 9, 21
     blocks = [16] * 12 + [5, 16, 16, 3] + [8] * 9 + [1, 16, 16, 16, 16, 16, 2]
@@ -308,18 +309,19 @@ def test_history_ring_wraps_and_moves_exactly(parallel):
     N = sum(blocks)
     x, e = rng.standard_normal((K, N)), rng.standard_normal((M, N)) * 0.2
     c = FxlmsController(g, n_taps=L, step=0.002, leakage=0.3, groups=groups, n_refs=K,
-                        parallel=parallel, n_threads=2, max_block=16)
+                        parallel=parallel, n_threads=2, max_block=16, dtype=dtype)
     y = run(c, x, e, blocks)
     yr, wr = fxlms_reference(g, x, e, L, 0.002, 0.3, groups)
-    assert rel(y, yr) < 1e-10
-    assert rel(c.weights, wr) < 1e-10
+    tol = 1e-10 if dtype == "float64" else 1e-4
+    assert rel(y, yr) < tol
+    assert rel(c.weights, wr) < tol
     # the same signal in blocks of 16 only: the same numbers to the last bit
     d = FxlmsController(g, n_taps=L, step=0.002, leakage=0.3, groups=groups, n_refs=K,
-                        parallel=parallel, n_threads=2, max_block=16)
+                        parallel=parallel, n_threads=2, max_block=16, dtype=dtype)
     n16 = N - N % 16
     a = run(d, x[:, :n16], e[:, :n16], [16] * (n16 // 16))
     b = FxlmsController(g, n_taps=L, step=0.002, leakage=0.3, groups=groups, n_refs=K,
-                        max_block=64)
+                        max_block=64, dtype=dtype)
     np.testing.assert_array_equal(run(b, x[:, :n16], e[:, :n16], [32, 16, 64, 16] * 2 +
                                       [16] * ((n16 - 256) // 16)), a)
     # and the odd blocks' run, whose ring stood off its chunks: the same bits too
