@@ -31,9 +31,8 @@ class Progress:
 
     def left_s(self, frac: float, now: float) -> float | None:
         """Seconds left at ``frac`` done, from the rate since the first update; None
-        before there is one (the first update, or no progress since it)."""
+        without a rate (no update yet, or no progress since the first)."""
         if self._first is None:
-            self._first = (now, frac)
             return None
         t1, f1 = self._first
         if frac <= f1:
@@ -45,6 +44,8 @@ class Progress:
             return
         frac = min(1.0, done / self.total)
         now = self._clock()
+        if self._first is None:
+            self._first = (now, frac)
         left = ""
         if self.eta:
             s = self.left_s(frac, now)
