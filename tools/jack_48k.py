@@ -91,6 +91,7 @@ from bpc_rt.audio.jackd import JackServer, unique_server_name  # noqa: E402
 from bpc_rt.config.load import validate_data  # noqa: E402
 from bpc_rt.errors import ConfigError  # noqa: E402
 from bpc_rt.geometry import build_geometry  # noqa: E402
+from bpc_rt.modes.engine import xrun_causes_text  # noqa: E402
 from bpc_rt.modes.plan import make_plan  # noqa: E402
 from hoststeal import StealMeter, steal_text  # noqa: E402  (tools/, this script's folder)
 
@@ -356,7 +357,7 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> 
               f"own {fmt(x['callback_ms'])} ms (CPU {fmt(x.get('cpu_ms'))}): {x.get('cause')}")
     if fig["xruns"]:
         print(f"xrun causes (all {fig['xruns']}; the first {len(fig['xrun_log'])} listed "
-              f"above): " + ", ".join(f"{c} {n}" for c, n in fig["xrun_causes"].items()))
+              f"above): " + xrun_causes_text(fig["xrun_causes"]))
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
     print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
           f"load average {fig['load_avg'][0]:.2f}; {steal_text(fig['steal_share'])}")

@@ -28,8 +28,7 @@ from ..signals import make_primary
 from ..service.state import array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
 from ..store import atomic_write_json
-from .engine import (C_XRUN, Engine, RingReader,
-                     audio_thread_first)
+from .engine import C_XRUN, Engine, RingReader, audio_thread_first, xrun_causes_text
 from .plan import Plan, make_plan
 from .report import History, build_report, outcome, reproduction_fields, save_weights
 from .safety import Safety
@@ -460,7 +459,7 @@ def _xrun_causes(rep: dict) -> str:
     causes = rep.get("xrun_causes") or {}
     if not rep["xruns"] or not any(causes.values()):
         return ""
-    return " (" + ", ".join(f"{c} {n}" for c, n in causes.items()) + ")"
+    return f" ({xrun_causes_text(causes)})"
 
 
 def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:

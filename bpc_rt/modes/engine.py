@@ -39,11 +39,16 @@ from ..signals import PrimarySignal
 from .plan import Plan
 
 __all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "RingReader", "XRUN_CAUSES",
-           "audio_thread_first", "xrun_cause"]
+           "audio_thread_first", "xrun_cause", "xrun_causes_text"]
 
 C_FIRST_XRUN = 7  # block of the first status flag
 XRUN_LOG = 64     # the xruns whose blocks the engine keeps (Engine.xrun_log)
 XRUN_CAUSES = ("work", "not running", "late wake")   # Engine.xrun_log's causes, in order
+
+
+def xrun_causes_text(causes: dict) -> str:
+    """``work 0, not running 3, late wake 1``: a report's ``xrun_causes`` in words."""
+    return ", ".join(f"{c} {n}" for c, n in causes.items())
 
 
 def xrun_cause(wall_s: float, cpu_s: float, budget_s: float) -> int:
