@@ -183,19 +183,26 @@ for dtype, thread in (("float32", True), ("float64", False)):
     card = lb.LoopbackBackend(plant, fs=2000.0, block=16, dtype=dtype, plant_thread=thread)
     card.prepare(lambda *a: None)
     print(dtype, [len(f.signatures) for f in fns])
+    card.start(lambda i, o, f, t, s: o.fill(0.1))   # a run loads nothing more
+    card.advance(40)
+    card.stop()
+    print(dtype, [len(f.signatures) for f in fns])
 """
 
 
 def test_prepare_loads_the_plant_workers_functions():
     """``prepare`` loads the plant worker's jitted functions before the stream (in a fresh
     process: each is a dispatcher loaded at its first call, which would otherwise be the
-    worker's first block, inside the stream); a card without a worker loads none."""
+    worker's first block, inside the stream), with the types a run then calls them with;
+    a card without a worker loads none."""
     import subprocess
     import sys
     out = subprocess.run([sys.executable, "-c", _WARM_CHECK], capture_output=True, text=True,
                          timeout=300, check=True).stdout.split("\n")
     assert out[0] == "float32 [1, 1, 1, 1, 1]"
-    assert out[1] == "float64 [1, 1, 1, 1, 1]"          # no float64 worker: nothing more
+    assert out[1] == "float32 [1, 1, 1, 1, 1]"          # the run used what prepare loaded
+    assert out[2] == "float64 [1, 1, 1, 1, 1]"          # no float64 worker: nothing more
+    assert out[3] == "float64 [1, 1, 1, 1, 1]"
 
 
 @pytest.mark.parametrize("block", [16, 48])

@@ -272,8 +272,8 @@ def _warm_worker(dtype) -> None:
     """Load (or compile) the plant worker's jitted functions, on scratch arrays of the
     card's types: each is a dispatcher of its own, loaded from numba's cache at its first
     call, and that first call was in the stream: the worker's ``serve`` took 14 ms (and the
-    GIL) after its thread started, while the card's thread took the blocks over, so the
-    first run of a process ran the plant serially for its first 50-odd blocks."""
+    GIL) after its thread started, while the card's thread took the blocks over (11-18
+    takeovers in bench_loop's first round, 0-5 in later ones; 2-3 with this warm-up)."""
     fir = MimoFir(np.ones((1, 1, 2)), 1, dtype=dtype)
     args = fir.args
     ctrl = np.zeros(16, np.int64)                   # R_DONE = 0: block 0's part is done

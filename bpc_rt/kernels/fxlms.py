@@ -562,7 +562,8 @@ def _ring_begin(nb, w, rh, ipar):
     ``TR >= Lp + R Bmax + 2U`` that happens once in about ``R`` blocks, of any
     size; each move is the per-block shift it replaces. (Until 2026-12 ``org``
     went back to 0 after every block that was not a multiple of ``U``, entry by
-    entry: at blocks of 36, f64, 30 x 30, that move cost 28 % of the kernel.)
+    entry: at blocks of 36, f64, 30 x 30, I = 70, L = 110, the kernel took 0.0216
+    s per simulated second with that move, 0.0169 without, as at blocks of 32 and 40.)
     """
     ipar[I_MOVE] = -1
     if ipar[I_BLOCK] != 0:
