@@ -49,10 +49,20 @@ def test_tonal_300hz_converges(tmp_path, capsys):
     assert 0 < rep["callback_ms"]["median"] <= rep["callback_ms"]["max"]
     cpu = rep["callback_ms"]["cpu"]         # the audio thread's CPU time in the callback
     assert 0 < cpu["median"] <= rep["callback_ms"]["median"] and cpu["max"] > 0
+    # the host's stolen share over the run, which the wall times hold and the CPU times do not
+    assert rep["host_steal_share"] is None or 0.0 <= rep["host_steal_share"] < 1.0
     w = np.load(tmp_path / "r.weights.npz")["weights"]
     assert w.shape == (30, 1, 10) and np.abs(w).max() > 0
     out = capsys.readouterr().out
     assert out.count("adapt") >= 15 and "t=  20.0 s" in out
+
+
+def test_summary_names_the_hosts_stolen_time_when_there_is_some():
+    from bpc_rt.hoststeal import STEAL_NOTED
+    from bpc_rt.modes.control import _steal_text
+    assert _steal_text(None) == "" and _steal_text(0.0) == ""
+    assert _steal_text(0.99 * STEAL_NOTED) == ""
+    assert _steal_text(0.075) == "; the host stole 7.5 % of the CPU time (wall times include it)"
 
 
 def test_broadband_and_dirichlet_dip():

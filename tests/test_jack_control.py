@@ -23,6 +23,7 @@ def test_control_on_jack_dummy_server(tmp_path):
     if shutil.which("jackd") is None:
         pytest.fail("jackd is missing: install jackd2 (tools/install-system-deps.sh)")
     from bpc_rt.audio.jackd import JackServer, unique_server_name
+    from bpc_rt.hoststeal import STEAL_NOTED
 
     cfg = CONFIGS / "jack-loopback.yaml"
     ready = tmp_path / "plant.ready"
@@ -72,14 +73,26 @@ def test_control_on_jack_dummy_server(tmp_path):
     assert rep["backend"]["backend"] == "device"
     assert "JACK" in rep["backend"]["host_api"]
     assert rep["duration_s"] == pytest.approx(30.0, abs=0.05)
-    # This machine is a Firecracker VM: a SCHED_FIFO C thread sees wake-ups up to
-    # 4-7 ms late, and the Python plant alone (no controller) takes about one xrun a
-    # minute. So a stray xrun is tolerated here; more than two in 30 s is a fault.
-    assert rep["xruns"] <= 2, (rep["first_xrun"], jack_log, plant_tail)
     # the callback gives every xrun it is told of a cause (whole blocks, always timed)
     assert sum(rep["xrun_causes"].values()) == rep["xruns"]
     assert [x["cause"] for x in rep["xrun_log"]].count("work") == rep["xrun_causes"]["work"]
     assert rep["recorder_lost_blocks"] == 0
-    assert rep["callback_ms"]["p999"] < 0.25 * rep["block_period_ms"]
+    # The controller's own share, whatever the host does: its thread's CPU time (which
+    # leaves out what the hypervisor stole), no xrun from its work, a typical wall time.
+    period, cb = rep["block_period_ms"], rep["callback_ms"]
+    steal = rep["host_steal_share"]
+    why = (f"host stole {steal}", cb, rep["xrun_causes"], rep["first_xrun"], jack_log,
+           plant_tail)
+    assert cb["cpu"]["p999"] < 0.25 * period, why
+    assert rep["xrun_causes"]["work"] == 0, why
+    assert cb["median"] < 0.25 * period, why
+    # The wall-clock tail, on a host that left the CPU to this machine. This machine is a
+    # Firecracker VM: a SCHED_FIFO C thread sees wake-ups up to 4-7 ms late, and the Python
+    # plant alone (no controller) takes about one xrun a minute, so a stray xrun is tolerated;
+    # more than two in 30 s is a fault. When the host steals (7.5 % here one evening) the
+    # callback's wall p99.9 went to 13 ms with its CPU p99.9 at 1 ms: that tail is the host's.
+    if steal is None or steal < STEAL_NOTED:
+        assert rep["xruns"] <= 2, why
+        assert cb["p999"] < 0.25 * period, why
     assert rep["mean_attenuation_mics_db"] >= 20.0
     assert run.stdout.count("adapt") >= 25

@@ -2,9 +2,7 @@
 benchmarks' meter of the host's stolen CPU time."""
 
 import io
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -45,10 +43,9 @@ def test_progress_says_the_time_left():
 
 
 def test_steal_meter_is_the_stolen_share_of_all_cpu_time(tmp_path, monkeypatch):
-    """tools/hoststeal.py: stolen / total CPU time between two reads of /proc/stat (guest
+    """bpc_rt.hoststeal: stolen / total CPU time between two reads of /proc/stat (guest
     time, counted in user already, left out); None without the file."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-    import hoststeal
+    from bpc_rt import hoststeal
     stat = tmp_path / "stat"
     #                  user nice sys idle iowait irq softirq steal guest guest_nice
     stat.write_text("cpu  100 0 50 800 0 0 0 50 30 0\ncpu0 1 2 3\n")

@@ -211,7 +211,7 @@ def main(argv=None) -> int:
     ap.add_argument("--aspsim-seconds", type=float, default=2.0)
     a = ap.parse_args(argv)
     CONFIG = a.config
-    from hoststeal import StealMeter, steal_text      # tools/, this script's folder
+    from bpc_rt.hoststeal import StealMeter, steal_text
     steal = StealMeter()
     res = {}
     runs = {name: [] for name in SCENARIOS}

@@ -91,9 +91,9 @@ from bpc_rt.audio.jackd import JackServer, unique_server_name  # noqa: E402
 from bpc_rt.config.load import validate_data  # noqa: E402
 from bpc_rt.errors import ConfigError  # noqa: E402
 from bpc_rt.geometry import build_geometry  # noqa: E402
+from bpc_rt.hoststeal import StealMeter, steal_text  # noqa: E402
 from bpc_rt.modes.engine import xrun_causes_text  # noqa: E402
 from bpc_rt.modes.plan import make_plan  # noqa: E402
-from hoststeal import StealMeter, steal_text  # noqa: E402  (tools/, this script's folder)
 
 PLANT = ROOT / "tools" / "jack_plant.py"
 BASE = ROOT / "configs" / "jack-loopback.yaml"

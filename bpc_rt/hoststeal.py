@@ -1,20 +1,29 @@
-"""The host's stolen CPU time while a benchmark runs, from ``/proc/stat``.
+"""The host's stolen CPU time while a run or a benchmark runs, from ``/proc/stat``.
 
 On a virtual machine the hypervisor may run other guests on this machine's
 vCPUs: the time it takes (the ``steal`` column) is neither ours nor idle, and
 a thread descheduled for it stalls for milliseconds. A closed loop of two
 threads that hand over blocks, or an audio callback with a 5 ms period, feels
 that more than a one-thread program does, so the tools that time them print
-the share of CPU time stolen while they ran beside their figures: a slow run
-on a stealing host is the host's, not the code's. ``None`` where the system
-has no ``/proc/stat`` (not Linux).
+the share of CPU time stolen while they ran beside their figures, and
+``bpc-rt control`` puts it in its report (``host_steal_share``) beside the
+callback's wall and CPU times: a slow run on a stealing host is the host's,
+not the code's. A thread's CPU time leaves the stolen time out (see
+``kernels/_clock.py``), its wall time does not. ``None`` where the system has
+no ``/proc/stat`` (not Linux).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["StealMeter", "steal_text"]
+__all__ = ["STEAL_NOTED", "StealMeter", "steal_text"]
+
+# A run's stolen share from which its wall times are the host's as much as the code's: on
+# this project's 2-vCPU KVM guest, `bpc-rt control` on JACK (2048 Hz, blocks of 32) kept its
+# callback's wall p99.9 at 1.0-3.7 ms in six runs that lost up to 1.7 % to the host, and had
+# it at 12.7-13.7 ms (CPU p99.9 0.8-1.1 ms) in three that lost 7.5 %
+STEAL_NOTED = 0.01
 
 _STAT = Path("/proc/stat")
 
