@@ -64,8 +64,14 @@ wall and CPU times of the two callbacks around it (``Engine.xrun_log``). On
 2026-12-20, at 5.4 % of the host's CPU time stolen over the run: 89 xruns, of
 the first 64 none from the controller's work, 23 with its thread descheduled
 inside a callback, 41 after two short callbacks (woken late); wall p99.9 6.13 ms
-(2.30 of half the period), CPU p99.9 1.92 ms (0.72). The tool prints both
-verdicts: the criterion as written, and the same on the controller's own work.
+(2.30 of half the period), CPU p99.9 1.92 ms (0.72). Later that day, at 3.1 %
+stolen over the control run: 27 xruns (not running 12, late wake 13, work 2),
+wall p99.9 4.65 ms (1.74), CPU p99.9 1.94 ms (0.73); the two "work" xruns
+came after callbacks of 4.3 and 5.1 ms of CPU time, against a median of 0.71,
+so on a stealing host the CPU clock too can hold time that is not the
+controller's (whether the host's own faults on the guest's memory are counted
+there was not established). The tool prints both verdicts: the criterion as
+written, and the same on the controller's own work.
 """
 
 from __future__ import annotations
