@@ -5,10 +5,11 @@ vCPUs: the time it takes (the ``steal`` column) is neither ours nor idle, and
 a thread descheduled for it stalls for milliseconds. A closed loop of two
 threads that hand over blocks, or an audio callback with a 5 ms period, feels
 that more than a one-thread program does, so the tools that time them print
-the share of CPU time stolen while they ran beside their figures, and
-``bpc-rt control`` puts it in its report (``host_steal_share``) beside the
-callback's wall and CPU times: a slow run on a stealing host is the host's,
-not the code's. A thread's CPU time leaves the stolen time out (see
+the share of CPU time stolen while they ran beside their figures; every
+supervised stream (``Supervisor.run_loop``) measures it, and the reports of
+``bpc-rt control`` and ``bpc-rt identify`` carry it (``host_steal_share``)
+beside their xruns and callback times: a slow run on a stealing host is the
+host's, not the code's. A thread's CPU time leaves the stolen time out (see
 ``kernels/_clock.py``), its wall time does not. ``None`` where the system has
 no ``/proc/stat`` (not Linux).
 """
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["STEAL_NOTED", "StealMeter", "steal_text"]
+__all__ = ["STEAL_NOTED", "StealMeter", "steal_note", "steal_text"]
 
 # A run's stolen share from which its wall times are the host's as much as the code's: on
 # this project's 2-vCPU KVM guest, `bpc-rt control` on JACK (2048 Hz, blocks of 32) kept its
@@ -61,3 +62,11 @@ def steal_text(share: float | None) -> str:
     """A :meth:`StealMeter.share` in words, for the tools' output."""
     return ("host's stolen CPU time unknown" if share is None
             else f"host's stolen CPU time {100 * share:.1f} %")
+
+
+def steal_note(share: float | None) -> str:
+    """:func:`steal_text` for a run's summary line, from ``STEAL_NOTED`` on ("" below it:
+    a lab PC that is no virtual machine never sees it)."""
+    if share is None or share < STEAL_NOTED:
+        return ""
+    return f"; {steal_text(share)} (wall times include it)"

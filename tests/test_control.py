@@ -57,14 +57,6 @@ def test_tonal_300hz_converges(tmp_path, capsys):
     assert out.count("adapt") >= 15 and "t=  20.0 s" in out
 
 
-def test_summary_names_the_hosts_stolen_time_when_there_is_some():
-    from bpc_rt.hoststeal import STEAL_NOTED
-    from bpc_rt.modes.control import _steal_text
-    assert _steal_text(None) == "" and _steal_text(0.0) == ""
-    assert _steal_text(0.99 * STEAL_NOTED) == ""
-    assert _steal_text(0.075) == "; the host stole 7.5 % of the CPU time (wall times include it)"
-
-
 def test_broadband_and_dirichlet_dip():
     rep = run_control(load_config(CONFIGS / "loopback-broadband.yaml"),
                       out=lambda s: None).report

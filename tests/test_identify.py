@@ -75,6 +75,8 @@ def test_every_path_within_minus_30_db(identified):
     assert rep["findings"] == [] and rep["gates"]["failures"] == []
     on_disk = json.loads((d / "identify.json").read_text())
     assert len(on_disk["quality"]["snr_db"]) == 30
+    # the host's stolen share over the stream (Supervisor.run_loop), as control's report has
+    assert on_disk["host_steal_share"] is None or 0.0 <= on_disk["host_steal_share"] < 1.0
     assert (d / "paths.png").stat().st_size > 10_000
 
 

@@ -56,3 +56,11 @@ def test_steal_meter_is_the_stolen_share_of_all_cpu_time(tmp_path, monkeypatch):
     assert hoststeal.steal_text(m.share()) == "host's stolen CPU time 10.0 %"
     monkeypatch.setattr(hoststeal, "_STAT", tmp_path / "missing")
     assert m.share() is None and "unknown" in hoststeal.steal_text(m.share())
+
+
+def test_summary_names_the_hosts_stolen_time_when_there_is_some():
+    """bpc_rt.hoststeal.steal_note: the summary lines' word on it, from STEAL_NOTED on."""
+    from bpc_rt.hoststeal import STEAL_NOTED, steal_note
+    assert steal_note(None) == "" and steal_note(0.0) == ""
+    assert steal_note(0.99 * STEAL_NOTED) == ""
+    assert steal_note(0.075) == "; host's stolen CPU time 7.5 % (wall times include it)"

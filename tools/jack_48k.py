@@ -97,7 +97,7 @@ from bpc_rt.audio.jackd import JackServer, unique_server_name  # noqa: E402
 from bpc_rt.config.load import validate_data  # noqa: E402
 from bpc_rt.errors import ConfigError  # noqa: E402
 from bpc_rt.geometry import build_geometry  # noqa: E402
-from bpc_rt.hoststeal import StealMeter, steal_text  # noqa: E402
+from bpc_rt.hoststeal import steal_text  # noqa: E402
 from bpc_rt.modes.engine import xrun_causes_text  # noqa: E402
 from bpc_rt.modes.plan import make_plan  # noqa: E402
 
@@ -209,7 +209,6 @@ def main(argv=None) -> int:
     report, ident_rep = out / "control.json", out / "identify.json"
     paths_id, paths = out / "paths-identified.npz", out / "paths.npz"
     t0 = time.monotonic()
-    steal = StealMeter()
     plant = None
     with JackServer(unique_server_name("bpc48k"), fs=args.fs, period=args.block,
                     n_capture=plan.n_in, n_playback=plan.n_out) as srv:
@@ -275,7 +274,7 @@ def main(argv=None) -> int:
             plant_log.close()
             tail = srv.log_tail(200)
             (out / "jackd.log").write_text(tail if isinstance(tail, str) else "\n".join(tail))
-    return _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal)
+    return _summary(args, out, report, ident_rep, run, peak, cut, alone, t0)
 
 
 def _unnormalised_step(data, paths, n_taps):
@@ -294,7 +293,7 @@ def _unnormalised_step(data, paths, n_taps):
                                                    n_taps)
 
 
-def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> int:
+def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
     plant_stats = {}
     for line in (out / "plant.log").read_text().splitlines()[::-1]:
         if line.startswith("{"):
@@ -333,7 +332,7 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> 
         "plant": {k: plant_stats.get(k) for k in ("callbacks", "xruns", "xruns_since_wired")
                   if k in plant_stats},
         "wall_s": time.monotonic() - t0, "load_avg": os.getloadavg(),
-        "steal_share": steal.share(),
+        "steal_share": rep.get("host_steal_share"),     # over the control run
     }
     outcome = "n/a (no plant: silent error inputs)" if alone else fig["outcome"]
     print(f"controller: {fig['seconds']:.1f} s, outcome {outcome}, trips "
@@ -366,7 +365,8 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0, steal) -> 
               f"above): " + xrun_causes_text(fig["xrun_causes"]))
     ok = fig["xruns"] == 0 and cb["p999"] < 0.5 * period
     print(f"criterion (no xrun, p99.9 < half the period): {'met' if ok else 'NOT met'}; "
-          f"load average {fig['load_avg'][0]:.2f}; {steal_text(fig['steal_share'])}")
+          f"load average {fig['load_avg'][0]:.2f}; {steal_text(fig['steal_share'])} over "
+          f"the control run")
     # the same on the controller's own account: no xrun from its work, and its thread's
     # CPU time in the callback under half the period (what is left is the host's)
     own = fig["xrun_causes"].get("work", 0) == 0 and cpu["p999"] < 0.5 * period

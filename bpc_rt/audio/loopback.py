@@ -45,7 +45,7 @@ _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
 
 
 # --- the plant worker: a thread that plays the card's acoustics beside the CPU -------------
-# ``ctrl`` (int64, 16): [R_REQ] the block requested, [R_N0], [R_NB] its first sample and
+# ``ctrl`` (int64, N_CTRL): [R_REQ] the block requested, [R_N0], [R_NB] its first sample and
 # length, [R_DONE] the block whose levels' part is done, [R_ASLEEP] 1 while the worker blocks
 # in Python, [R_STOP] 1: end, [R_CLAIM] the last block whose levels' part a thread took,
 # [R_AHEAD] the last block whose run-ahead part is done, [R_TAKEN] the blocks the card's
@@ -54,6 +54,7 @@ _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
 R_REQ, R_DONE, R_ASLEEP, R_STOP = 0, 8, 9, 10
 R_N0, R_NB = 4, 5
 R_CLAIM, R_AHEAD, R_TAKEN = 12, 13, 14
+N_CTRL = 16       # the flags' array (R_REQ and R_DONE on cache lines of their own)
 
 
 def _make_card_kernels():
@@ -276,7 +277,7 @@ def _warm_worker(dtype) -> None:
     takeovers in bench_loop's first round, 0-5 in later ones; 2-3 with this warm-up)."""
     fir = MimoFir(np.ones((1, 1, 2)), 1, dtype=dtype)
     args = fir.args
-    ctrl = np.zeros(16, np.int64)                   # R_DONE = 0: block 0's part is done
+    ctrl = np.zeros(N_CTRL, np.int64)               # R_DONE = 0: block 0's part is done
     fifo = np.zeros((1, 1, 1), fir.dtype)
     field = np.zeros((1, 1), fir.dtype)
     outdata = np.zeros((1, 1), np.float32)
@@ -309,7 +310,7 @@ class _PlantWorker:
     SPINS = 50_000    # pauses: 0.95-1.00 ms on the development machine (fxlms.pause_loop)
 
     def __init__(self, fifo, outdata, field, indata, noise, fir_args):
-        self.ctrl = np.zeros(16, np.int64)
+        self.ctrl = np.zeros(N_CTRL, np.int64)
         self.ctrl[[R_REQ, R_DONE, R_CLAIM, R_AHEAD]] = -1   # nothing requested yet
         self._card = (fifo, outdata, field, indata, noise, fir_args)
         self._wake = threading.Event()

@@ -20,7 +20,7 @@ from ..acoustics.margin import require_convergent
 from ..audio.factory import make_backend
 from ..errors import ConfigError, SafetyTrip
 from ..geometry import build_geometry
-from ..hoststeal import STEAL_NOTED, StealMeter
+from ..hoststeal import steal_note
 from ..kernels.engine_io import C_CLIPPED, D_RATIO_L, P_OFF_RATIO
 from ..metrics import db_ratio, rms
 from ..plots import write_control_plot
@@ -463,14 +463,6 @@ def _xrun_causes(rep: dict) -> str:
     return f" ({xrun_causes_text(causes)})"
 
 
-def _steal_text(share) -> str:
-    """The summary line's word on the host's stolen CPU time, when there was any to speak of
-    (a virtual machine's hypervisor: the callback's wall times hold it, its CPU times do not)."""
-    if share is None or share < STEAL_NOTED:
-        return ""
-    return f"; the host stole {100 * share:.1f} % of the CPU time (wall times include it)"
-
-
 def _warn_dirichlet(cfg, geo, primary, fs, log) -> None:
     """Say so when the signal's band holds a Dirichlet eigenfrequency of this geometry."""
     from ..acoustics import sphere_eigenfrequencies
@@ -577,17 +569,15 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                             "install or an edit)", after_s=2.0):
                 prepare(run.engine.callback)
         sup = Supervisor(be, run, svc, log=out, reload=load_config)
-        steal = StealMeter()
         with audio_thread_first(realtime=cfg.audio.backend == "device"):
             info = sup.run_loop()
-        steal_share = steal.share()
         run.engine.stop_control()
         rep = build_report(cfg, plan, run.engine, run.primary, run.off_win.get(), run.on_win.get(),
                       run.model_label, duration_done=info.blocks * plan.block / plan.fs,
                       wall=info.wall_s, stream_s=info.stream_blocks * plan.block / plan.fs,
                       warm_s=run.warm_s, lost=run.ring.lost,
                       backend=be.describe(), tripped=run.tripped, g_hat=run.g_hat)
-        rep["host_steal_share"] = steal_share
+        rep["host_steal_share"] = info.host_steal_share
         rep["stopped_by"] = info.signal
         rep["warm_start"] = None if warm is None else warm["path"]
         rep["step_in_force"] = run.step
@@ -628,7 +618,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             + f"; callback median {rep['callback_ms']['median']:.3f} ms, "
             f"p99.9 {rep['callback_ms']['p999']:.3f} ms (CPU "
             f"{rep['callback_ms']['cpu']['p999']:.3f}) of {rep['block_period_ms']:.2f} ms"
-            + _steal_text(rep["host_steal_share"])
+            + steal_note(rep["host_steal_share"])
             + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
     if rep["outcome"] in ("tripped", "diverged"):
         raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}; control stopped after "

@@ -17,6 +17,7 @@ from .. import __version__
 from ..audio.factory import make_backend
 from ..errors import PathModelError
 from ..geometry import build_geometry
+from ..hoststeal import steal_note
 from ..identification import (condition_over_frequency, make_excitation, path_quality,
                               solve_paths, wiring_checks)
 from ..kernels.engine_io import C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS, io_play_record
@@ -125,7 +126,8 @@ class IdentifyRun:
 
 
 def _record(cfg, geo, plan, exc, backend=None, service=None):
-    """Run the excitation through the backend; return the recordings (M, N)."""
+    """Run the excitation through the backend; return the recordings (M, N), the backend's
+    description, the xruns, the recorder's lost blocks and the host's stolen share."""
     from ..service.supervisor import Service, Supervisor
     run = IdentifyRun(plan, exc)
     be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs),
@@ -146,7 +148,7 @@ def _record(cfg, geo, plan, exc, backend=None, service=None):
                              f"{run.total_blocks * plan.block / plan.fs:.1f} s; no paths "
                              f"written")
     return (run.y[:, :exc.table.shape[1]], be.describe(), int(run.engine.counters[C_XRUN]),
-            run.ring.lost)
+            run.ring.lost, info.host_steal_share)
 
 
 def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None, log=None,
@@ -166,7 +168,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     log(f"identify: {plan.n_sources} sources x {plan.n_mics} mics, I={I}, fs={plan.fs:g} Hz, "
         f"backend {cfg.audio.backend}; {exc.description}")
     t0 = time.perf_counter()
-    y, be_info, xruns, lost = _record(cfg, geo, plan, exc, backend, service)
+    y, be_info, xruns, lost, steal = _record(cfg, geo, plan, exc, backend, service)
     t_rec = time.perf_counter() - t0
     s0, s1 = exc.silence
     skip = min(s1 - s0 - 1, 4 * plan.block + I)  # let the card settle
@@ -214,6 +216,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
         "quality": {k: v for k, v in q.items()},
         "background_power": bg,
         "xruns": xruns,
+        "host_steal_share": steal,
         "weak": _weakness(gates, findings, lost, q, I),
     }
     rep = {**meta, "paths_file": str(out), "findings": findings, "gates": gates,
@@ -222,7 +225,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
            "recorder_lost_blocks": lost, "measure_s": t_rec, "solve_s": t_solve,
            "solver": solver,
            "strict": strict}
-    _print_summary(log, q, gates, findings, cond, freq, xruns)
+    _print_summary(log, q, gates, findings, cond, freq, xruns, steal)
     log(margin_line)
     bad = bool(gates["failures"] or findings or lost)
     if strict and bad:
@@ -297,7 +300,7 @@ def _gates(q, icfg, dead) -> dict:
             "max_residual_db": icfg.max_residual_db, "failures": fails}
 
 
-def _print_summary(log, q, gates, findings, cond, freq, xruns):
+def _print_summary(log, q, gates, findings, cond, freq, xruns, steal):
     snr = q["snr_db"]
     rp = q["repeat_db"]
     if "misalignment_vs_plant_db" in q:
@@ -311,7 +314,7 @@ def _print_summary(log, q, gates, findings, cond, freq, xruns):
         f"{int(q['delay'].min())}-{int(q['delay'].max())} samples; "
         f"unexplained residual max {np.max(q['residual_db']):.1f} dB; "
         f"condition of G_hat max {np.max(cond):.3g} ({freq[np.argmax(cond)]:.0f} Hz); "
-        f"xruns {xruns}")
+        f"xruns {xruns}" + steal_note(steal))
     for f in findings:
         log(f"WIRING: {f['message']}. Likely fix: {f['fix']}.")
     fails = gates["failures"]

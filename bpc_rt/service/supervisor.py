@@ -37,6 +37,7 @@ import os
 import time
 
 from ..errors import BpcError
+from ..hoststeal import StealMeter
 from .lifecycle import Signals
 from .notify import Notifier
 from .state import StateDir
@@ -102,6 +103,9 @@ class StopInfo:
         self.wall_s = 0.0                    # wall time of the loop, the fade-out included
         self.stream_blocks = 0               # blocks the callback ran in wall_s (fade-out too)
         self.stop_s = 0.0                    # wall time from the stop request to the end
+        # the share of all CPU time the host (a VM's hypervisor) stole over wall_s: the
+        # callback's wall times hold it, its CPU times do not (None off Linux)
+        self.host_steal_share: float | None = None
         self.checkpoint: str | None = None
 
 
@@ -130,6 +134,7 @@ class Supervisor:
         sig.emergency = eng.mute
         sig.mute_wait_s = 2.0 * self.B / self.fs + 0.01
         t0 = time.monotonic()
+        steal = StealMeter()
         next_status = t0
         next_ckpt = t0 + svc.checkpoint_s
         ping = svc.notify.ping_interval_s
@@ -208,6 +213,7 @@ class Supervisor:
             finally:
                 be.stop()
             self.info.wall_s = time.monotonic() - t0
+            self.info.host_steal_share = steal.share()
             self.info.stream_blocks = eng.blocks_done()
             self.info.stop_s = time.monotonic() - t_stop
         return self.info
