@@ -147,14 +147,16 @@ def test_card_inputs_bit_for_bit_the_same_for_any_block_size(dtype):
     assert np.array_equal(a, b)
 
 
-@pytest.mark.parametrize("block, lat, paced", [(16, 1, False), (64, 2, False),
-                                               (48, 1, False), (16, 1, True)])
-def test_plant_thread_gives_the_same_bits(block, lat, paced):
+@pytest.mark.parametrize("block, lat, paced, split", [
+    (16, 1, False, None), (64, 2, False, None), (48, 1, False, False), (48, 1, False, True),
+    (20, 1, False, True), (16, 1, True, True)])
+def test_plant_thread_gives_the_same_bits(block, lat, paced, split):
     """The plant split between the card's thread and the worker, beside the callback: the
     card's inputs are bit-for-bit the serial card's, unpaced (the worker spinning) and
     paced (the worker asleep between blocks, woken by each request), blocks of a power of
-    two and not (48: boundaries of several levels inside each block, the worker's share);
-    the thread ends with the card."""
+    two and not (48: boundaries of several levels inside each block, the worker's share),
+    with the smallest level's in-block part in the card's thread (``split``: a ring of
+    its own) or not; the thread ends with the card."""
     import threading
     cfg, geo, plan = _setup(lat)
     plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
@@ -163,8 +165,10 @@ def test_plant_thread_gives_the_same_bits(block, lat, paced):
     drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
     serial = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat)
     threaded = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat,
-                               plant_thread=True, paced=paced)
+                               plant_thread=True, paced=paced, plant_split=split)
     assert not serial.plant_thread and threaded.plant_thread
+    if split is not None:
+        assert threaded.plant_split == split and threaded.describe()["plant_split"] == split
     a = _record(serial, plan.n_in, plan.n_out, n, drive)
     b = _record(threaded, plan.n_in, plan.n_out, n, drive)
     assert np.abs(a).max() > 0.01
@@ -205,8 +209,8 @@ def test_prepare_loads_the_plant_workers_functions():
     assert out[3] == "float64 [1, 1, 1, 1, 1]"
 
 
-@pytest.mark.parametrize("block", [16, 48])
-def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block):
+@pytest.mark.parametrize("block, split", [(16, False), (48, False), (48, True)])
+def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block, split):
     """A worker that has not taken a block when the card's thread has run its head
     (descheduled, or asleep: here it sleeps after 1 pause of spinning, so nearly every
     block) loses it to the card's thread, which runs the block's whole plant itself: the
@@ -219,13 +223,27 @@ def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block
     n = 64 * 30
     drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
     serial = LoopbackBackend(plant, fs=plan.fs, block=block)
-    threaded = LoopbackBackend(plant, fs=plan.fs, block=block, plant_thread=True)
+    threaded = LoopbackBackend(plant, fs=plan.fs, block=block, plant_thread=True,
+                               plant_split=split)
     a = _record(serial, plan.n_in, plan.n_out, n, drive)
     b = _record(threaded, plan.n_in, plan.n_out, n, drive)
     assert np.abs(a).max() > 0.01
     assert np.array_equal(a, b)
     assert 0 < threaded.plant_takeovers <= n // block
     assert threaded.describe()["plant_takeovers"] == threaded.plant_takeovers
+
+
+def test_split_pays_where_other_levels_work_inside_the_block():
+    """The smallest level moves to the head's thread only where the other levels have
+    boundaries inside a block worth at least the head: never at blocks that are a multiple
+    of the second level's (only the smallest has boundaries inside them), nor with no
+    levels; at 36 or 48 for a long plant, yes."""
+    from bpc_rt.audio.mimo_fir import MimoFir
+    h = np.random.default_rng(0).standard_normal((12, 10, 256))
+    pays = {b: MimoFir(h, b).split_pays(b) for b in (16, 32, 36, 48, 64)}
+    assert pays == {16: False, 32: False, 36: True, 48: True, 64: False}
+    assert not MimoFir(h[:, :, :16], 48).split_pays(48)      # no levels: nothing to move
+    assert MimoFir(h, 48).levels[0][0] == 16
 
 
 def test_plant_thread_config_and_faults():

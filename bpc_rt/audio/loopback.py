@@ -49,10 +49,12 @@ _NOISE_BLOCKS = 997  # a prime number of pre-drawn noise blocks, cycled
 # length, [R_DONE] the block whose levels' part is done, [R_ASLEEP] 1 while the worker blocks
 # in Python, [R_STOP] 1: end, [R_CLAIM] the last block whose levels' part a thread took,
 # [R_AHEAD] the last block whose run-ahead part is done, [R_TAKEN] the blocks the card's
-# thread took over. Sequentially consistent loads and stores (the request and the worker's
-# asleep flag are a Dekker pair); a block's part goes to the thread that wins the claim.
+# thread took over, [R_HEAD], [R_LOW] the last block whose head, whose smallest level's
+# in-block part (a split card) the card's thread has run (its own, plain stores).
+# Sequentially consistent loads and stores (the request and the worker's asleep flag are a
+# Dekker pair); a block's part goes to the thread that wins the claim.
 R_REQ, R_DONE, R_ASLEEP, R_STOP = 0, 8, 9, 10
-R_N0, R_NB = 4, 5
+R_N0, R_NB, R_HEAD, R_LOW = 4, 5, 6, 7
 R_CLAIM, R_AHEAD, R_TAKEN = 12, 13, 14
 N_CTRL = 16       # the flags' array (R_REQ and R_DONE on cache lines of their own)
 
@@ -67,10 +69,11 @@ def _make_card_kernels():
     ``card_block`` are reached as globals (a dispatcher in a closure cell
     misses numba's cache)."""
     global _fir_run, _card_block, _store_out, _to_indata
-    global _fir_ingest, _fir_head, _fir_combine, _fir_levels
+    global _fir_ingest, _fir_head, _fir_combine, _fir_levels, _fir_combine2, _fir_low
     _fir_run = mimo_fir._run
     _fir_ingest, _fir_head = mimo_fir.ingest, mimo_fir.head
     _fir_combine, _fir_levels = mimo_fir.combine, mimo_fir.levels_now
+    _fir_combine2, _fir_low = mimo_fir.combine2, mimo_fir.low_now
     here = Path(mimo_fir.__file__)
     stamp = files_stamp(here, here.with_name("lane_fft.py"),
                         here.parent.parent / "kernels" / "_atomics.py")
@@ -135,30 +138,47 @@ def _make_card_kernels():
         return load_seqcst(ctrl, R_ASLEEP)
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def finish(ctrl, k, spins, field, indata, noise, k_noise, fir_args):
+    def finish(ctrl, k, spins, field, indata, noise, k_noise, fir_args, split_args, split):
         """The card's side of block ``k``, second half: the plant's direct part (its head,
-        beside the worker's levels), a spin (nogil) until the worker's part is done
-        (False after ``spins`` pauses: call again), then ``field`` = the two, and
-        ``indata``. A worker that has not taken the block by the end of the head (it
-        takes a request within a microsecond when it runs: here it is descheduled, or
-        asleep) and has finished the last block's run-ahead loses the block: the card's
-        thread runs its levels' part, and after ``indata`` its run-ahead part too, as
-        the serial card does (the same functions, so the same bits)."""
+        beside the worker's levels) and, if ``split`` (1), the smallest level's boundaries
+        inside the block (``mimo_fir.low_now``, once the last block's run-ahead is done:
+        it writes that level's delay line), a spin (nogil) until the worker's part is
+        done (False after ``spins`` pauses: call again; the parts done are not redone),
+        then ``field`` = the two, and ``indata``. A worker that has not taken the block
+        by the end of the card's own part (it takes a request within a microsecond when
+        it runs: here it is descheduled, or asleep) and has finished the last block's
+        run-ahead loses the block: the card's thread runs its levels' part, and after
+        ``indata`` its run-ahead part too, as the serial card does (the same functions,
+        so the same bits)."""
         n0 = ctrl[R_N0]
-        _fir_head(n0, field.shape[1], fir_args[1], fir_args[3], fir_args[4], fir_args[5])
+        nb = field.shape[1]
+        if ctrl[R_HEAD] != k:
+            _fir_head(n0, nb, fir_args[1], fir_args[3], fir_args[4], fir_args[5])
+            ctrl[R_HEAD] = k
         n = 0 if stamp >= 0 else spins
+        if split and ctrl[R_LOW] != k:
+            while load_seqcst(ctrl, R_AHEAD) < k - 1:   # (the worker may be past it)
+                pause()
+                n += 1
+                if n > spins:
+                    return False
+            _fir_low(n0, nb, fir_args, split_args)
+            ctrl[R_LOW] = k
         taken = False
         while load_seqcst(ctrl, R_DONE) != k:
             if (load_seqcst(ctrl, R_CLAIM) == k - 1 and load_seqcst(ctrl, R_AHEAD) == k - 1
                     and cas_seqcst(ctrl, R_CLAIM, k - 1, k)):
-                _fir_levels(ctrl[R_NB], *fir_args)      # the worker's part, here
+                _fir_levels(ctrl[R_NB], split, *fir_args)   # the worker's part, here
                 taken = True
                 break
             pause()
             n += 1
             if n > spins:
                 return False
-        _fir_combine(n0, field, fir_args[2], fir_args[3])
+        if split:
+            _fir_combine2(n0, field, fir_args[2], split_args[0], fir_args[3])
+        else:
+            _fir_combine(n0, field, fir_args[2], fir_args[3])
         _to_indata(field, indata, noise, k_noise)
         if taken:
             _fir_ahead(*fir_args)
@@ -168,9 +188,10 @@ def _make_card_kernels():
         return True
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def serve(ctrl, spins, fir_args):
+    def serve(ctrl, spins, fir_args, lv_lo):
         """The worker's loop (nogil): for each requested block it wins the claim of (see
-        ``finish``), the plant's levels inside it (``mimo_fir.levels_now``), then
+        ``finish``), the plant's levels inside it from level ``lv_lo`` (1 on a split
+        card: the smallest is the card's thread's; ``mimo_fir.levels_now``), then
         ``done``, then the run-ahead part while the engine's callback runs. Returns -1
         on stop, 0 after ``spins`` pauses with no request (the caller then blocks until
         woken)."""
@@ -184,7 +205,7 @@ def _make_card_kernels():
                 if load_seqcst(ctrl, R_CLAIM) == req:       # the card's thread took it
                     pause()
                 elif cas_seqcst(ctrl, R_CLAIM, req - 1, req):
-                    _fir_levels(ctrl[R_NB], *fir_args)
+                    _fir_levels(ctrl[R_NB], lv_lo, *fir_args)
                     store_seqcst(ctrl, R_DONE, req)
                     _fir_ahead(*fir_args)
                     store_seqcst(ctrl, R_AHEAD, req)
@@ -198,7 +219,7 @@ def _make_card_kernels():
 
 
 _fir_run = _card_block = _store_out = _to_indata = None
-_fir_ingest = _fir_head = _fir_combine = _fir_levels = None
+_fir_ingest = _fir_head = _fir_combine = _fir_levels = _fir_combine2 = _fir_low = None
 _fir_ahead = mimo_fir.run_ahead
 card_block, _ctrl_get, _ctrl_set, _post, _finish, _serve = _make_card_kernels()
 
@@ -222,7 +243,7 @@ def _make_block_loop():
 
     @njit(cache=True, nogil=True)
     def run_blocks(n, k0, kw0, posted, lat, ctrl, spins, fifo, pending, outdata, field,
-                   indata, noise, fir_args, eng_args, times):
+                   indata, noise, fir_args, split_args, split, eng_args, times):
         """Blocks ``k0 .. k0 + n - 1`` of the card, each with the engine's callback.
 
         With a plant worker (``ctrl`` its hand-over flags, ``kw0`` its number of block
@@ -242,7 +263,8 @@ def _make_block_loop():
                 if not (posted and i == 0):
                     if _post(ctrl, kw0 + i, fifo, pending, outdata, slot, fir_args):
                         return i, True
-                if not _finish(ctrl, kw0 + i, spins, field, indata, noise, kn, fir_args):
+                if not _finish(ctrl, kw0 + i, spins, field, indata, noise, kn, fir_args,
+                               split_args, split):
                     return i, True
             else:
                 _card_block(fifo, pending, outdata, slot, field, indata, noise, kn, fir_args)
@@ -278,16 +300,18 @@ def _warm_worker(dtype) -> None:
     fir = MimoFir(np.ones((1, 1, 2)), 1, dtype=dtype)
     args = fir.args
     ctrl = np.zeros(N_CTRL, np.int64)               # R_DONE = 0: block 0's part is done
+    ctrl[[R_HEAD, R_LOW]] = -1
     fifo = np.zeros((1, 1, 1), fir.dtype)
     field = np.zeros((1, 1), fir.dtype)
     outdata = np.zeros((1, 1), np.float32)
     indata = np.zeros((1, 1), np.float32)
     noise = np.zeros((0, 1, 1), np.float32)
     _post(ctrl, 0, fifo, -1, outdata, 0, args)
-    _finish(ctrl, 0, 0, field, indata, noise, 0, args)
+    ctrl[R_AHEAD] = -1                              # the last block's run-ahead done
+    _finish(ctrl, 0, 0, field, indata, noise, 0, args, fir.split_args, 1)
     _ctrl_set(ctrl, R_STOP, 1)
     _ctrl_get(ctrl, R_STOP)
-    _serve(ctrl, 0, args)                           # returns at once: stopped
+    _serve(ctrl, 0, args, 1)                        # returns at once: stopped
 
 
 class _PlantWorker:
@@ -296,9 +320,12 @@ class _PlantWorker:
     the worker: the card's thread stores the last output and feeds the plant's input
     ring, then requests the block; the worker runs the levels' boundaries inside the
     block (``mimo_fir.levels_now``) while the card's thread runs the direct head
-    (``mimo_fir.head``); the card's thread adds the two when the worker reports its part
-    done, and the worker goes on with the run-ahead part (``mimo_fir.run_ahead``: the
-    levels' work at the block's last boundary) beside the callback. The levels' data
+    (``mimo_fir.head``) and, on a split card (``split``, where
+    ``MimoFir.split_pays``), the smallest level's boundaries inside the block
+    (``mimo_fir.low_now``, into a ring of its own); the card's thread adds the parts
+    when the worker reports its part done, and the worker goes on with the run-ahead
+    part (``mimo_fir.run_ahead``: the levels' work at the block's last boundary) beside
+    the callback. The levels' data
     stay in the worker's core's cache, away from the controller's. Hand-overs are atomic
     flags, spun on for a bounded time (``SPINS`` pauses, about 1 ms here), after which
     the worker blocks on an event (set by the next request). A worker that has not taken
@@ -309,10 +336,13 @@ class _PlantWorker:
 
     SPINS = 50_000    # pauses: 0.95-1.00 ms on the development machine (fxlms.pause_loop)
 
-    def __init__(self, fifo, outdata, field, indata, noise, fir_args):
+    def __init__(self, fifo, outdata, field, indata, noise, fir_args, split_args,
+                 split: bool):
         self.ctrl = np.zeros(N_CTRL, np.int64)
-        self.ctrl[[R_REQ, R_DONE, R_CLAIM, R_AHEAD]] = -1   # nothing requested yet
+        self.ctrl[[R_REQ, R_DONE, R_CLAIM, R_AHEAD, R_HEAD, R_LOW]] = -1  # nothing yet
         self._card = (fifo, outdata, field, indata, noise, fir_args)
+        self.split_args = split_args
+        self.split = int(bool(split))
         self._wake = threading.Event()
         self._k = -1
         self._thread = threading.Thread(target=self._loop, name="bpc-loopback-plant",
@@ -322,7 +352,7 @@ class _PlantWorker:
     def _loop(self) -> None:
         ctrl, fir_args = self.ctrl, self._card[-1]
         while True:
-            if _serve(ctrl, self.SPINS, fir_args) < 0:
+            if _serve(ctrl, self.SPINS, fir_args, self.split) < 0:
                 return
             self._wake.clear()
             _ctrl_set(ctrl, R_ASLEEP, 1)
@@ -339,7 +369,7 @@ class _PlantWorker:
         if _post(self.ctrl, self._k, fifo, slot_out, outdata, slot_in, fir_args):
             self._wake.set()
         while not _finish(self.ctrl, self._k, self.SPINS, field, indata, noise, k_noise,
-                          fir_args):
+                          fir_args, self.split_args, self.split):
             self.nudge()
 
     def nudge(self) -> None:
@@ -362,7 +392,7 @@ class LoopbackBackend:
 
     def __init__(self, plant: PlantModel, *, fs: float, block: int, latency_blocks: int = 1,
                  paced: bool = False, seed: int = 1, faults=None, dtype=np.float32,
-                 plant_thread: bool = False):
+                 plant_thread: bool = False, plant_split: bool | None = None):
         if latency_blocks < 1:
             raise ValueError("latency_blocks must be >= 1: an output cannot reach the "
                              "input of the same callback")
@@ -399,6 +429,10 @@ class LoopbackBackend:
         # the run-ahead part of the plant beside the callback (not with faults, whose
         # hooks act on the plant's input between blocks: there the card stays serial)
         self.plant_thread = bool(plant_thread) and self.faults is None
+        # and the smallest level's in-block part in the card's thread, where it pays
+        # (``MimoFir.split_pays``; ``plant_split`` True or False: as told, for tests)
+        split = self._fir.split_pays(self.block) if plant_split is None else plant_split
+        self.plant_split = self.plant_thread and bool(split)
         self._worker = None
         self._error = None
         # unpaced, with no faults: runs of blocks in one jitted call with the engine's
@@ -436,14 +470,16 @@ class LoopbackBackend:
             eng_args, times = get()
             run_blocks(0, 0, 0, False, self.latency_blocks, _NO_CTRL, 0, self._fifo, -1,
                        self._outdata, self._field, self._indata, self._card_noise,
-                       self._fir.args, eng_args, times)
+                       self._fir.args, self._fir.split_args, int(self.plant_split),
+                       eng_args, times)
 
     def start(self, callback) -> None:
         self._callback = callback
         self._t0 = time.perf_counter()
         if self.plant_thread and self._worker is None:
             self._worker = _PlantWorker(self._fifo, self._outdata, self._field, self._indata,
-                                        self._card_noise, self._fir.args)
+                                        self._card_noise, self._fir.args,
+                                        self._fir.split_args, self.plant_split)
         self._jit = self._jit_block(callback)
         if self.paced:
             self._running = True
@@ -515,7 +551,8 @@ class LoopbackBackend:
             done, posted = run_blocks(n, self._k, kw, posted, self.latency_blocks, ctrl,
                                       spins, self._fifo, self._pending, self._outdata,
                                       self._field, self._indata, self._card_noise,
-                                      self._fir.args, eng_args, times)
+                                      self._fir.args, self._fir.split_args,
+                                      int(self.plant_split), eng_args, times)
             if done:
                 self._k += done
                 self._pending = (self._k - 1) % self.latency_blocks
@@ -571,6 +608,7 @@ class LoopbackBackend:
         return {"backend": "loopback", "latency_blocks": self.latency_blocks,
                 "paced": self.paced, "plant_speed_of_sound_m_s": self.plant.speed_of_sound,
                 "plant_taps": int(self.plant.h.shape[-1]), "plant_dtype": self.dtype.name,
-                "plant_thread": self.plant_thread, "block_loop": self.loop_blocks > 0,
+                "plant_thread": self.plant_thread, "plant_split": self.plant_split,
+                "block_loop": self.loop_blocks > 0,
                 "plant_takeovers": self.plant_takeovers,
                 "sensor_noise_rms": float(np.max(self.plant.noise_rms, initial=0.0))}

@@ -37,7 +37,11 @@ which only adds to later outputs and may run at any time before the next
 block (the loopback card runs it in a thread beside the engine's callback).
 :func:`run_now` splits again, between two threads: the levels' boundaries
 inside the block (:func:`levels_now`) and the head (:func:`head`), which
-reads only the input ring; :func:`combine` adds them. Every sample receives
+reads only the input ring; :func:`combine` adds them. Where the other levels'
+boundaries inside a block outweigh the head (:meth:`MimoFir.split_pays`: blocks that
+are not a multiple of the second level's), the smallest level's go with the head
+(:func:`low_now`, into a ring of its own that :func:`combine2` adds: the same bits).
+Every sample receives
 its terms in one order whatever the blocks: the levels' parts from the
 largest level down (a sample's boundary in a larger level is never later
 than in a smaller one, and a card block runs its levels largest first), then
@@ -165,7 +169,7 @@ def _lane_fft_stamp() -> int:
 
 
 def _make_kernels():
-    global _level, _boundaries, _run_now, _run_ahead, _ingest, _head, _combine
+    global _level, _boundaries, _run_now, _run_ahead, _ingest, _head, _combine, _combine2
     # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
     # key and a dispatcher pickles differently in every process; the int stamp is a
     # cell in both functions, so both recompile when lane_fft.py changes
@@ -242,12 +246,13 @@ def _make_kernels():
     _level = level
 
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
-    def boundaries(n0, n1, last, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
-                   xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
-        """The levels' work, largest level first, for their boundaries in ``(n0, n1)``, and
-        ``n1`` itself if ``last``, into the output ring ``acc``."""
-        n_lev = lb.shape[0] if stamp >= 0 else 0    # (always: the stamp's use)
-        for lv in range(n_lev - 1, -1, -1):
+    def boundaries(n0, n1, last, lv_lo, lv_hi, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni,
+                   lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+        """The work of levels ``lv_lo .. lv_hi - 1`` (at most every level), largest level
+        first, for their boundaries in ``(n0, n1)``, and ``n1`` itself if ``last``, into the
+        output ring ``acc``."""
+        n_lev = min(lv_hi, lb.shape[0]) if stamp >= 0 else 0    # (always: the stamp's use)
+        for lv in range(n_lev - 1, lv_lo - 1, -1):
             b = lb[lv]
             m1 = n0 // b + 1
             n_b = (n1 if last else n1 - 1) // b - m1 + 1
@@ -269,8 +274,9 @@ def _make_kernels():
         engine's callback)."""
         n = state[0]
         if state[1] != n:
-            _boundaries(n - 1, n, True, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
-                        hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+            _boundaries(n - 1, n, True, 0, lb.shape[0], buf, acc, lb, ld, lk, lr, lt, lh, lx,
+                        lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi,
+                        gmax)
             state[1] = n
 
     _run_ahead = run_ahead
@@ -349,20 +355,53 @@ def _make_kernels():
 
     _combine = combine
 
+    @njit(cache=True, nogil=True, _nrt=False)
+    def combine2(n0, out, acc, acc2, hz):
+        """:func:`combine` with the smallest level's in-block part in a ring of its own
+        (:func:`low_now`): ``out = (acc + acc2) + hz``, both rings' rows cleared. The same
+        bits as :func:`combine` of one ring: a sample's smallest-level term is the last of
+        its levels' terms and comes from one boundary, so ``acc2`` holds ``0 + term`` (the
+        term itself) or 0, and ``acc + acc2`` is the one ring's last addition."""
+        n_out, nb = out.shape
+        co = acc.shape[1]
+        lmask = acc.shape[0] - 1
+        for j in range(nb):
+            q = (n0 + j) & lmask
+            for o in range(n_out):
+                out[o, j] = (acc[q, o] + acc2[q, o]) + hz[j, o]
+            for o in range(co):
+                acc[q, o] = 0.0
+                acc2[q, o] = 0.0
+
+    _combine2 = combine2
+
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
-    def levels_now(nb, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni,
-                   lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
+    def low_now(n0, nb, a, s):
+        """The smallest level's boundaries inside the block of ``nb`` samples from ``n0``
+        (already in the input ring), into the ring ``s[0]`` with the scratch ``s[1:]``
+        (:meth:`MimoFir.split_args`; ``a`` is :attr:`MimoFir.args`): the card's thread's
+        share beside :func:`levels_now` from level 1 (see :func:`combine2`). It reads the
+        level's delay line, which the last :func:`run_ahead` writes: call it after that."""
+        _boundaries(n0, n0 + nb, False, 0, 1, a[1], s[0], a[6], a[7], a[8], a[9], a[10],
+                    a[11], a[12], a[13], a[14], a[15], a[16], a[17], a[18], a[19], a[20],
+                    a[21], a[22], a[23], s[1], s[2], s[3], s[4], a[28])
+
+    @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
+    def levels_now(nb, lv_lo, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio,
+                   lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
         """The levels' part of :func:`run_now` for a block of ``nb`` samples already in the
         ring (:func:`ingest`): the last block's :func:`run_ahead` if pending, the
-        boundaries inside the block, and ``state[0]`` advanced. With :func:`head` and
-        :func:`combine` (which may run in another thread meanwhile) it is
-        :func:`run_now`, bit for bit: the loopback card's plant worker runs it while the
-        card's thread does the head."""
+        boundaries inside the block of the levels from ``lv_lo`` (0: all; 1: the smallest
+        one left to :func:`low_now`), and ``state[0]`` advanced. With :func:`head` and
+        :func:`combine` (:func:`low_now` and :func:`combine2` if ``lv_lo`` is 1), which may
+        run in another thread meanwhile, it is :func:`run_now`, bit for bit: the loopback
+        card's plant worker runs it while the card's thread does the head."""
         _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         n0 = state[0]
-        _boundaries(n0, n0 + nb, False, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
-                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+        _boundaries(n0, n0 + nb, False, lv_lo, lb.shape[0], buf, acc, lb, ld, lk, lr, lt, lh,
+                    lx, lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi,
+                    gmax)
         state[0] = n0 + nb
 
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
@@ -386,8 +425,8 @@ def _make_kernels():
         _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         n0 = _ingest(x, state, buf)
-        _boundaries(n0, n0 + nb, False, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
-                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
+        _boundaries(n0, n0 + nb, False, 0, lb.shape[0], buf, acc, lb, ld, lk, lr, lt, lh, lx,
+                    lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         _head(n0, nb, buf, hz, hd, hin)
         _combine(n0, out, acc, hz)
         state[0] = n0 + nb
@@ -403,11 +442,12 @@ def _make_kernels():
         _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
 
-    return run, run_now, run_ahead, ingest, head, combine, levels_now
+    return run, run_now, run_ahead, ingest, head, combine, levels_now, combine2, low_now
 
 
-_level = _boundaries = _run_now = _run_ahead = _ingest = _head = _combine = None
-_run, run_now, run_ahead, ingest, head, combine, levels_now = _make_kernels()
+_level = _boundaries = _run_now = _run_ahead = _ingest = _head = _combine = _combine2 = None
+(_run, run_now, run_ahead, ingest, head, combine, levels_now, combine2,
+ low_now) = _make_kernels()
 
 
 class MimoFir:
@@ -546,11 +586,61 @@ class MimoFir:
         self._zr = np.zeros((bmax, max(ci, co)), dt)
         self._zi = np.zeros((bmax, max(ci, co)), dt)
         self._state = np.zeros(2, np.int64)    # next sample; boundary done by run_ahead
+        # the smallest level's in-block part in another thread (low_now): a ring and scratch
+        b0 = self.levels[0][0] if self.levels else 2
+        self._split = (np.zeros_like(self._acc), np.zeros((gmax * (b0 + 1), co), dt),
+                       np.zeros((gmax * (b0 + 1), co), dt), np.zeros((b0, max(ci, co)), dt),
+                       np.zeros((b0, max(ci, co)), dt))
         self._args = (self._state, self._buf, self._acc, self._hz, self._hd, self._hin,
                       self._lb, self._ld, self._lk, self._lr, self._lt, self._lh, self._lx,
                       self._lio, self._lni, self._lin, self._hri, self._xr,
                       self._xi, self._rev, self._twr, self._twi, self._spr, self._spi,
                       self._yr, self._yi, self._zr, self._zi, np.int64(gmax))
+
+    @property
+    def split_args(self) -> tuple:
+        """The ring and scratch of :func:`low_now` (the smallest level's in-block part run
+        by another thread than :func:`levels_now`'s; see :meth:`split_pays`)."""
+        return self._split
+
+    # Relative cost of one (bin, output, partition, input lane) of a level's boundary (its
+    # spectral product, the share of its transforms, its transfer function streamed) to
+    # one (tap, input, output lane) multiply-add of the direct head, per sample. Measured
+    # on the development machine (2 vCPUs, AVX-512), float32, the 33 x 31 x 256 plant,
+    # each part timed alone per block (blocks of 24-64, the host's speed drifting): the
+    # head 0.7-1.0 us a sample (16 x 31 x 48 multiply-adds: 0.03-0.04 ns each), a boundary
+    # of the levels of 32, 64, 128 23-41, 43-65, 86-132 us (33 x 33 x 32 per bin: 0.6-1.2
+    # ns each); the choice only moves work between threads, never the bits
+    LEVEL_TO_HEAD_COST = 24.0
+
+    def split_pays(self, block: int) -> bool:
+        """Whether a card of blocks of ``block`` samples that runs the head in one thread
+        and :func:`levels_now` in another gains by moving the smallest level's in-block
+        boundaries to the head's thread (:func:`low_now`).
+
+        From a cost model (``LEVEL_TO_HEAD_COST``) of one block averaged over the
+        blocks' pattern against the levels' boundaries: the two threads run beside
+        each other, so a block takes the longer of the two shares, and the move pays
+        when the other levels' in-block work is at least the head's (then the longer
+        share shrinks by the smallest level's part; otherwise the head's share grows by
+        it). At blocks that are a multiple of the level of twice the smallest one (32
+        here) only the smallest has boundaries inside a block, and the move never pays.
+        """
+        block = int(block)
+        if len(self.levels) < 2 or block < 1:
+            return False
+        ci = self._buf.shape[1]
+        co = self._acc.shape[1]
+        bmax = max(b for b, _, _ in self.levels)
+        period = bmax // np.gcd(block, bmax)        # blocks before the pattern repeats
+        head = block * self._hd.shape[0] * self._hin.size * co
+        rest = 0.0
+        for lv in range(1, len(self.levels)):
+            b, _, k = self.levels[lv]
+            n_in = sum((n0 + block - 1) // b - n0 // b
+                       for n0 in range(0, period * block, block)) / period
+            rest += n_in * self.LEVEL_TO_HEAD_COST * (b + 1) * int(self._lni[lv]) * k * ci
+        return bool(rest >= head)
 
     @property
     def n_pairs(self) -> int:
@@ -568,7 +658,7 @@ class MimoFir:
 
     def reset(self) -> None:
         """Forget the input history (as if all past input were zero)."""
-        for a in (self._buf, self._acc, self._xr, self._xi):
+        for a in (self._buf, self._acc, self._xr, self._xi, self._split[0]):
             a[:] = 0.0
         self._state[:] = 0
 
