@@ -139,7 +139,8 @@ def test_rolling_window_keeps_the_last_samples_in_order():
 def test_jitted_block_loop_gives_the_same_run(monkeypatch, thread):
     """The unpaced card's runs of blocks in one jitted call (``loopback.run_blocks``) give the
     run that block-by-block Python gives, bit for bit; with a plant worker that falls asleep
-    between blocks (a spin limit of 20 pauses), the loop's returns to wake it too."""
+    between blocks (no idle spin; the card's wait 20 pauses), the loop's returns to wake it
+    too."""
     from bpc_rt.audio import loopback
     from bpc_rt.audio.factory import make_backend
     from bpc_rt.geometry import build_geometry
@@ -147,6 +148,7 @@ def test_jitted_block_loop_gives_the_same_run(monkeypatch, thread):
     from bpc_rt.signals import make_primary
 
     monkeypatch.setattr(loopback._PlantWorker, "SPINS", 20)
+    monkeypatch.setattr(loopback._PlantWorker, "IDLE_S", 0.0)
     cfg = _cfg("loopback-broadband.yaml", control={"duration_s": 2.0, "off_s": 0.5,
                                                    "measure_s": 0.5, "fade_s": 0.25},
                loopback={"plant_thread": thread})

@@ -212,11 +212,12 @@ def test_prepare_loads_the_plant_workers_functions():
 @pytest.mark.parametrize("block, split", [(16, False), (48, False), (48, True)])
 def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block, split):
     """A worker that has not taken a block when the card's thread has run its head
-    (descheduled, or asleep: here it sleeps after 1 pause of spinning, so nearly every
-    block) loses it to the card's thread, which runs the block's whole plant itself: the
+    (descheduled, or asleep: here it sleeps as soon as it has no request, so nearly
+    every block) loses it to the card's thread, which runs the block's whole plant itself: the
     card's inputs are still bit-for-bit the serial card's."""
     from bpc_rt.audio import loopback
     monkeypatch.setattr(loopback._PlantWorker, "SPINS", 1)
+    monkeypatch.setattr(loopback._PlantWorker, "IDLE_S", 0.0)
     cfg, geo, plan = _setup(1)
     plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
     rng = np.random.default_rng(8)
@@ -244,6 +245,32 @@ def test_split_pays_where_other_levels_work_inside_the_block():
     assert pays == {16: False, 32: False, 36: True, 48: True, 64: False}
     assert not MimoFir(h[:, :, :16], 48).split_pays(48)      # no levels: nothing to move
     assert MimoFir(h, 48).levels[0][0] == 16
+
+
+@pytest.mark.parametrize("idle_s, most, least", [(None, 2, 0), (0.0005, None, 15)])
+def test_unpaced_worker_stays_awake_through_a_slow_callback(monkeypatch, idle_s, most,
+                                                            least):
+    """An unpaced card's worker spins (``IDLE_S``, 20 ms) through callbacks of 3 ms (longer
+    than the 1.5 ms it spun before, after which every block found it asleep and woke it):
+    at most a wake or two in 20 blocks; with a bound shorter than the callback, nearly
+    every block wakes it (so the count can fail)."""
+    import time as _time
+    from bpc_rt.audio import loopback
+    if idle_s is not None:
+        monkeypatch.setattr(loopback._PlantWorker, "IDLE_S", idle_s)
+    cfg, geo, plan = _setup(1)
+    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+    card = LoopbackBackend(plant, fs=plan.fs, block=16, plant_thread=True)
+
+    def cb(indata, outdata, frames, t, status):
+        _time.sleep(0.003)
+        outdata.fill(0.0)
+
+    card.start(cb)
+    card.advance(20)
+    wakes = card._worker.wakes
+    card.stop()
+    assert wakes >= least and (most is None or wakes <= most)
 
 
 def test_plant_thread_config_and_faults():

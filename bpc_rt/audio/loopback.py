@@ -76,7 +76,8 @@ def _make_card_kernels():
     _fir_combine2, _fir_low = mimo_fir.combine2, mimo_fir.low_now
     here = Path(mimo_fir.__file__)
     stamp = files_stamp(here, here.with_name("lane_fft.py"),
-                        here.parent.parent / "kernels" / "_atomics.py")
+                        here.parent.parent / "kernels" / "_atomics.py",
+                        here.parent.parent / "kernels" / "_clock.py")
 
     @njit(cache=True, nogil=True, _nrt=False)
     def store_out(fifo, slot_out, outdata):
@@ -188,14 +189,15 @@ def _make_card_kernels():
         return True
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def serve(ctrl, spins, fir_args, lv_lo):
+    def serve(ctrl, idle_ns, fir_args, lv_lo):
         """The worker's loop (nogil): for each requested block it wins the claim of (see
         ``finish``), the plant's levels inside it from level ``lv_lo`` (1 on a split
         card: the smallest is the card's thread's; ``mimo_fir.levels_now``), then
         ``done``, then the run-ahead part while the engine's callback runs. Returns -1
-        on stop, 0 after ``spins`` pauses with no request (the caller then blocks until
-        woken)."""
-        n = 0 if stamp >= 0 else spins
+        on stop, 0 after ``idle_ns`` of spinning with no request (the clock read every
+        256 pauses; the caller then blocks until woken)."""
+        n = 0 if stamp >= 0 else 1
+        idle_since = monotonic_ns()
         while True:
             if load_seqcst(ctrl, R_STOP) != 0:
                 return -1
@@ -209,11 +211,14 @@ def _make_card_kernels():
                     store_seqcst(ctrl, R_DONE, req)
                     _fir_ahead(*fir_args)
                     store_seqcst(ctrl, R_AHEAD, req)
+                idle_since = monotonic_ns()
                 continue
             pause()
             n += 1
-            if n > spins:
-                return 0
+            if n >= 256:
+                n = 0
+                if monotonic_ns() - idle_since > idle_ns:
+                    return 0
 
     return card_block, ctrl_get, ctrl_set, post, finish, serve
 
@@ -311,7 +316,7 @@ def _warm_worker(dtype) -> None:
     _finish(ctrl, 0, 0, field, indata, noise, 0, args, fir.split_args, 1)
     _ctrl_set(ctrl, R_STOP, 1)
     _ctrl_get(ctrl, R_STOP)
-    _serve(ctrl, 0, args, 1)                        # returns at once: stopped
+    _serve(ctrl, np.int64(0), args, 1)              # returns at once: stopped
 
 
 class _PlantWorker:
@@ -327,22 +332,39 @@ class _PlantWorker:
     part (``mimo_fir.run_ahead``: the levels' work at the block's last boundary) beside
     the callback. The levels' data
     stay in the worker's core's cache, away from the controller's. Hand-overs are atomic
-    flags, spun on for a bounded time (``SPINS`` pauses, about 1 ms here), after which
-    the worker blocks on an event (set by the next request). A worker that has not taken
+    flags, spun on for a bounded time, after which the worker blocks on an event (set by
+    the next request): ``IDLE_S`` with no request (``IDLE_S_PACED`` on a paced card,
+    whose blocks come a period apart), ``SPINS`` pauses for the card's thread waiting on
+    the worker's part before it returns to Python (to wake the worker, or see it dead).
+
+    The unpaced bound is long on purpose. At 1.5 ms (the 50,000 pauses it was, at 30
+    ns a pause tonight) the worker on the 2-vCPU development machine fell into a cycle:
+    asleep, each request woke it on the card's thread's own CPU, where its spinning
+    took turns with the block; the block outlasted the spin, the worker slept again, and
+    the next block found it asleep. The full loop of an unseen set-up (fs 1800, blocks
+    of 36; 412 blocks) then had 380-395 takeovers and 356-386 wakes, and ran at
+    0.077-0.104 s/s against 0.031-0.046 for the serial card in the same processes (the
+    host stealing 0.2-1.4 %). A bound longer than any block leaves no sleep to wake from
+    while the card streams: 20 ms, in seconds, not pauses (whose length differs by 10x
+    between processors). A worker that has not taken
     a block by the time the card's thread has run the head (descheduled: a virtual
     machine's stolen time, or asleep) loses it to the card's thread, which runs the
     block's whole plant as the serial card does, instead of waiting (``finish``); the
     results are bit-for-bit the serial card's either way."""
 
-    SPINS = 50_000    # pauses: 0.95-1.00 ms on the development machine (fxlms.pause_loop)
+    SPINS = 50_000      # pauses: 1.0-1.5 ms on the development machine (fxlms.pause_loop)
+    IDLE_S = 0.020      # the worker's spin with no request, unpaced
+    IDLE_S_PACED = 0.001
 
     def __init__(self, fifo, outdata, field, indata, noise, fir_args, split_args,
-                 split: bool):
+                 split: bool, paced: bool = False):
         self.ctrl = np.zeros(N_CTRL, np.int64)
         self.ctrl[[R_REQ, R_DONE, R_CLAIM, R_AHEAD, R_HEAD, R_LOW]] = -1  # nothing yet
         self._card = (fifo, outdata, field, indata, noise, fir_args)
         self.split_args = split_args
         self.split = int(bool(split))
+        self.idle_ns = int(1e9 * (self.IDLE_S_PACED if paced else self.IDLE_S))
+        self.wakes = 0              # requests that found it asleep (block by block)
         self._wake = threading.Event()
         self._k = -1
         self._thread = threading.Thread(target=self._loop, name="bpc-loopback-plant",
@@ -352,7 +374,7 @@ class _PlantWorker:
     def _loop(self) -> None:
         ctrl, fir_args = self.ctrl, self._card[-1]
         while True:
-            if _serve(ctrl, self.SPINS, fir_args, self.split) < 0:
+            if _serve(ctrl, self.idle_ns, fir_args, self.split) < 0:
                 return
             self._wake.clear()
             _ctrl_set(ctrl, R_ASLEEP, 1)
@@ -367,6 +389,7 @@ class _PlantWorker:
         self._k += 1
         fifo, outdata, field, indata, noise, fir_args = self._card
         if _post(self.ctrl, self._k, fifo, slot_out, outdata, slot_in, fir_args):
+            self.wakes += 1
             self._wake.set()
         while not _finish(self.ctrl, self._k, self.SPINS, field, indata, noise, k_noise,
                           fir_args, self.split_args, self.split):
@@ -479,7 +502,8 @@ class LoopbackBackend:
         if self.plant_thread and self._worker is None:
             self._worker = _PlantWorker(self._fifo, self._outdata, self._field, self._indata,
                                         self._card_noise, self._fir.args,
-                                        self._fir.split_args, self.plant_split)
+                                        self._fir.split_args, self.plant_split,
+                                        self.paced)
         self._jit = self._jit_block(callback)
         if self.paced:
             self._running = True
