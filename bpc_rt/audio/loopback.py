@@ -69,11 +69,11 @@ def _make_card_kernels():
     ``card_block`` are reached as globals (a dispatcher in a closure cell
     misses numba's cache)."""
     global _fir_run, _card_block, _store_out, _to_indata
-    global _fir_ingest, _fir_head, _fir_combine, _fir_levels, _fir_combine2, _fir_low
+    global _fir_ingest, _fir_head, _fir_combine, _fir_levels, _fir_low
     _fir_run = mimo_fir._run
     _fir_ingest, _fir_head = mimo_fir.ingest, mimo_fir.head
     _fir_combine, _fir_levels = mimo_fir.combine, mimo_fir.levels_now
-    _fir_combine2, _fir_low = mimo_fir.combine2, mimo_fir.low_now
+    _fir_low = mimo_fir.low_now
     here = Path(mimo_fir.__file__)
     stamp = files_stamp(here, here.with_name("lane_fft.py"),
                         here.parent.parent / "kernels" / "_atomics.py",
@@ -176,10 +176,7 @@ def _make_card_kernels():
             n += 1
             if n > spins:
                 return False
-        if split:
-            _fir_combine2(n0, field, fir_args[2], split_args[0], fir_args[3])
-        else:
-            _fir_combine(n0, field, fir_args[2], fir_args[3])
+        _fir_combine(n0, field, fir_args[2], fir_args[3], split_args[0], split != 0)
         _to_indata(field, indata, noise, k_noise)
         if taken:
             _fir_ahead(*fir_args)
@@ -224,7 +221,7 @@ def _make_card_kernels():
 
 
 _fir_run = _card_block = _store_out = _to_indata = None
-_fir_ingest = _fir_head = _fir_combine = _fir_levels = _fir_combine2 = _fir_low = None
+_fir_ingest = _fir_head = _fir_combine = _fir_levels = _fir_low = None
 _fir_ahead = mimo_fir.run_ahead
 card_block, _ctrl_get, _ctrl_set, _post, _finish, _serve = _make_card_kernels()
 

@@ -40,7 +40,7 @@ inside the block (:func:`levels_now`) and the head (:func:`head`), which
 reads only the input ring; :func:`combine` adds them. Where the other levels'
 boundaries inside a block outweigh the head (:meth:`MimoFir.split_pays`: blocks that
 are not a multiple of the second level's), the smallest level's go with the head
-(:func:`low_now`, into a ring of its own that :func:`combine2` adds: the same bits).
+(:func:`low_now`, into a ring of its own that :func:`combine` adds: the same bits).
 Every sample receives
 its terms in one order whatever the blocks: the levels' parts from the
 largest level down (a sample's boundary in a larger level is never later
@@ -169,7 +169,7 @@ def _lane_fft_stamp() -> int:
 
 
 def _make_kernels():
-    global _level, _boundaries, _run_now, _run_ahead, _ingest, _head, _combine, _combine2
+    global _level, _boundaries, _run_now, _run_ahead, _ingest, _head, _combine
     # ``_level`` a global, not a closure cell: numba hashes the cells into the cache
     # key and a dispatcher pickles differently in every process; the int stamp is a
     # cell in both functions, so both recompile when lane_fft.py changes
@@ -340,47 +340,38 @@ def _make_kernels():
     _head = head
 
     @njit(cache=True, nogil=True, _nrt=False)
-    def combine(n0, out, acc, hz):
+    def combine(n0, out, acc, hz, acc2, two):
         """``out[o, j] = acc + hz`` for samples ``n0 + j`` (the levels' parts, then the
-        direct part), and those rows of the output ring cleared."""
+        direct part), and those rows of the output ring cleared; if ``two``, with the
+        smallest level's in-block part in a ring of its own (:func:`low_now`): ``(acc +
+        acc2) + hz``, both rings' rows cleared. The same bits as one ring: a sample's
+        smallest-level term is the last of its levels' terms and comes from one boundary,
+        so ``acc2`` holds ``0 + term`` (the term itself) or 0, and ``acc + acc2`` is the one
+        ring's last addition."""
         n_out, nb = out.shape
         co = acc.shape[1]
         lmask = acc.shape[0] - 1
         for j in range(nb):
             q = (n0 + j) & lmask
-            for o in range(n_out):
-                out[o, j] = acc[q, o] + hz[j, o]
+            if two:
+                for o in range(n_out):
+                    out[o, j] = (acc[q, o] + acc2[q, o]) + hz[j, o]
+                for o in range(co):
+                    acc2[q, o] = 0.0
+            else:
+                for o in range(n_out):
+                    out[o, j] = acc[q, o] + hz[j, o]
             for o in range(co):
                 acc[q, o] = 0.0
 
     _combine = combine
-
-    @njit(cache=True, nogil=True, _nrt=False)
-    def combine2(n0, out, acc, acc2, hz):
-        """:func:`combine` with the smallest level's in-block part in a ring of its own
-        (:func:`low_now`): ``out = (acc + acc2) + hz``, both rings' rows cleared. The same
-        bits as :func:`combine` of one ring: a sample's smallest-level term is the last of
-        its levels' terms and comes from one boundary, so ``acc2`` holds ``0 + term`` (the
-        term itself) or 0, and ``acc + acc2`` is the one ring's last addition."""
-        n_out, nb = out.shape
-        co = acc.shape[1]
-        lmask = acc.shape[0] - 1
-        for j in range(nb):
-            q = (n0 + j) & lmask
-            for o in range(n_out):
-                out[o, j] = (acc[q, o] + acc2[q, o]) + hz[j, o]
-            for o in range(co):
-                acc[q, o] = 0.0
-                acc2[q, o] = 0.0
-
-    _combine2 = combine2
 
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
     def low_now(n0, nb, a, s):
         """The smallest level's boundaries inside the block of ``nb`` samples from ``n0``
         (already in the input ring), into the ring ``s[0]`` with the scratch ``s[1:]``
         (:meth:`MimoFir.split_args`; ``a`` is :attr:`MimoFir.args`): the card's thread's
-        share beside :func:`levels_now` from level 1 (see :func:`combine2`). It reads the
+        share beside :func:`levels_now` from level 1 (see :func:`combine`). It reads the
         level's delay line, which the last :func:`run_ahead` writes: call it after that."""
         _boundaries(n0, n0 + nb, False, 0, 1, a[1], s[0], a[6], a[7], a[8], a[9], a[10],
                     a[11], a[12], a[13], a[14], a[15], a[16], a[17], a[18], a[19], a[20],
@@ -393,9 +384,10 @@ def _make_kernels():
         ring (:func:`ingest`): the last block's :func:`run_ahead` if pending, the
         boundaries inside the block of the levels from ``lv_lo`` (0: all; 1: the smallest
         one left to :func:`low_now`), and ``state[0]`` advanced. With :func:`head` and
-        :func:`combine` (:func:`low_now` and :func:`combine2` if ``lv_lo`` is 1), which may
-        run in another thread meanwhile, it is :func:`run_now`, bit for bit: the loopback
-        card's plant worker runs it while the card's thread does the head."""
+        :func:`combine` (and :func:`low_now` if ``lv_lo`` is 1, with ``combine``'s two
+        rings), which may run in another thread meanwhile, it is :func:`run_now`, bit for
+        bit: the loopback card's plant worker runs it while the card's thread does the
+        head."""
         _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         n0 = state[0]
@@ -428,7 +420,7 @@ def _make_kernels():
         _boundaries(n0, n0 + nb, False, 0, lb.shape[0], buf, acc, lb, ld, lk, lr, lt, lh, lx,
                     lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         _head(n0, nb, buf, hz, hd, hin)
-        _combine(n0, out, acc, hz)
+        _combine(n0, out, acc, hz, acc, False)
         state[0] = n0 + nb
 
     _run_now = run_now
@@ -442,12 +434,11 @@ def _make_kernels():
         _run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
                    hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
 
-    return run, run_now, run_ahead, ingest, head, combine, levels_now, combine2, low_now
+    return run, run_now, run_ahead, ingest, head, combine, levels_now, low_now
 
 
-_level = _boundaries = _run_now = _run_ahead = _ingest = _head = _combine = _combine2 = None
-(_run, run_now, run_ahead, ingest, head, combine, levels_now, combine2,
- low_now) = _make_kernels()
+_level = _boundaries = _run_now = _run_ahead = _ingest = _head = _combine = None
+_run, run_now, run_ahead, ingest, head, combine, levels_now, low_now = _make_kernels()
 
 
 class MimoFir:
