@@ -94,5 +94,6 @@ def test_control_on_jack_dummy_server(tmp_path):
     if steal is None or steal < STEAL_NOTED:
         assert rep["xruns"] <= 2 and rep["xrun_causes"]["work"] == 0, why
         assert cb["p999"] < 0.25 * period and cb["cpu"]["p999"] < 0.25 * period, why
-    assert rep["mean_attenuation_mics_db"] >= 20.0
+    assert rep["mean_attenuation_mics_db"] >= 20.0, (why, rep["xrun_log"][:10],
+                                                     rep["attenuation_mics_db"])
     assert run.stdout.count("adapt") >= 25

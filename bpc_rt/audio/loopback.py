@@ -327,27 +327,27 @@ class _PlantWorker:
     (``mimo_fir.low_now``, into a ring of its own); the card's thread adds the parts
     when the worker reports its part done, and the worker goes on with the run-ahead
     part (``mimo_fir.run_ahead``: the levels' work at the block's last boundary) beside
-    the callback. The levels' data
-    stay in the worker's core's cache, away from the controller's. Hand-overs are atomic
-    flags, spun on for a bounded time, after which the worker blocks on an event (set by
-    the next request): ``IDLE_S`` with no request (``IDLE_S_PACED`` on a paced card,
-    whose blocks come a period apart), ``SPINS`` pauses for the card's thread waiting on
-    the worker's part before it returns to Python (to wake the worker, or see it dead).
+    the callback. The levels' data stay in the worker's core's cache, away from the
+    controller's. A worker that has not taken a block by the time the card's thread has
+    run its part (descheduled: a virtual machine's stolen time, or asleep) loses it to
+    the card's thread, which runs the block's whole plant as the serial card does,
+    instead of waiting (``finish``); the results are bit-for-bit the serial card's either
+    way.
 
-    The unpaced bound is long on purpose. At 1.5 ms (the 50,000 pauses it was, at 30
-    ns a pause tonight) the worker on the 2-vCPU development machine fell into a cycle:
-    asleep, each request woke it on the card's thread's own CPU, where its spinning
-    took turns with the block; the block outlasted the spin, the worker slept again, and
-    the next block found it asleep. The full loop of an unseen set-up (fs 1800, blocks
-    of 36; 412 blocks) then had 380-395 takeovers and 356-386 wakes, and ran at
-    0.077-0.104 s/s against 0.031-0.046 for the serial card in the same processes (the
-    host stealing 0.2-1.4 %). A bound longer than any block leaves no sleep to wake from
-    while the card streams: 20 ms, in seconds, not pauses (whose length differs by 10x
-    between processors). A worker that has not taken
-    a block by the time the card's thread has run the head (descheduled: a virtual
-    machine's stolen time, or asleep) loses it to the card's thread, which runs the
-    block's whole plant as the serial card does, instead of waiting (``finish``); the
-    results are bit-for-bit the serial card's either way."""
+    Hand-overs are atomic flags, spun on for a bounded time, after which the worker
+    blocks on an event (set by the next request): ``IDLE_S`` with no request
+    (``IDLE_S_PACED`` on a paced card, whose blocks come a period apart), ``SPINS``
+    pauses for the card's thread waiting on the worker's part before it returns to
+    Python (to wake the worker, or see it dead). The unpaced bound is long on purpose.
+    At 1.5 ms (the 50,000 pauses it was, at 30 ns a pause tonight) the worker on the
+    2-vCPU development machine fell into a cycle: asleep, each request woke it on the
+    card's thread's own CPU, where its spinning took turns with the block; the block
+    outlasted the spin, the worker slept again, and the next block found it asleep.
+    The full loop of an unseen set-up (fs 1800, blocks of 36; 412 blocks) then had
+    380-395 takeovers and 356-386 wakes, and ran at 0.066-0.104 s/s against 0.031-0.046
+    for the serial card in the same processes (the host stealing 0.2-1.4 %). A bound
+    longer than any block leaves no sleep to wake from while the card streams: 20 ms,
+    in seconds, not pauses (whose length differs by 10x between processors)."""
 
     SPINS = 50_000      # pauses: 1.0-1.5 ms on the development machine (fxlms.pause_loop)
     IDLE_S = 0.020      # the worker's spin with no request, unpaced
