@@ -236,13 +236,15 @@ def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block
 
 def test_split_pays_where_other_levels_work_inside_the_block():
     """The smallest level moves to the head's thread only where the other levels have
-    boundaries inside a block worth at least the head: never at blocks that are a multiple
-    of the second level's (only the smallest has boundaries inside them), nor with no
-    levels; at 36 or 48 for a long plant, yes."""
+    boundaries inside a block worth at least the head: never at blocks that divide the
+    second level's (only the smallest has boundaries inside them), nor with no levels; at
+    36 or 48 for a long plant, yes."""
     from bpc_rt.audio.mimo_fir import MimoFir
     h = np.random.default_rng(0).standard_normal((12, 10, 256))
-    pays = {b: MimoFir(h, b).split_pays(b) for b in (16, 32, 36, 48, 64)}
-    assert pays == {16: False, 32: False, 36: True, 48: True, 64: False}
+    pays = {b: MimoFir(h, b).split_pays(b) for b in (16, 32, 36, 48)}
+    assert pays == {16: False, 32: False, 36: True, 48: True}
+    # 64 (one boundary of the level of 32 inside a block) is the model's to weigh: the
+    # head's four blocks of 16 against it, about even on this small plant
     assert not MimoFir(h[:, :, :16], 48).split_pays(48)      # no levels: nothing to move
     assert MimoFir(h, 48).levels[0][0] == 16
 

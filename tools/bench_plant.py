@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Benchmark the loopback plant (``bpc_rt.audio.mimo_fir.MimoFir``) per card block.
 
-Usage: ``python tools/bench_plant.py [--blocks N] [--partitions 4,8,16] [--json FILE]``
+Usage: ``python tools/bench_plant.py [--blocks N] [--partitions 4,8,16] [--json FILE]
+[--split 24,32,36]``
 
 For each config (configs/loopback.yaml, loopback-broadband.yaml at 2048 Hz,
 loopback-48k.yaml at 48 kHz) the true plant of the loopback card is built and
@@ -38,6 +39,14 @@ head about 30 us, the FFT levels' transforms 27 us, their spectral products
 from L3 (the L2 is 2 MB): with zero latency every level costs about one
 transfer-function row per sample and path whatever its block, so this part
 does not shrink with another partition; float32 halves those bytes.
+
+``--split 24,32,36`` instead times, at each of those blocks, the parts of a block
+alone (the head, each level's boundaries inside the block) against the cost model of
+``MimoFir.split_pays`` (``work_units``), and prints the measured level/head cost
+ratio beside ``LEVEL_TO_HEAD_COST`` and both choices. Measured here (one run,
+``--configs /tmp/s13/ub2.yaml,loopback-48k.yaml --split 24,32,36,40,48,64``): the head
+0.031-0.046 ns a unit, a level's boundary 0.86-1.45, ratio 25-35; the model and the
+timed parts chose the same at all 12 blocks.
 """
 
 from __future__ import annotations
@@ -121,6 +130,55 @@ def card_overhead_ms(cfg, n_blocks: int) -> tuple:
     return 1e3 * float(np.median(tc)), 1e3 * float(np.median(tp))
 
 
+def split_parts(h, block: int, n_blocks: int) -> dict:
+    """Each part of a block of the float32 plant timed alone (``--split``): the head, and
+    every level's boundaries inside the block; against ``MimoFir.work_units``, the cost
+    model of ``MimoFir.split_pays`` (which moves the smallest level's in-block part to the
+    head's thread where the other levels' in-block work is at least the head's)."""
+    from bpc_rt.audio import mimo_fir as mf
+    fir = mf.MimoFir(h, block, dtype=np.float32)
+    a = fir.args
+    state, lb = a[0], a[6]
+    rng = np.random.default_rng(0)
+    xs = [np.ascontiguousarray(0.1 * rng.standard_normal((fir.n_in, block)), np.float32)
+          for _ in range(16)]
+    out = np.zeros((fir.n_out, block), np.float32)
+    for k in range(50):
+        fir.process(xs[k % 16], out)
+    clock = time.perf_counter_ns
+    head_ns, lev_ns, lev_n = 0, np.zeros(len(lb)), np.zeros(len(lb))
+    for k in range(n_blocks):                  # run_now's steps, each timed
+        mf.run_ahead(*a)
+        n0 = mf.ingest(xs[k % 16], state, a[1])
+        t0 = clock()
+        mf.head(n0, block, a[1], a[3], a[4], a[5])
+        head_ns += clock() - t0
+        for lv in range(len(lb) - 1, -1, -1):
+            b = int(lb[lv])
+            m1 = n0 // b + 1
+            n_b = (n0 + block - 1) // b - m1 + 1
+            if n_b > 0:
+                t0 = clock()
+                mf._level(lv, m1, n_b, a[1], *a[6:28], a[2])
+                lev_ns[lv] += clock() - t0
+                lev_n[lv] += n_b
+        state[0] = n0 + block
+        mf.combine(n0, out, a[2], a[3], a[2], False)
+    head_u, levels = fir.work_units(block)
+    head_us = head_ns / n_blocks / 1e3
+    per_lv = [{"b": int(lb[lv]), "boundaries_per_block": float(lev_n[lv] / n_blocks),
+               "us_per_block": float(lev_ns[lv] / n_blocks / 1e3),
+               "ns_per_unit": float(lev_ns[lv] / lev_n[lv] / levels[lv][1])
+               if lev_n[lv] else None} for lv in range(len(lb))]
+    ratios = [r["ns_per_unit"] / (head_ns / n_blocks / head_u) for r in per_lv[1:]
+              if r["ns_per_unit"]]
+    rest_us = sum(r["us_per_block"] for r in per_lv[1:])
+    return {"head_us_per_block": head_us, "head_ns_per_unit": head_ns / n_blocks / head_u,
+            "levels": per_lv, "measured_level_to_head": float(np.median(ratios))
+            if ratios else None, "model_says_split": fir.split_pays(block),
+            "measured_says_split": bool(len(lb) > 1 and rest_us >= head_us)}
+
+
 def callback_ms(name: str) -> float:
     """The controller's median callback time per block on this config (short run)."""
     from bpc_rt.modes.control import run_control
@@ -137,8 +195,32 @@ def main(argv=None) -> int:
                     help="comma-separated: names in configs/, or paths to YAML files")
     ap.add_argument("--control", action="store_true",
                     help="also time the controller's callback on each config")
+    ap.add_argument("--split", default="",
+                    help="blocks at which to time the head and each level apart, e.g. 32,36")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
+    if a.split:
+        from bpc_rt.audio.mimo_fir import MimoFir
+        res = {}
+        for name in a.configs.split(","):
+            h, _ = true_plant(load_cfg(name))
+            for blk in [int(v) for v in a.split.split(",")]:
+                r = split_parts(h, blk, a.blocks)
+                res[f"{name}@{blk}"] = r
+                lv = "; ".join(f"b{x['b']} {x['boundaries_per_block']:.2f}/block "
+                               f"{x['us_per_block']:.1f} us"
+                               + (f" ({x['ns_per_unit']:.2f} ns/unit)" if x["ns_per_unit"]
+                                  else "") for x in r["levels"])
+                meas = r["measured_level_to_head"]
+                print(f"{name} block {blk}: head {r['head_us_per_block']:.1f} us "
+                      f"({r['head_ns_per_unit']:.4f} ns/unit); {lv}; level/head cost "
+                      f"{'-' if meas is None else f'{meas:.1f}'} (model "
+                      f"{MimoFir.LEVEL_TO_HEAD_COST:g}); split: model "
+                      f"{r['model_says_split']}, measured {r['measured_says_split']}",
+                      flush=True)
+        if a.json:
+            Path(a.json).write_text(json.dumps(res, indent=1))
+        return 0
     from bpc_rt.audio.block_fir import BlockFir
     from bpc_rt.audio.mimo_fir import MimoFir
     res = {}

@@ -38,8 +38,8 @@ block (the loopback card runs it in a thread beside the engine's callback).
 :func:`run_now` splits again, between two threads: the levels' boundaries
 inside the block (:func:`levels_now`) and the head (:func:`head`), which
 reads only the input ring; :func:`combine` adds them. Where the other levels'
-boundaries inside a block outweigh the head (:meth:`MimoFir.split_pays`: blocks that
-are not a multiple of the second level's), the smallest level's go with the head
+boundaries inside a block outweigh the head (:meth:`MimoFir.split_pays`; blocks of 36 or
+48, not 32, for levels of 16, 32, ...), the smallest level's go with the head
 (:func:`low_now`, into a ring of its own that :func:`combine` adds: the same bits).
 Every sample receives
 its terms in one order whatever the blocks: the levels' parts from the
@@ -596,13 +596,14 @@ class MimoFir:
 
     # Relative cost of one (bin, output, partition, input lane) of a level's boundary (its
     # spectral product, the share of its transforms, its transfer function streamed) to
-    # one (tap, input, output lane) multiply-add of the direct head, per sample. Measured
-    # on the development machine (2 vCPUs, AVX-512), float32, the 33 x 31 x 256 plant,
-    # each part timed alone per block (blocks of 24-64, the host's speed drifting): the
-    # head 0.7-1.0 us a sample (16 x 31 x 48 multiply-adds: 0.03-0.04 ns each), a boundary
-    # of the levels of 32, 64, 128 23-41, 43-65, 86-132 us (33 x 33 x 32 per bin: 0.6-1.2
-    # ns each); the choice only moves work between threads, never the bits
-    LEVEL_TO_HEAD_COST = 24.0
+    # one (tap, input, output lane) multiply-add of the direct head (``work_units``).
+    # Measured on the development machine (2 vCPUs, AVX-512), float32, each part timed
+    # alone (``tools/bench_plant.py --split 24,32,36,40,48,64 --configs
+    # /tmp/s13/ub2.yaml,loopback-48k.yaml``: 33 x 31 x 256 and x 1024): the head 0.031-0.046
+    # ns a unit, a boundary 0.86-1.45, their ratio 25-35 by block (the model's choice and
+    # the timed parts' agreed at all 12 blocks); the choice only moves work between
+    # threads, never the bits
+    LEVEL_TO_HEAD_COST = 30.0
 
     def split_pays(self, block: int) -> bool:
         """Whether a card of blocks of ``block`` samples that runs the head in one thread
@@ -614,24 +615,36 @@ class MimoFir:
         each other, so a block takes the longer of the two shares, and the move pays
         when the other levels' in-block work is at least the head's (then the longer
         share shrinks by the smallest level's part; otherwise the head's share grows by
-        it). At blocks that are a multiple of the level of twice the smallest one (32
-        here) only the smallest has boundaries inside a block, and the move never pays.
+        it). At blocks that divide the second level's block (16 and 32 for levels of 16
+        and 32) only the smallest has boundaries inside a block, and the move never pays.
         """
         block = int(block)
         if len(self.levels) < 2 or block < 1:
             return False
+        head, levels = self.work_units(block)
+        rest = sum(n * u for n, u in levels[1:])
+        return bool(self.LEVEL_TO_HEAD_COST * rest >= head)
+
+    def work_units(self, block: int) -> tuple[int, list[tuple[float, int]]]:
+        """The cost model's counts for blocks of ``block`` samples: the head's multiply-add
+        lanes a block (samples x taps x active inputs x output lanes), and per level
+        (boundaries inside a block, averaged over the blocks' pattern; (bin, output,
+        partition, input lane) units a boundary). ``tools/bench_plant.py --split`` times
+        the same parts."""
+        block = int(block)
         ci = self._buf.shape[1]
         co = self._acc.shape[1]
-        bmax = max(b for b, _, _ in self.levels)
-        period = bmax // np.gcd(block, bmax)        # blocks before the pattern repeats
         head = block * self._hd.shape[0] * self._hin.size * co
-        rest = 0.0
-        for lv in range(1, len(self.levels)):
-            b, _, k = self.levels[lv]
+        if not self.levels:
+            return head, []
+        bmax = max(b for b, _, _ in self.levels)
+        period = bmax // int(np.gcd(block, bmax))   # blocks before the pattern repeats
+        levels = []
+        for lv, (b, _, k) in enumerate(self.levels):
             n_in = sum((n0 + block - 1) // b - n0 // b
                        for n0 in range(0, period * block, block)) / period
-            rest += n_in * self.LEVEL_TO_HEAD_COST * (b + 1) * int(self._lni[lv]) * k * ci
-        return bool(rest >= head)
+            levels.append((n_in, (b + 1) * int(self._lni[lv]) * k * ci))
+        return head, levels
 
     @property
     def n_pairs(self) -> int:
