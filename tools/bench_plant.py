@@ -43,10 +43,10 @@ does not shrink with another partition; float32 halves those bytes.
 ``--split 24,32,36`` instead times, at each of those blocks, the parts of a block
 alone (the head, each level's boundaries inside the block) against the cost model of
 ``MimoFir.split_pays`` (``work_units``), and prints the measured level/head cost
-ratio beside ``LEVEL_TO_HEAD_COST`` and both choices. Measured here (one run,
+ratio beside ``LEVEL_TO_HEAD_COST`` and both choices. Measured here (two runs,
 ``--configs /tmp/s13/ub2.yaml,loopback-48k.yaml --split 24,32,36,40,48,64``): the head
-0.031-0.046 ns a unit, a level's boundary 0.86-1.45, ratio 25-35; the model and the
-timed parts chose the same at all 12 blocks.
+0.029-0.046 ns a unit, a level's boundary 0.65-1.53, ratio 24-35; the model and the
+timed parts chose the same at all 12 blocks in both.
 """
 
 from __future__ import annotations
@@ -132,9 +132,10 @@ def card_overhead_ms(cfg, n_blocks: int) -> tuple:
 
 def split_parts(h, block: int, n_blocks: int) -> dict:
     """Each part of a block of the float32 plant timed alone (``--split``): the head, and
-    every level's boundaries inside the block; against ``MimoFir.work_units``, the cost
-    model of ``MimoFir.split_pays`` (which moves the smallest level's in-block part to the
-    head's thread where the other levels' in-block work is at least the head's)."""
+    every level's boundaries inside the block, against ``MimoFir.work_units`` (their
+    count over the blocks' pattern, and the units of each), the cost model of
+    ``MimoFir.split_pays`` (which moves the smallest level's in-block part to the head's
+    thread where the other levels' in-block work is at least the head's)."""
     from bpc_rt.audio import mimo_fir as mf
     fir = mf.MimoFir(h, block, dtype=np.float32)
     a = fir.args
@@ -145,31 +146,27 @@ def split_parts(h, block: int, n_blocks: int) -> dict:
     out = np.zeros((fir.n_out, block), np.float32)
     for k in range(50):
         fir.process(xs[k % 16], out)
+    head_u, levels = fir.work_units(block)        # (boundaries a block, units each)
     clock = time.perf_counter_ns
-    head_ns, lev_ns, lev_n = 0, np.zeros(len(lb)), np.zeros(len(lb))
-    for k in range(n_blocks):                  # run_now's steps, each timed
+    head_ns, lev_ns = 0, np.zeros(len(lb))
+    for k in range(-20, n_blocks):             # run_now's steps, each timed (after 20)
         mf.run_ahead(*a)
         n0 = mf.ingest(xs[k % 16], state, a[1])
         t0 = clock()
         mf.head(n0, block, a[1], a[3], a[4], a[5])
-        head_ns += clock() - t0
-        for lv in range(len(lb) - 1, -1, -1):
-            b = int(lb[lv])
-            m1 = n0 // b + 1
-            n_b = (n0 + block - 1) // b - m1 + 1
-            if n_b > 0:
+        head_ns += (clock() - t0) * (k >= 0)
+        for lv in range(len(lb) - 1, -1, -1):  # one level's boundaries in the block
+            if levels[lv][0]:
                 t0 = clock()
-                mf._level(lv, m1, n_b, a[1], *a[6:28], a[2])
-                lev_ns[lv] += clock() - t0
-                lev_n[lv] += n_b
+                mf._boundaries(n0, n0 + block, False, lv, lv + 1, a[1], a[2], *a[6:])
+                lev_ns[lv] += (clock() - t0) * (k >= 0)
         state[0] = n0 + block
         mf.combine(n0, out, a[2], a[3], a[2], False)
-    head_u, levels = fir.work_units(block)
     head_us = head_ns / n_blocks / 1e3
-    per_lv = [{"b": int(lb[lv]), "boundaries_per_block": float(lev_n[lv] / n_blocks),
+    per_lv = [{"b": int(lb[lv]), "boundaries_per_block": levels[lv][0],
                "us_per_block": float(lev_ns[lv] / n_blocks / 1e3),
-               "ns_per_unit": float(lev_ns[lv] / lev_n[lv] / levels[lv][1])
-               if lev_n[lv] else None} for lv in range(len(lb))]
+               "ns_per_unit": float(lev_ns[lv] / n_blocks / (levels[lv][0] * levels[lv][1]))
+               if levels[lv][0] else None} for lv in range(len(lb))]
     ratios = [r["ns_per_unit"] / (head_ns / n_blocks / head_u) for r in per_lv[1:]
               if r["ns_per_unit"]]
     rest_us = sum(r["us_per_block"] for r in per_lv[1:])

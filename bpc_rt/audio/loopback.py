@@ -163,7 +163,7 @@ def _make_card_kernels():
                 n += 1
                 if n > spins:
                     return False
-            _fir_low(n0, nb, fir_args, split_args)
+            _fir_low(n0, nb, split_args, *fir_args)
             ctrl[R_LOW] = k
         taken = False
         while load_seqcst(ctrl, R_DONE) != k:
@@ -194,7 +194,7 @@ def _make_card_kernels():
         on stop, 0 after ``idle_ns`` of spinning with no request (the clock read every
         256 pauses; the caller then blocks until woken)."""
         n = 0 if stamp >= 0 else 1
-        idle_since = monotonic_ns()
+        idle_since = -1                 # when the worker last found nothing to do
         while True:
             if load_seqcst(ctrl, R_STOP) != 0:
                 return -1
@@ -208,8 +208,10 @@ def _make_card_kernels():
                     store_seqcst(ctrl, R_DONE, req)
                     _fir_ahead(*fir_args)
                     store_seqcst(ctrl, R_AHEAD, req)
-                idle_since = monotonic_ns()
+                idle_since = -1
                 continue
+            if idle_since < 0:
+                idle_since = monotonic_ns()
             pause()
             n += 1
             if n >= 256:
@@ -293,6 +295,14 @@ run_blocks = _make_block_loop()
 _NO_CTRL = np.zeros(0, np.int64)
 
 
+def _new_ctrl() -> np.ndarray:
+    """A plant worker's hand-over flags before its first block: nothing requested, done,
+    claimed or run."""
+    ctrl = np.zeros(N_CTRL, np.int64)
+    ctrl[[R_REQ, R_DONE, R_CLAIM, R_AHEAD, R_HEAD, R_LOW]] = -1
+    return ctrl
+
+
 def _warm_worker(dtype) -> None:
     """Load (or compile) the plant worker's jitted functions, on scratch arrays of the
     card's types: each is a dispatcher of its own, loaded from numba's cache at its first
@@ -301,15 +311,14 @@ def _warm_worker(dtype) -> None:
     takeovers in bench_loop's first round, 0-5 in later ones; 2-3 with this warm-up)."""
     fir = MimoFir(np.ones((1, 1, 2)), 1, dtype=dtype)
     args = fir.args
-    ctrl = np.zeros(N_CTRL, np.int64)               # R_DONE = 0: block 0's part is done
-    ctrl[[R_HEAD, R_LOW]] = -1
+    ctrl = _new_ctrl()
+    ctrl[R_DONE] = 0                                # block 0's part is done
     fifo = np.zeros((1, 1, 1), fir.dtype)
     field = np.zeros((1, 1), fir.dtype)
     outdata = np.zeros((1, 1), np.float32)
     indata = np.zeros((1, 1), np.float32)
     noise = np.zeros((0, 1, 1), np.float32)
     _post(ctrl, 0, fifo, -1, outdata, 0, args)
-    ctrl[R_AHEAD] = -1                              # the last block's run-ahead done
     _finish(ctrl, 0, 0, field, indata, noise, 0, args, fir.split_args, 1)
     _ctrl_set(ctrl, R_STOP, 1)
     _ctrl_get(ctrl, R_STOP)
@@ -347,7 +356,9 @@ class _PlantWorker:
     380-395 takeovers and 356-386 wakes, and ran at 0.066-0.104 s/s against 0.031-0.046
     for the serial card in the same processes (the host stealing 0.2-1.4 %). A bound
     longer than any block leaves no sleep to wake from while the card streams: 20 ms,
-    in seconds, not pauses (whose length differs by 10x between processors)."""
+    in seconds, not pauses, whose length moves (19-20 ns on this machine one day, 30-31
+    the next, ``fxlms.pause_loop``) and differs between processors (Intel's optimization
+    manual: about 140 cycles from Skylake on, about 10 before)."""
 
     SPINS = 50_000      # pauses: 1.0-1.5 ms on the development machine (fxlms.pause_loop)
     IDLE_S = 0.020      # the worker's spin with no request, unpaced
@@ -355,13 +366,12 @@ class _PlantWorker:
 
     def __init__(self, fifo, outdata, field, indata, noise, fir_args, split_args,
                  split: bool, paced: bool = False):
-        self.ctrl = np.zeros(N_CTRL, np.int64)
-        self.ctrl[[R_REQ, R_DONE, R_CLAIM, R_AHEAD, R_HEAD, R_LOW]] = -1  # nothing yet
+        self.ctrl = _new_ctrl()
         self._card = (fifo, outdata, field, indata, noise, fir_args)
         self.split_args = split_args
         self.split = int(bool(split))
         self.idle_ns = int(1e9 * (self.IDLE_S_PACED if paced else self.IDLE_S))
-        self.wakes = 0              # requests that found it asleep (block by block)
+        self.wakes = 0              # times it was woken (nudge)
         self._wake = threading.Event()
         self._k = -1
         self._thread = threading.Thread(target=self._loop, name="bpc-loopback-plant",
@@ -386,8 +396,7 @@ class _PlantWorker:
         self._k += 1
         fifo, outdata, field, indata, noise, fir_args = self._card
         if _post(self.ctrl, self._k, fifo, slot_out, outdata, slot_in, fir_args):
-            self.wakes += 1
-            self._wake.set()
+            self.nudge()
         while not _finish(self.ctrl, self._k, self.SPINS, field, indata, noise, k_noise,
                           fir_args, self.split_args, self.split):
             self.nudge()
@@ -396,6 +405,7 @@ class _PlantWorker:
         """Wake the worker (asleep, or late for a block); raise if its thread died."""
         if not self._thread.is_alive():
             raise RuntimeError("the loopback card's plant worker died")
+        self.wakes += 1
         self._wake.set()
 
     def close(self) -> None:
@@ -490,8 +500,7 @@ class LoopbackBackend:
             eng_args, times = get()
             run_blocks(0, 0, 0, False, self.latency_blocks, _NO_CTRL, 0, self._fifo, -1,
                        self._outdata, self._field, self._indata, self._card_noise,
-                       self._fir.args, self._fir.split_args, int(self.plant_split),
-                       eng_args, times)
+                       self._fir.args, self._fir.split_args, 0, eng_args, times)
 
     def start(self, callback) -> None:
         self._callback = callback
@@ -565,15 +574,16 @@ class LoopbackBackend:
         :meth:`_one_block`; back in Python only to wake the plant worker."""
         eng_args, times = self._jit()
         w = self._worker
-        ctrl, spins = (_NO_CTRL, 0) if w is None else (w.ctrl, w.SPINS)
+        # the card's share of a split block follows the worker's (one flag for both)
+        ctrl, spins, split = (_NO_CTRL, 0, 0) if w is None else (w.ctrl, w.SPINS, w.split)
         posted = False
         while n > 0:
             kw = 0 if w is None else w._k + 1
             done, posted = run_blocks(n, self._k, kw, posted, self.latency_blocks, ctrl,
                                       spins, self._fifo, self._pending, self._outdata,
                                       self._field, self._indata, self._card_noise,
-                                      self._fir.args, self._fir.split_args,
-                                      int(self.plant_split), eng_args, times)
+                                      self._fir.args, self._fir.split_args, split,
+                                      eng_args, times)
             if done:
                 self._k += done
                 self._pending = (self._k - 1) % self.latency_blocks

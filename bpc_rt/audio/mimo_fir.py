@@ -367,15 +367,17 @@ def _make_kernels():
     _combine = combine
 
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
-    def low_now(n0, nb, a, s):
+    def low_now(n0, nb, split, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx,
+                lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
         """The smallest level's boundaries inside the block of ``nb`` samples from ``n0``
-        (already in the input ring), into the ring ``s[0]`` with the scratch ``s[1:]``
-        (:meth:`MimoFir.split_args`; ``a`` is :attr:`MimoFir.args`): the card's thread's
-        share beside :func:`levels_now` from level 1 (see :func:`combine`). It reads the
-        level's delay line, which the last :func:`run_ahead` writes: call it after that."""
-        _boundaries(n0, n0 + nb, False, 0, 1, a[1], s[0], a[6], a[7], a[8], a[9], a[10],
-                    a[11], a[12], a[13], a[14], a[15], a[16], a[17], a[18], a[19], a[20],
-                    a[21], a[22], a[23], s[1], s[2], s[3], s[4], a[28])
+        (already in the input ring), into the ring ``split[0]`` with the scratch
+        ``split[1:]`` (:attr:`MimoFir.split_args`; the rest is :attr:`MimoFir.args`, whose
+        ``acc`` and scratch it leaves alone): the card's thread's share beside
+        :func:`levels_now` from level 1 (see :func:`combine`). It reads the level's delay
+        line, which the last :func:`run_ahead` writes: call it after that."""
+        acc2, yr2, yi2, zr2, zi2 = split
+        _boundaries(n0, n0 + nb, False, 0, 1, buf, acc2, lb, ld, lk, lr, lt, lh, lx, lio,
+                    lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr2, yi2, zr2, zi2, gmax)
 
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
     def levels_now(nb, lv_lo, state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio,
@@ -599,10 +601,10 @@ class MimoFir:
     # one (tap, input, output lane) multiply-add of the direct head (``work_units``).
     # Measured on the development machine (2 vCPUs, AVX-512), float32, each part timed
     # alone (``tools/bench_plant.py --split 24,32,36,40,48,64 --configs
-    # /tmp/s13/ub2.yaml,loopback-48k.yaml``: 33 x 31 x 256 and x 1024): the head 0.031-0.046
-    # ns a unit, a boundary 0.86-1.45, their ratio 25-35 by block (the model's choice and
-    # the timed parts' agreed at all 12 blocks); the choice only moves work between
-    # threads, never the bits
+    # /tmp/s13/ub2.yaml,loopback-48k.yaml``: 33 x 31 x 256 and x 1024; two runs): the head
+    # 0.029-0.046 ns a unit, a boundary 0.65-1.53, their ratio 24-35 by block and run (the
+    # model's choice and the timed parts' agreed at all 12 blocks in both); the choice
+    # only moves work between threads, never the bits
     LEVEL_TO_HEAD_COST = 30.0
 
     def split_pays(self, block: int) -> bool:
