@@ -7,12 +7,14 @@ own, so the test never meets a user's server.
 """
 
 import json
+import re
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import CONFIGS, ROOT
 
@@ -94,6 +96,23 @@ def test_control_on_jack_dummy_server(tmp_path):
     if steal is None or steal < STEAL_NOTED:
         assert rep["xruns"] <= 2 and rep["xrun_causes"]["work"] == 0, why
         assert cb["p999"] < 0.25 * period and cb["cpu"]["p999"] < 0.25 * period, why
-    assert rep["mean_attenuation_mics_db"] >= 20.0, (why, rep["xrun_log"][:10],
-                                                     rep["attenuation_mics_db"])
-    assert run.stdout.count("adapt") >= 25
+    # The attenuation. The plant is a Python JACK client too, and one period it misses
+    # (descheduled) puts a block of uncancelled field into the mics: with 37-38 dB as a
+    # rule, that block alone weighs more than the rest of the report's measure_s window
+    # (4 s here). Measured: the plant stopped (SIGSTOP) for 40 ms in the window gave
+    # 19.9 dB over it and 13.7 dB for that second, with 2 xruns on the controller's
+    # side and 3 on the plant's, while the seconds before read 37.3-37.7 dB (one CI run
+    # failed at 19.7 dB so, 2026-12-20). The level the controller holds is the median
+    # second of the last eight; the window's mean must pass too when neither side of
+    # the loop lost a period in the run.
+    seconds = [float(a) for a in re.findall(r"adapt\s+mics\s+(-?[\d.]+) dB", run.stdout)]
+    assert len(seconds) >= 25, run.stdout
+    stats = [ln for ln in plant_tail.splitlines() if ln.startswith("{")]
+    plant_xruns = json.loads(stats[-1])["xruns_since_wired"] if stats else None
+    assert plant_xruns is not None, plant_tail
+    held = float(np.median(seconds[-8:]))
+    why = why + (f"plant xruns in the run {plant_xruns}", seconds[-8:], rep["xrun_log"][:10],
+                 rep["attenuation_mics_db"])
+    assert held >= 20.0, why
+    if rep["xruns"] == 0 and plant_xruns == 0:
+        assert rep["mean_attenuation_mics_db"] >= 20.0, why
