@@ -134,8 +134,9 @@ def test_callback_cpu_time_tells_work_from_not_running():
     assert worked["cpu_ms_before"] >= 1.5e3 * half
     t = eng.timing_ms()
     assert t["cpu"]["max"] >= 1.5e3 * half and t["max"] >= 2e3 * half
-    for k in ("median", "p99", "p999", "max"):
+    for k in ("median", "mean", "p99", "p999", "max"):
         assert 0.0 < t["cpu"][k] <= t[k]
+    assert t["median"] < t["mean"] < t["max"]        # the two slow blocks pull the mean up
 
 
 def test_io_kernels_allocate_nothing_per_block():

@@ -27,7 +27,7 @@ machine), ``callback_s_per_s`` the engine callback's own time (the report's
 median callback time per block period), and ``loop/kernel`` the ratio: the
 rest (plant, Python per block) is ``loop/kernel - 1`` of the kernel;
 ``card_s_per_s`` the loopback card's own share (loop minus the callback's total
-time: the plant and the per-block Python around the callback); ``plant_takeovers``
+time, its mean times the blocks: the plant and the per-block Python around the callback); ``plant_takeovers``
 the blocks whose plant worker had not taken them by the end of the card's head
 (descheduled: on a virtual machine, stolen time) and lost them to the card's thread.
 
@@ -129,7 +129,11 @@ def run_one(name: str, seconds: float) -> dict:
     stream = rep["stream_s"]          # what the card played in wall_s: the fade-out too
     n_blocks = int(round(stream * cfg.fs / cfg.audio.block))
     k, k_med = kernel_only(cfg, n_blocks)
-    cb_total = rep["callback_ms"]["median"] * 1e-3 * n_blocks
+    # the callbacks' mean, not their median: the slower blocks (the per-second work, a
+    # cold cache after Python) are the callback's too. By the median the card's column
+    # held 0.0036-0.0101 s/s of the callback's on an unseen set-up (fs 1800, blocks of 36;
+    # three runs, loops of 0.032-0.048 s/s) and 0.0015-0.0030 on loopback-broadband.yaml
+    cb_total = rep["callback_ms"]["mean"] * 1e-3 * n_blocks
     return {"loop_s_per_s": rep["wall_s"] / stream,
             "card_s_per_s": max(rep["wall_s"] - cb_total, 0.0) / stream,
             "kernel_s_per_s": k / stream,

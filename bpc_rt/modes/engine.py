@@ -387,7 +387,7 @@ class Engine:
         return int(self.counters[C_BLOCKS])
 
     def timing_ms(self) -> dict:
-        """Callback time over the timing ring (median, p99, p99.9) and all time (max), ms;
+        """Callback time over the timing ring (median, mean, p99, p99.9) and all time (max), ms;
         under ``"cpu"`` the same of the audio thread's CPU time in the callback. Wall time
         minus CPU time is the time the thread did not run inside its callback: preempted,
         or its (virtual) CPU stolen by the host. The CPU time is the controller's own
@@ -396,13 +396,13 @@ class Engine:
         keep = self.timing[:n] > 0
         v, u = self.timing[:n][keep], self.cpu_timing[:n][keep]
         if v.size == 0:
-            return {"median": None, "p99": None, "p999": None, "max": None,
-                    "window_blocks": 0,
-                    "cpu": {"median": None, "p99": None, "p999": None, "max": None}}
+            none = {"median": None, "mean": None, "p99": None, "p999": None, "max": None}
+            return {**none, "window_blocks": 0, "cpu": dict(none)}
 
         def figures(x, top):
             ms = 1e3 * x
-            return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
+            return {"median": float(np.median(ms)), "mean": float(np.mean(ms)),
+                    "p99": float(np.percentile(ms, 99)),
                     "p999": float(np.percentile(ms, 99.9)), "max": 1e3 * float(top)}
 
         out = figures(v, self.tmax[0])
