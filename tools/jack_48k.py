@@ -285,10 +285,11 @@ def _unnormalised_step(data, paths, n_taps):
     from bpc_rt.geometry import build_geometry
     from bpc_rt.modes.control import nominal_power
     from bpc_rt.modes.plan import make_plan
+    from bpc_rt.signals import make_primary
     c = validate_data(data)
     plan = make_plan(c, build_geometry(c.geometry))
-    sig = data["signal"]
-    ref_power = sig["level"] ** 2 / 2 if sig["kind"] == "tone" else sig["level"] ** 2
+    # the command's power as the controller takes it (a wav's too: it has no level)
+    ref_power = make_primary(c.signal, plan.fs).power
     return data["control"]["step"] / nominal_power(np.load(paths)["g_hat"], plan, ref_power,
                                                    n_taps)
 
