@@ -27,9 +27,10 @@ machine), ``callback_s_per_s`` the engine callback's own time (the report's
 median callback time per block period), and ``loop/kernel`` the ratio: the
 rest (plant, Python per block) is ``loop/kernel - 1`` of the kernel;
 ``card_s_per_s`` the loopback card's own share (loop minus the callback's total
-time, its mean times the blocks: the plant and the per-block Python around the callback); ``plant_takeovers``
-the blocks whose plant worker had not taken them by the end of the card's head
-(descheduled: on a virtual machine, stolen time) and lost them to the card's thread.
+time, its mean times the blocks: the plant and the per-block Python around the
+callback); ``plant_takeovers`` the blocks whose plant worker had not taken them by
+the end of the card's head (descheduled: on a virtual machine, stolen time) and lost
+them to the card's thread.
 
 The peer: aspsim's FxLMS. No installable aspsim (0.0.1, 0.0.2) or aspcore
 (0.0.1-0.0.5) contains an FxLMS processor: it is ``examples/anc_processors.py``
