@@ -151,6 +151,42 @@ def test_reset_forgets_history():
     assert relerr(y, reference(h, x)) < 1e-10
 
 
+def test_top_level_two_blocks_late_leaves_its_events_to_the_run_ahead():
+    """The top FFT level is two blocks late (taps [128, 256) in partitions of 64): at a
+    card block shorter than its block (36) its events inside a block add nothing to the
+    outputs there (none of the block's outputs needs them), and the run-ahead part
+    (``last``) runs them; at blocks of 256 the block needs two of its four. Exact all the
+    same, and after a reset."""
+    from bpc_rt.audio import mimo_fir as mf
+    rng = np.random.default_rng(11)
+    h = rng.standard_normal((3, 2, 256)) * np.exp(-np.arange(256) / 80.0)
+    fir = MimoFir(h, 36)
+    assert fir.levels == [(16, 16, 1), (32, 32, 1), (64, 64, 1), (64, 128, 2)]
+    assert [n for n, _ in fir.work_units(36)[1]] == [2.0, 1.0, 0.5, 0.0]
+    assert fir.work_units(256)[1][3][0] == 2.0
+    x = rng.standard_normal((2, 36 * 40))
+    out = np.zeros((3, 36))
+    a = fir.args
+    state, acc, top = a[0], a[2], len(fir.levels) - 1
+    ran = {False: 0, True: 0}
+    for k in range(40):                # run_now and run_ahead's steps, level by level
+        n0 = mf.ingest(x[:, 36 * k:36 * (k + 1)], state, a[1])
+        for last in (False, True):
+            if last:
+                mf.head(n0, 36, a[1], a[3], a[4], a[5])
+                mf.combine(n0, out, acc, a[3], acc, False)
+            before = acc.copy()
+            mf._boundaries(n0, n0 + 36, last, top, top + 1, a[1], acc, *a[6:])
+            ran[last] += int(not np.array_equal(before, acc))
+            mf._boundaries(n0, n0 + 36, last, 0, top, a[1], acc, *a[6:])
+        state[2] = n0
+        state[0] = state[1] = n0 + 36
+    assert ran[False] == 0 and ran[True] >= 20     # 40 blocks of 36: 22 events of 64
+    fir.reset()
+    y = run_blocks(fir, x, [36] * 40)
+    assert relerr(y, reference(h, x)) < 1e-12
+
+
 def test_strided_float32_io():
     """Audio buffers are (B, channels) float32; their transposes are accepted."""
     rng = np.random.default_rng(6)

@@ -32,7 +32,8 @@ card a worker thread plays the plant (``loopback.plant_thread``): on request
 it runs the levels' boundaries inside a block (``levels_now``) while the
 card's thread runs the direct head (``head``; the two are ``run_now``, 34 us
 of 120 at 2048 Hz run alone), and then the rest (``run_ahead``: the levels'
-work at the block's last boundary) beside the engine's callback. Where a block's
+work at the block's last boundary, and the late top level's events inside the
+block) beside the engine's callback. Where a block's
 work goes at 2048 Hz (an earlier session, float64, hot caches): the direct
 head about 30 us, the FFT levels' transforms 27 us, their spectral products
 77 us, of which the two largest levels' stream their transfer functions
@@ -160,10 +161,12 @@ def split_parts(h, block: int, n_blocks: int) -> dict:
                 t0 = clock()
                 mf._boundaries(n0, n0 + block, False, lv, lv + 1, a[1], a[2], *a[6:])
                 lev_ns[lv] += (clock() - t0) * (k >= 0)
+        state[2] = n0
         state[0] = n0 + block
         mf.combine(n0, out, a[2], a[3], a[2], False)
     head_us = head_ns / n_blocks / 1e3
-    per_lv = [{"b": int(lb[lv]), "boundaries_per_block": levels[lv][0],
+    per_lv = [{"b": int(lb[lv]), "late": bool(a[7][lv] > 1),
+               "boundaries_per_block": levels[lv][0],
                "us_per_block": float(lev_ns[lv] / n_blocks / 1e3),
                "ns_per_unit": float(lev_ns[lv] / n_blocks / (levels[lv][0] * levels[lv][1]))
                if levels[lv][0] else None} for lv in range(len(lb))]
@@ -204,7 +207,8 @@ def main(argv=None) -> int:
             for blk in [int(v) for v in a.split.split(",")]:
                 r = split_parts(h, blk, a.blocks)
                 res[f"{name}@{blk}"] = r
-                lv = "; ".join(f"b{x['b']} {x['boundaries_per_block']:.2f}/block "
+                lv = "; ".join(f"b{x['b']}{' late' if x['late'] else ''} "
+                               f"{x['boundaries_per_block']:.2f}/block "
                                f"{x['us_per_block']:.1f} us"
                                + (f" ({x['ns_per_unit']:.2f} ns/unit)" if x["ns_per_unit"]
                                   else "") for x in r["levels"])

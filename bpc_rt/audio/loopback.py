@@ -335,13 +335,13 @@ class _PlantWorker:
     ``MimoFir.split_pays``), the smallest level's boundaries inside the block
     (``mimo_fir.low_now``, into a ring of its own); the card's thread adds the parts
     when the worker reports its part done, and the worker goes on with the run-ahead
-    part (``mimo_fir.run_ahead``: the levels' work at the block's last boundary) beside
-    the callback. The levels' data stay in the worker's core's cache, away from the
-    controller's. A worker that has not taken a block by the time the card's thread has
-    run its part (descheduled: a virtual machine's stolen time, or asleep) loses it to
-    the card's thread, which runs the block's whole plant as the serial card does,
-    instead of waiting (``finish``); the results are bit-for-bit the serial card's either
-    way.
+    part (``mimo_fir.run_ahead``: the levels' work at the block's last boundary, and the
+    late level's events inside it) beside the callback. The levels' data stay in the
+    worker's core's cache, away from the controller's. A worker that has not taken a
+    block by the time the card's thread has run its part (descheduled: a virtual
+    machine's stolen time, or asleep) loses it to the card's thread, which runs the
+    block's whole plant as the serial card does, instead of waiting (``finish``); the
+    results are bit-for-bit the serial card's either way.
 
     Hand-overs are atomic flags, spun on for a bounded time, after which the worker
     blocks on an event (set by the next request): ``IDLE_S`` with no request

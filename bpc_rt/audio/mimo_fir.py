@@ -28,13 +28,20 @@ buffers):
   that have arrived, so there is no added latency. The boundaries that fall
   in one card block are computed together at its start (its inputs are all
   in), reading each transfer function once for all of them, and added into
-  one output ring.
+  one output ring;
+* the top level is two blocks late (``MimoFir.LATE_LEVELS``): its taps
+  ``[s, 2s)`` in two partitions of ``b = s / 2``, so that the output block of
+  its boundary ``(m + 1) b`` needs only spectra up to ``m b``, and is computed
+  at ``m b`` with that spectrum (an event a block ahead of its outputs). At a
+  card block shorter than ``b`` none of its events are needed by the block
+  they fall in, and they all go to the run-ahead part below.
 
 A block's work splits in two (:func:`run_now`, :func:`run_ahead`; ``_run``
-and ``process`` do both): the levels' boundaries inside the block and the
-head, which its outputs need, and the levels' work at its last boundary,
-which only adds to later outputs and may run at any time before the next
-block (the loopback card runs it in a thread beside the engine's callback).
+and ``process`` do both): the levels' boundaries inside the block whose
+outputs it needs, and the head, and the levels' work at its last boundary
+and the late level's events inside it, which only add to later outputs and
+may run at any time before the next block (the loopback card runs them in a
+thread beside the engine's callback).
 :func:`run_now` splits again, between two threads: the levels' boundaries
 inside the block (:func:`levels_now`) and the head (:func:`head`), which
 reads only the input ring; :func:`combine` adds them. Where the other levels'
@@ -112,12 +119,16 @@ def default_parts(n_taps: int) -> int:
     return 1
 
 
-def _levels(n_taps: int, p_len: int, n_part: int):
+def _levels(n_taps: int, p_len: int, n_part: int, late: int = 0):
     """[(block b, first tap s, partitions K)] covering taps ``[P, N)``.
 
     Each level's block is the largest power of two (at most ``(K + 1)`` times
     the previous one) dividing its first tap, so that it starts at a
-    multiple of its own block.
+    multiple of its own block. With one partition a level (``n_part`` 1), the
+    top ``late`` levels (of at least three) are made two blocks late: ``(b, s,
+    1)`` becomes ``(b / 2, s, 2)``, the same taps in partitions of half the
+    block starting at twice it (``d = s / b = 2``), whose output at each
+    boundary needs only the spectra of earlier ones (see :func:`_boundaries`).
     """
     out = []
     b, s = p_len, p_len
@@ -127,6 +138,11 @@ def _levels(n_taps: int, p_len: int, n_part: int):
         s += k * b
         while 2 * b <= s and s % (2 * b) == 0 and 2 * b <= (n_part + 1) * out[-1][0]:
             b *= 2
+    if n_part == 1 and len(out) >= 3:
+        for i in range(max(len(out) - late, 1), len(out)):
+            b, s, _ = out[i]
+            if b >= 4 and s == b:
+                out[i] = (b // 2, s, min(2, -(-(n_taps - s) // (b // 2))))
     return out
 
 
@@ -178,13 +194,15 @@ def _make_kernels():
     @njit(cache=True, nogil=True, fastmath=True, _nrt=False)
     def level(lv, m1, g_n, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
                xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, acc):
-        """Level ``lv``'s outputs for the boundaries ``n = m b``, ``m = m1 .. m1 + g_n - 1``,
-        added into ``acc``.
+        """Level ``lv``'s events ``m = m1 .. m1 + g_n - 1`` (at the samples ``n = m b``), their
+        outputs added into ``acc``.
 
-        Uniformly partitioned overlap-save with FFT length ``2b``: the spectrum of
-        the input window ``[n - 2b, n)`` joins the level's delay line; the output
-        block ``[n, n + b)`` is the inverse transform of ``sum_j H_j X_{m - d + 1 - j}``
-        (``d = s / b >= 1``: spectra already in the line). The boundaries are done
+        Uniformly partitioned overlap-save with FFT length ``2b``: the spectrum
+        ``X_m`` of the input window ``[n - 2b, n)`` joins the level's delay line; then
+        the output block of the boundary ``q = m + d - 1``, ``[q b, q b + b)``, is the
+        inverse transform of ``sum_j H_j X_{q - d + 1 - j} = sum_j H_j X_{m - j}`` (``d =
+        s / b >= 1``; with ``d`` 1 the block ``[n, n + b)``, with ``d`` 2 the next one:
+        a level two blocks late has its outputs a block ahead). The events are done
         together, each transfer function read once for all of them; each one's sums
         run in the same order whatever their number: per bin and output, a dot
         product over the (padded) inputs, the input lanes innermost. Only the
@@ -214,7 +232,7 @@ def _make_kernels():
                 yi[u, o] = 0.0
         o0 = lio[lv]
         no = lni[lv]
-        s0 = (m1 - d) % ring                      # the slot of X_{m - d + 1} for m = m1
+        s0 = (m1 - 1) % ring                      # the slot of X_m for m = m1
         for k in range(nbin):
             for oo in range(no):
                 o = lin[o0 + oo]
@@ -241,7 +259,7 @@ def _make_kernels():
                     yi[g * nbin + k, o] = si
         for g in range(g_n):
             inverse_add(yr, yi, g * nbin, b, co, zr, zi, rev, twr, twi, spr, spi, t0, acc,
-                         (m1 + g) * b, lmask)
+                         (m1 + g + d - 1) * b, lmask)
 
     _level = level
 
@@ -249,13 +267,24 @@ def _make_kernels():
     def boundaries(n0, n1, last, lv_lo, lv_hi, buf, acc, lb, ld, lk, lr, lt, lh, lx, lio, lni,
                    lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
         """The work of levels ``lv_lo .. lv_hi - 1`` (at most every level), largest level
-        first, for their boundaries in ``(n0, n1)``, and ``n1`` itself if ``last``, into the
-        output ring ``acc``."""
+        first, for a block of samples ``(n0, n1]``, into the output ring ``acc``: the events
+        in ``(n0, n1)`` whose outputs start before ``n1`` (the block's own outputs need
+        them), or if ``last`` the block's others, at ``n1`` and (a level two blocks late)
+        those whose outputs start at ``n1`` or later, which may run at any time before
+        the next block. Every sample receives its levels' terms largest level first
+        whatever the blocks: its event in a larger level is never the later one, and a
+        larger level's event is left to ``last`` only if the smaller levels' events for
+        the same samples are too (their blocks divide its)."""
         n_lev = min(lv_hi, lb.shape[0]) if stamp >= 0 else 0    # (always: the stamp's use)
         for lv in range(n_lev - 1, lv_lo - 1, -1):
             b = lb[lv]
-            m1 = n0 // b + 1
-            n_b = (n1 if last else n1 - 1) // b - m1 + 1
+            keep = (n1 - 1) // b - ld[lv] + 1       # the last event whose outputs start < n1
+            if last:
+                m1 = max(n0 // b, keep) + 1
+                n_b = n1 // b - m1 + 1
+            else:
+                m1 = n0 // b + 1
+                n_b = keep - m1 + 1
             while n_b > 0:
                 g = min(n_b, gmax)
                 _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
@@ -268,15 +297,16 @@ def _make_kernels():
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
     def run_ahead(state, buf, acc, hz, hd, hin, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin,
                   hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
-        """The levels' work at the boundary ``n = state[0]`` (the end of the last block),
-        if not done yet (``state[1]``): it only adds to outputs from ``n`` on, so it may
-        run any time before the next block (the loopback card runs it beside the
+        """The levels' work of the last block ``(state[2], state[0]]`` left to it (at its
+        last sample, and a late level's events whose outputs start after the block), if
+        not done yet (``state[1]``): it only adds to outputs from ``state[0]`` on, so it
+        may run any time before the next block (the loopback card runs it beside the
         engine's callback)."""
         n = state[0]
         if state[1] != n:
-            _boundaries(n - 1, n, True, 0, lb.shape[0], buf, acc, lb, ld, lk, lr, lt, lh, lx,
-                        lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi,
-                        gmax)
+            _boundaries(state[2], n, True, 0, lb.shape[0], buf, acc, lb, ld, lk, lr, lt, lh,
+                        lx, lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr,
+                        zi, gmax)
             state[1] = n
 
     _run_ahead = run_ahead
@@ -396,6 +426,7 @@ def _make_kernels():
         _boundaries(n0, n0 + nb, False, lv_lo, lb.shape[0], buf, acc, lb, ld, lk, lr, lt, lh,
                     lx, lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi,
                     gmax)
+        state[2] = n0
         state[0] = n0 + nb
 
     @njit(cache=True, nogil=True, fastmath={"contract"}, _nrt=False)
@@ -423,6 +454,7 @@ def _make_kernels():
                     lio, lni, lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax)
         _head(n0, nb, buf, hz, hd, hin)
         _combine(n0, out, acc, hz, acc, False)
+        state[2] = n0
         state[0] = n0 + nb
 
     _run_now = run_now
@@ -495,7 +527,7 @@ class MimoFir:
         if n_part < 1 or (n_part + 1) & n_part:
             raise ValueError(f"parts must be 2**k - 1 >= 1, got {n_part}")
         self.parts = n_part
-        self.levels = _levels(self.n_taps, p_len, n_part)
+        self.levels = _levels(self.n_taps, p_len, n_part, self.LATE_LEVELS)
 
         nz = h != 0 if skip_zero_pairs else np.ones(h.shape, bool)
         po, pi = np.nonzero(nz.any(axis=2))
@@ -570,7 +602,9 @@ class MimoFir:
         bmax = max([lv[0] for lv in self.levels], default=2)
         cap = 1 << (max(2 * bmax, p_len) + max_block + 4).bit_length()
         self._buf = np.zeros((2 * cap, ci), dt)             # mirrored: windows contiguous
-        self._acc = np.zeros((1 << (bmax + max_block).bit_length(), co), dt)   # output ring
+        # the output ring: a block and the furthest a level's event writes past it
+        ahead = max([s // b * b for b, s, _ in self.levels], default=2)
+        self._acc = np.zeros((1 << (ahead + max_block).bit_length(), co), dt)
         self._hz = np.zeros((-(-max_block // 4) * 4, co), dt)   # the head's sums, a block
         self._xr = np.zeros((max(xoff, 1), ci), dt)          # the levels' delay lines
         self._xi = np.zeros((max(xoff, 1), ci), dt)
@@ -578,7 +612,8 @@ class MimoFir:
         self._yi = np.zeros((gmax * (bmax + 1), co), dt)
         self._zr = np.zeros((bmax, max(ci, co)), dt)
         self._zi = np.zeros((bmax, max(ci, co)), dt)
-        self._state = np.zeros(2, np.int64)    # next sample; boundary done by run_ahead
+        # next sample; the last block's end whose run_ahead is done; that block's start
+        self._state = np.zeros(3, np.int64)
         # the smallest level's in-block part in another thread (low_now): a ring and scratch
         b0 = self.levels[0][0] if self.levels else 2
         self._split = (np.zeros_like(self._acc), np.zeros((gmax * (b0 + 1), co), dt),
@@ -589,6 +624,23 @@ class MimoFir:
                       self._lio, self._lni, self._lin, self._hri, self._xr,
                       self._xi, self._rev, self._twr, self._twi, self._spr, self._spi,
                       self._yr, self._yi, self._zr, self._zi, np.int64(gmax))
+
+    # Levels two blocks late at the top of the plan (``_levels``): 1. Their events' outputs
+    # start a block after them, so at card blocks shorter than a level's block all its
+    # events wait for the run-ahead part (beside the engine's callback), and at other
+    # blocks most of them; the cost, the taps of the top level in two partitions of half
+    # the block, twice that level's spectral products. Measured on the 2-vCPU development
+    # machine (33 x 31 plants; 2026-12-21), against 0 (the plan before) and 2:
+    # - the threaded card alone beside a busy 400 us callback, beyond it (/tmp scripts,
+    #   3 interleaved rounds of two runs, medians): fs 1800 and blocks of 36 (256 taps),
+    #   156 us a block with none, 111 with 1, 101 with 2; at 48 kHz and blocks of 256
+    #   (1024 taps, a 2.5 ms callback), 734, 733 and 728 (its top level never had
+    #   boundaries inside such blocks);
+    # - the closed loop (full coupling, 5 rounds): 0.0322, 0.0310 and 0.0300 s/s at
+    #   blocks of 36; 0.0302, 0.0297 and 0.0292 on loopback-broadband.yaml (blocks of 32);
+    # - the serial plant, the three plans interleaved block by block in one process:
+    #   1.05-1.10 times the plan before with 1, 1.10-1.17 with 2.
+    LATE_LEVELS = 1
 
     @property
     def split_args(self) -> tuple:
@@ -630,8 +682,8 @@ class MimoFir:
     def work_units(self, block: int) -> tuple[int, list[tuple[float, int]]]:
         """The cost model's counts for blocks of ``block`` samples: the head's multiply-add
         lanes a block (samples x taps x active inputs x output lanes), and per level
-        (boundaries inside a block, averaged over the blocks' pattern; (bin, output,
-        partition, input lane) units a boundary). ``tools/bench_plant.py --split`` times
+        (events whose outputs a block needs, inside it, averaged over the blocks' pattern;
+        (bin, output, partition, input lane) units an event). ``tools/bench_plant.py --split`` times
         the same parts."""
         block = int(block)
         ci = self._buf.shape[1]
@@ -642,8 +694,9 @@ class MimoFir:
         bmax = max(b for b, _, _ in self.levels)
         period = bmax // int(np.gcd(block, bmax))   # blocks before the pattern repeats
         levels = []
-        for lv, (b, _, k) in enumerate(self.levels):
-            n_in = sum((n0 + block - 1) // b - n0 // b
+        for lv, (b, s0, k) in enumerate(self.levels):
+            d = s0 // b                             # a late level's events wait (_boundaries)
+            n_in = sum(max((n0 + block - 1) // b - d + 1 - n0 // b, 0)
                        for n0 in range(0, period * block, block)) / period
             levels.append((n_in, (b + 1) * int(self._lni[lv]) * k * ci))
         return head, levels
