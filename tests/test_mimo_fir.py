@@ -168,19 +168,20 @@ def test_top_level_two_blocks_late_leaves_its_events_to_the_run_ahead():
     out = np.zeros((3, 36))
     a = fir.args
     state, acc, top = a[0], a[2], len(fir.levels) - 1
+
+    def top_adds(n0, last):            # the top level's call, into a copy of the ring
+        ring = acc.copy()
+        mf._boundaries(n0, n0 + 36, last, top, top + 1, a[1], ring, *a[6:])
+        return not np.array_equal(ring, acc)
+
     ran = {False: 0, True: 0}
-    for k in range(40):                # run_now and run_ahead's steps, level by level
-        n0 = mf.ingest(x[:, 36 * k:36 * (k + 1)], state, a[1])
-        for last in (False, True):
-            if last:
-                mf.head(n0, 36, a[1], a[3], a[4], a[5])
-                mf.combine(n0, out, acc, a[3], acc, False)
-            before = acc.copy()
-            mf._boundaries(n0, n0 + 36, last, top, top + 1, a[1], acc, *a[6:])
-            ran[last] += int(not np.array_equal(before, acc))
-            mf._boundaries(n0, n0 + 36, last, 0, top, a[1], acc, *a[6:])
-        state[2] = n0
-        state[0] = state[1] = n0 + 36
+    for k in range(40):                # the blocks through run_now and run_ahead
+        blk = x[:, 36 * k:36 * (k + 1)]
+        n0 = mf.ingest(blk, state, a[1])           # (run_now ingests it again, the same)
+        ran[False] += top_adds(n0, False)
+        mf.run_now(blk, out, *a)
+        ran[True] += top_adds(n0, True)
+        mf.run_ahead(*a)
     assert ran[False] == 0 and ran[True] >= 20     # 40 blocks of 36: 22 events of 64
     fir.reset()
     y = run_blocks(fir, x, [36] * 40)

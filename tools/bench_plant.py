@@ -147,23 +147,23 @@ def split_parts(h, block: int, n_blocks: int) -> dict:
     out = np.zeros((fir.n_out, block), np.float32)
     for k in range(50):
         fir.process(xs[k % 16], out)
-    head_u, levels = fir.work_units(block)        # (boundaries a block, units each)
+    head_u, levels = fir.work_units(block)        # (events a block, units each)
     clock = time.perf_counter_ns
     head_ns, lev_ns = 0, np.zeros(len(lb))
-    for k in range(-20, n_blocks):             # run_now's steps, each timed (after 20)
+    scratch = a[2].copy()                      # the timed parts' output ring
+    for k in range(-20, n_blocks):             # each part timed (after 20), then the block
         mf.run_ahead(*a)
-        n0 = mf.ingest(xs[k % 16], state, a[1])
+        n0 = mf.ingest(xs[k % 16], state, a[1])     # (run_now ingests it again, the same)
         t0 = clock()
         mf.head(n0, block, a[1], a[3], a[4], a[5])
         head_ns += (clock() - t0) * (k >= 0)
-        for lv in range(len(lb) - 1, -1, -1):  # one level's boundaries in the block
+        for lv in range(len(lb) - 1, -1, -1):  # one level's events the block needs
             if levels[lv][0]:
                 t0 = clock()
-                mf._boundaries(n0, n0 + block, False, lv, lv + 1, a[1], a[2], *a[6:])
+                mf._boundaries(n0, n0 + block, False, lv, lv + 1, a[1], scratch, *a[6:])
                 lev_ns[lv] += (clock() - t0) * (k >= 0)
-        state[2] = n0
-        state[0] = n0 + block
-        mf.combine(n0, out, a[2], a[3], a[2], False)
+        mf.run_now(xs[k % 16], out, *a)
+        scratch[:] = 0.0
     head_us = head_ns / n_blocks / 1e3
     per_lv = [{"b": int(lb[lv]), "late": bool(a[7][lv] > 1),
                "boundaries_per_block": levels[lv][0],

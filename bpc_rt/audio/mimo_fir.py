@@ -119,6 +119,14 @@ def default_parts(n_taps: int) -> int:
     return 1
 
 
+# Plans of fewer levels (N <= 64 at P = 16) keep their top level on time: not shown to
+# gain. Timed part by part (tools/bench_plant.py's split_parts, 33 x 31 x 64 and x 128,
+# blocks of 32, 36, 48, one run each), the noise was larger than the difference: some
+# blocks' parts summed to more than their whole block timed alone (a part's call from
+# Python costs 3.5 us with nothing to do).
+_MIN_LEVELS = 3
+
+
 def _levels(n_taps: int, p_len: int, n_part: int, late: int = 0):
     """[(block b, first tap s, partitions K)] covering taps ``[P, N)``.
 
@@ -138,11 +146,10 @@ def _levels(n_taps: int, p_len: int, n_part: int, late: int = 0):
         s += k * b
         while 2 * b <= s and s % (2 * b) == 0 and 2 * b <= (n_part + 1) * out[-1][0]:
             b *= 2
-    if n_part == 1 and len(out) >= 3:
-        for i in range(max(len(out) - late, 1), len(out)):
+    if n_part == 1 and len(out) >= _MIN_LEVELS:
+        for i in range(max(len(out) - late, 1), len(out)):    # (every level: s == b)
             b, s, _ = out[i]
-            if b >= 4 and s == b:
-                out[i] = (b // 2, s, min(2, -(-(n_taps - s) // (b // 2))))
+            out[i] = (b // 2, s, min(2, -(-(n_taps - s) // (b // 2))))
     return out
 
 
@@ -175,6 +182,18 @@ def check_block(x, out, n_in, n_out, max_block) -> int:
 
 
 # --- the jitted kernels -------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def events(n0, n1, last, b, d):
+    """``(m1, n)``: the events ``m1 .. m1 + n - 1`` of a level of block ``b`` and delay ``d``
+    (``s / b``) that a block of samples ``(n0, n1]`` runs: those in ``(n0, n1)`` whose
+    outputs (from ``(m + d - 1) b``) start before ``n1``, which the block's own outputs
+    need, or if ``last`` its others, at ``n1`` and (``d`` 2) those whose outputs start at
+    ``n1`` or later. :func:`_boundaries` runs them; :meth:`MimoFir.work_units` counts them."""
+    keep = (n1 - 1) // b - d + 1            # the last event whose outputs start before n1
+    m1 = (max(n0 // b, keep) if last else n0 // b) + 1
+    return m1, max((n1 // b if last else keep) - m1 + 1, 0)
 
 
 def _lane_fft_stamp() -> int:
@@ -268,23 +287,15 @@ def _make_kernels():
                    lin, hri, xr, xi, rev, twr, twi, spr, spi, yr, yi, zr, zi, gmax):
         """The work of levels ``lv_lo .. lv_hi - 1`` (at most every level), largest level
         first, for a block of samples ``(n0, n1]``, into the output ring ``acc``: the events
-        in ``(n0, n1)`` whose outputs start before ``n1`` (the block's own outputs need
-        them), or if ``last`` the block's others, at ``n1`` and (a level two blocks late)
-        those whose outputs start at ``n1`` or later, which may run at any time before
-        the next block. Every sample receives its levels' terms largest level first
-        whatever the blocks: its event in a larger level is never the later one, and a
-        larger level's event is left to ``last`` only if the smaller levels' events for
-        the same samples are too (their blocks divide its)."""
+        its own outputs need, or if ``last`` its others (:func:`events`), which may run at
+        any time before the next block. Every sample receives its levels' terms largest
+        level first whatever the blocks: its event in a larger level is never the later
+        one, and a larger level's event is left to ``last`` only if the smaller levels'
+        events for the same samples are too (their blocks divide its)."""
         n_lev = min(lv_hi, lb.shape[0]) if stamp >= 0 else 0    # (always: the stamp's use)
         for lv in range(n_lev - 1, lv_lo - 1, -1):
             b = lb[lv]
-            keep = (n1 - 1) // b - ld[lv] + 1       # the last event whose outputs start < n1
-            if last:
-                m1 = max(n0 // b, keep) + 1
-                n_b = n1 // b - m1 + 1
-            else:
-                m1 = n0 // b + 1
-                n_b = keep - m1 + 1
+            m1, n_b = events(n0, n1, last, b, ld[lv])
             while n_b > 0:
                 g = min(n_b, gmax)
                 _level(lv, m1, g, buf, lb, ld, lk, lr, lt, lh, lx, lio, lni, lin, hri, xr,
@@ -602,8 +613,8 @@ class MimoFir:
         bmax = max([lv[0] for lv in self.levels], default=2)
         cap = 1 << (max(2 * bmax, p_len) + max_block + 4).bit_length()
         self._buf = np.zeros((2 * cap, ci), dt)             # mirrored: windows contiguous
-        # the output ring: a block and the furthest a level's event writes past it
-        ahead = max([s // b * b for b, s, _ in self.levels], default=2)
+        # the output ring: a block and the furthest past it a level's event writes, d b = s
+        ahead = max([s for _, s, _ in self.levels], default=2)
         self._acc = np.zeros((1 << (ahead + max_block).bit_length(), co), dt)
         self._hz = np.zeros((-(-max_block // 4) * 4, co), dt)   # the head's sums, a block
         self._xr = np.zeros((max(xoff, 1), ci), dt)          # the levels' delay lines
@@ -695,8 +706,7 @@ class MimoFir:
         period = bmax // int(np.gcd(block, bmax))   # blocks before the pattern repeats
         levels = []
         for lv, (b, s0, k) in enumerate(self.levels):
-            d = s0 // b                             # a late level's events wait (_boundaries)
-            n_in = sum(max((n0 + block - 1) // b - d + 1 - n0 // b, 0)
+            n_in = sum(events(n0, n0 + block, False, b, s0 // b)[1]
                        for n0 in range(0, period * block, block)) / period
             levels.append((n_in, (b + 1) * int(self._lni[lv]) * k * ci))
         return head, levels
