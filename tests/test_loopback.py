@@ -110,8 +110,9 @@ def test_tone_render_phase():
     np.testing.assert_allclose(x, 0.3 * np.sin(2 * np.pi * 256 / 2048 * np.arange(16)))
 
 
-def _record(card, n_in, n_out, n_samples, drive):
-    """Run ``card`` for ``n_samples`` with outputs ``drive`` (n_samples, n_out); its inputs."""
+def _record(card, n_in, n_out, n_samples, drive, at_block=None):
+    """Run ``card`` for ``n_samples`` with outputs ``drive`` (n_samples, n_out); its inputs.
+    ``at_block(k)``, if given, is called in the callback of each block ``k``."""
     B = card.block
     rec = np.zeros((n_samples, n_in), np.float32)
     k = [0]
@@ -120,6 +121,8 @@ def _record(card, n_in, n_out, n_samples, drive):
         if (k[0] + 1) * B > n_samples:      # a paced card runs on until stopped
             outdata[:] = 0.0
             return
+        if at_block is not None:
+            at_block(k[0])
         rec[k[0] * B:(k[0] + 1) * B] = indata
         outdata[:] = drive[k[0] * B:(k[0] + 1) * B]
         k[0] += 1
@@ -211,13 +214,18 @@ def test_prepare_loads_the_plant_workers_functions():
 
 @pytest.mark.parametrize("block, split", [(16, False), (48, False), (48, True)])
 def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block, split):
-    """A worker that has not taken a block when the card's thread has run its head
-    (descheduled, or asleep: here it sleeps as soon as it has no request, so nearly
-    every block) loses it to the card's thread, which runs the block's whole plant itself: the
-    card's inputs are still bit-for-bit the serial card's."""
+    """A worker that has not taken a block when the card's thread has run its own part
+    (descheduled, or asleep) loses it to the card's thread, which runs the block's whole
+    plant itself, its run-ahead part too: the card's inputs are still bit-for-bit the
+    serial card's. Here the worker plays the first blocks, then stops for good (its
+    stop flag, set in block 6's callback: it ends after the block it is on), as a worker
+    descheduled from then on, and the card's thread plays the rest. (A worker put to
+    sleep between blocks instead, ``IDLE_S`` 0, won the race for every block in 2 of 8
+    runs at blocks of 48 with the split: its run-ahead outlasted the card's return to
+    Python, so a request never found it asleep.)"""
     from bpc_rt.audio import loopback
     monkeypatch.setattr(loopback._PlantWorker, "SPINS", 1)
-    monkeypatch.setattr(loopback._PlantWorker, "IDLE_S", 0.0)
+    monkeypatch.setattr(loopback._PlantWorker, "nudge", lambda self: None)   # gone
     cfg, geo, plan = _setup(1)
     plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
     rng = np.random.default_rng(8)
@@ -226,11 +234,17 @@ def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block
     serial = LoopbackBackend(plant, fs=plan.fs, block=block)
     threaded = LoopbackBackend(plant, fs=plan.fs, block=block, plant_thread=True,
                                plant_split=split)
+
+    def stop_worker(k):
+        if k == 6:
+            loopback._ctrl_set(threaded._worker.ctrl, loopback.R_STOP, 1)
+
     a = _record(serial, plan.n_in, plan.n_out, n, drive)
-    b = _record(threaded, plan.n_in, plan.n_out, n, drive)
+    b = _record(threaded, plan.n_in, plan.n_out, n, drive, stop_worker)
     assert np.abs(a).max() > 0.01
     assert np.array_equal(a, b)
     assert 0 < threaded.plant_takeovers <= n // block
+    assert threaded.plant_takeovers >= n // block - 7     # the worker played 0-6 at most
     assert threaded.describe()["plant_takeovers"] == threaded.plant_takeovers
 
 
@@ -254,8 +268,9 @@ def test_unpaced_worker_stays_awake_through_a_slow_callback(monkeypatch, idle_s,
                                                             least):
     """An unpaced card's worker spins (``IDLE_S``, 20 ms) through callbacks of 3 ms (longer
     than the 1.5 ms it spun before, after which every block found it asleep and woke it):
-    at most a wake or two in 20 blocks; with a bound shorter than the callback, nearly
-    every block wakes it (so the count can fail)."""
+    it goes to sleep at most once or twice in 20 blocks, even where the card's thread takes
+    blocks over (this plant's head is short); with a bound shorter than the callback,
+    nearly every block finds it asleep (so the count can fail)."""
     import time as _time
     from bpc_rt.audio import loopback
     if idle_s is not None:
@@ -268,11 +283,12 @@ def test_unpaced_worker_stays_awake_through_a_slow_callback(monkeypatch, idle_s,
         _time.sleep(0.003)
         outdata.fill(0.0)
 
+    card.prepare(cb)
     card.start(cb)
     card.advance(20)
-    wakes = card._worker.wakes
+    sleeps = card._worker.sleeps
     card.stop()
-    assert wakes >= least and (most is None or wakes <= most)
+    assert sleeps >= least and (most is None or sleeps <= most)
 
 
 def test_plant_thread_config_and_faults():

@@ -191,14 +191,22 @@ def _make_card_kernels():
         ``finish``), the plant's levels inside it from level ``lv_lo`` (1 on a split
         card: the smallest is the card's thread's; ``mimo_fir.levels_now``), then
         ``done``, then the run-ahead part while the engine's callback runs. Returns -1
-        on stop, 0 after ``idle_ns`` of spinning with no request (the clock read every
-        256 pauses; the caller then blocks until woken)."""
+        on stop, 0 after ``idle_ns`` of spinning with no new request (the clock read every
+        256 pauses; the caller then blocks until woken). A request counts when it is seen,
+        whichever thread plays it: a card's thread whose own part is shorter than the
+        worker's reaction takes blocks over, and the worker went to sleep 20 ms into such
+        a stream (a 9 x 7 plant of 128 taps at blocks of 16, callbacks 3 ms apart), its
+        idle time counted from the last block it had played."""
         n = 0 if stamp >= 0 else 1
         idle_since = -1                 # when the worker last found nothing to do
+        seen = -2                       # the last request it saw
         while True:
             if load_seqcst(ctrl, R_STOP) != 0:
                 return -1
             req = load_seqcst(ctrl, R_REQ)
+            if req != seen:             # a block since the last look: the card streams,
+                seen = req              # whichever thread plays it
+                idle_since = -1
             if req != load_seqcst(ctrl, R_DONE):
                 n = 0
                 if load_seqcst(ctrl, R_CLAIM) == req:       # the card's thread took it
@@ -371,7 +379,7 @@ class _PlantWorker:
         self.split_args = split_args
         self.split = int(bool(split))
         self.idle_ns = int(1e9 * (self.IDLE_S_PACED if paced else self.IDLE_S))
-        self.wakes = 0              # times it was woken (nudge)
+        self.sleeps = 0             # times it blocked in Python, idle (then woken)
         self._wake = threading.Event()
         self._k = -1
         self._thread = threading.Thread(target=self._loop, name="bpc-loopback-plant",
@@ -387,6 +395,7 @@ class _PlantWorker:
             _ctrl_set(ctrl, R_ASLEEP, 1)
             if (_ctrl_get(ctrl, R_REQ) == _ctrl_get(ctrl, R_DONE)
                     and _ctrl_get(ctrl, R_STOP) == 0):
+                self.sleeps += 1
                 self._wake.wait()
             _ctrl_set(ctrl, R_ASLEEP, 0)
 
@@ -405,7 +414,6 @@ class _PlantWorker:
         """Wake the worker (asleep, or late for a block); raise if its thread died."""
         if not self._thread.is_alive():
             raise RuntimeError("the loopback card's plant worker died")
-        self.wakes += 1
         self._wake.set()
 
     def close(self) -> None:
