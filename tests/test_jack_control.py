@@ -19,6 +19,8 @@ import pytest
 from conftest import CONFIGS, ROOT
 
 PLANT = ROOT / "tools" / "jack_plant.py"
+sys.path.insert(0, str(ROOT / "tools"))
+from jack_plant import stats_from_log  # noqa: E402
 
 
 def test_control_on_jack_dummy_server(tmp_path):
@@ -107,9 +109,9 @@ def test_control_on_jack_dummy_server(tmp_path):
     # the loop lost a period in the run.
     seconds = [float(a) for a in re.findall(r"adapt\s+mics\s+(-?[\d.]+) dB", run.stdout)]
     assert len(seconds) >= 25, run.stdout
-    stats = [ln for ln in plant_tail.splitlines() if ln.startswith("{")]
-    plant_xruns = json.loads(stats[-1])["xruns_since_wired"] if stats else None
-    assert plant_xruns is not None, plant_tail
+    stats = stats_from_log(plant_tail)
+    assert stats is not None, plant_tail
+    plant_xruns = stats["xruns_since_wired"]
     held = float(np.median(seconds[-8:]))
     why = why + (f"plant xruns in the run {plant_xruns}", seconds[-8:], rep["xrun_log"][:10],
                  rep["attenuation_mics_db"])

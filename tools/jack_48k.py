@@ -100,6 +100,7 @@ from bpc_rt.geometry import build_geometry  # noqa: E402
 from bpc_rt.hoststeal import steal_text  # noqa: E402
 from bpc_rt.modes.engine import xrun_causes_text  # noqa: E402
 from bpc_rt.modes.plan import make_plan  # noqa: E402
+from jack_plant import stats_from_log  # noqa: E402  (tools/, beside this file)
 
 PLANT = ROOT / "tools" / "jack_plant.py"
 BASE = ROOT / "configs" / "jack-loopback.yaml"
@@ -295,14 +296,7 @@ def _unnormalised_step(data, paths, n_taps):
 
 
 def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
-    plant_stats = {}
-    for line in (out / "plant.log").read_text().splitlines()[::-1]:
-        if line.startswith("{"):
-            try:
-                plant_stats = json.loads(line)
-                break
-            except ValueError:
-                pass
+    plant_stats = stats_from_log((out / "plant.log").read_text()) or {}
     if not report.exists():
         print(run.stdout[-3000:] + run.stderr[-3000:], file=sys.stderr)
         print(f"control wrote no report (exit {run.returncode})", file=sys.stderr)

@@ -365,6 +365,18 @@ def log(msg):
     print(f"jack_plant: {msg}", file=sys.stderr, flush=True)
 
 
+def stats_from_log(text: str) -> dict | None:
+    """The stats the plant prints as it ends (its last line that is a JSON object), from
+    its output, or None (it did not end, or not cleanly)."""
+    for line in text.splitlines()[::-1]:
+        if line.startswith("{"):
+            try:
+                return json.loads(line)
+            except ValueError:
+                pass
+    return None
+
+
 def write_ready(path, info):
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w") as fh:
