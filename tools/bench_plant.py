@@ -140,7 +140,7 @@ def split_parts(h, block: int, n_blocks: int) -> dict:
     from bpc_rt.audio import mimo_fir as mf
     fir = mf.MimoFir(h, block, dtype=np.float32)
     a = fir.args
-    state, lb = a[0], a[6]
+    state, lb, ld = a[0], a[6], a[7]      # the levels' blocks and delays (d = s / b)
     rng = np.random.default_rng(0)
     xs = [np.ascontiguousarray(0.1 * rng.standard_normal((fir.n_in, block)), np.float32)
           for _ in range(16)]
@@ -165,7 +165,7 @@ def split_parts(h, block: int, n_blocks: int) -> dict:
         mf.run_now(xs[k % 16], out, *a)
         scratch[:] = 0.0
     head_us = head_ns / n_blocks / 1e3
-    per_lv = [{"b": int(lb[lv]), "late": bool(a[7][lv] > 1),
+    per_lv = [{"b": int(lb[lv]), "late": bool(ld[lv] > 1),
                "boundaries_per_block": levels[lv][0],
                "us_per_block": float(lev_ns[lv] / n_blocks / 1e3),
                "ns_per_unit": float(lev_ns[lv] / n_blocks / (levels[lv][0] * levels[lv][1]))

@@ -4,9 +4,9 @@
 Usage: ``python tools/host_jitter.py [--fs 48000] [--block 256] [--seconds 60]
 [--cpu-ms 0.8] [--mb 0.1 1 4]``
 
-No bpc-rt code runs: a numba loop over a fixed working set (a dot product of two
-float32 arrays of ``--mb`` megabytes in all, repeated to take about ``--cpu-ms`` of
-CPU time) is called once per block period, paced like a JACK callback (it sleeps to
+No bpc-rt code runs: a numba loop over a fixed working set (``core_share.py``'s dot
+product of two float64 arrays of ``--mb`` megabytes in all, repeated to take about
+``--cpu-ms`` of CPU time) is called once per block period, paced like a JACK callback (it sleeps to
 the next period's start), for ``--seconds``. Each call's thread CPU time and wall
 time are read around it. The work is the same in every call, so a call that takes
 longer was slowed by the machine: its CPU time grows when the core runs it slower
@@ -29,24 +29,13 @@ import argparse
 import time
 
 import numpy as np
-from numba import njit
+from core_share import _fma  # (tools/, beside this file)
 
 from bpc_rt.hoststeal import StealMeter
 
 
-@njit(nogil=True, fastmath=True, cache=False)
-def _dot(a, b, reps):
-    s = 0.0
-    for _ in range(reps):
-        acc = np.float32(0.0)
-        for i in range(a.shape[0]):
-            acc += a[i] * b[i]
-        s += acc
-    return s
-
-
 def paced(a, b, reps: int, period: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` calls of ``_dot(a, b, reps)``, one per ``period``: their CPU and wall times, s."""
+    """``n`` calls of ``_fma(a, b, reps)``, one per ``period``: their CPU and wall times, s."""
     cpu = np.empty(n)
     wall = np.empty(n)
     due = time.monotonic()
@@ -54,7 +43,7 @@ def paced(a, b, reps: int, period: float, n: int) -> tuple[np.ndarray, np.ndarra
         due += period
         c0 = time.thread_time()
         w0 = time.perf_counter()
-        _dot(a, b, reps)
+        _fma(a, b, reps)
         cpu[k] = time.thread_time() - c0
         wall[k] = time.perf_counter() - w0
         left = due - time.monotonic()
@@ -68,12 +57,11 @@ def paced(a, b, reps: int, period: float, n: int) -> tuple[np.ndarray, np.ndarra
 def one_set(mb: float, cpu_ms: float, period: float, seconds: float, seed: int = 0) -> dict:
     """The figures of one working set of ``mb`` megabytes (see the module's text)."""
     rng = np.random.default_rng(seed)
-    n_el = max(16, int(mb * 1e6 / 8))             # two float32 arrays
-    a = rng.random(n_el, dtype=np.float32)
-    b = rng.random(n_el, dtype=np.float32)
-    _dot(a, b, 1)                                  # compile
+    n_el = max(16, int(mb * 1e6 / 16))            # two float64 arrays
+    a, b = rng.random(n_el), rng.random(n_el)
+    _fma(a, b, 1)                                  # compile
     c0 = time.thread_time()
-    _dot(a, b, 20)
+    _fma(a, b, 20)
     per_rep = max(1e-9, (time.thread_time() - c0) / 20)
     reps = max(1, int(round(cpu_ms * 1e-3 / per_rep)))
     # paced calls find colder caches than back-to-back ones: scale to their median

@@ -705,8 +705,8 @@ class MimoFir:
         bmax = max(b for b, _, _ in self.levels)
         period = bmax // int(np.gcd(block, bmax))   # blocks before the pattern repeats
         levels = []
-        for lv, (b, s0, k) in enumerate(self.levels):
-            n_in = sum(events(n0, n0 + block, False, b, s0 // b)[1]
+        for lv, (b, _, k) in enumerate(self.levels):
+            n_in = sum(events(n0, n0 + block, False, b, int(self._ld[lv]))[1]
                        for n0 in range(0, period * block, block)) / period
             levels.append((n_in, (b + 1) * int(self._lni[lv]) * k * ci))
         return head, levels
