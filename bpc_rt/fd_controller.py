@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .controller import FxlmsController, _check_groups
+from .controller import FxlmsController
 from .errors import ConfigError
 from .kernels.fdblock import fd_block
 from .kernels.fft import lane_plan, rfft_plan
+from .sizing import _check_groups, _pow2, fd_macs_per_block, fd_sizes
 
 __all__ = ["FdBlockController", "fd_macs_per_block", "fd_sizes"]
 
@@ -30,48 +31,6 @@ __all__ = ["FdBlockController", "fd_macs_per_block", "fd_sizes"]
 def _lanes(n):
     """``n`` rounded up to whole 512-bit vectors of float64 (8 lanes)."""
     return -(-n // 8) * 8
-
-
-def _pow2(n):
-    return 1 << max(2, int(n - 1).bit_length())
-
-
-def fd_sizes(n_path, n_taps, max_block):
-    """FFT sizes ``(N_o, N_g)`` of the output and of the gradient.
-
-    ``N_o`` is the power of two ``>= max_block + L - 1``, ``N_g`` the one
-    ``>= max_block + I + L - 2``: the shortest for which no circular
-    correlation wraps, so that the update is the block variant's exactly.
-    """
-    return _pow2(max_block + n_taps - 1), _pow2(max_block + n_path + n_taps - 2)
-
-
-def fd_macs_per_block(groups, n_sources, n_path, n_taps, max_block, *, n_refs=1,
-                      normalized=True):
-    """Rough multiply-adds of one fd-block block (for the pre-run real-time estimate).
-
-    A real transform of size N counted as ``1.25 N log2 N`` multiply-adds; the
-    filtered error ``2 P (N_f/2 + 1)`` (complex, as real pairs); the
-    normalisation ``K (I (B + L + 3 I) + G I^2 / 2)``.
-
-    Parameters
-    ----------
-    groups : list of (mics, sources)
-    n_sources, n_path, n_taps, max_block : int
-        J, I, L, Bmax.
-    """
-    no, ng = fd_sizes(n_path, n_taps, max_block)
-    K, J = n_refs, n_sources
-    n_mics = sum(len(m) for m, _ in groups)
-    pairs = sum(len(m) * len(s) for m, s in groups)
-    fft = lambda n: 1.25 * n * np.log2(n)       # noqa: E731
-    nf = _pow2(max_block + n_path - 1)
-    macs = (K + J + J * K) * fft(ng) + (n_mics + J) * fft(nf) + (K + J * K + J) * fft(no)
-    macs += 2 * pairs * (nf // 2 + 1) + 2 * J * K * (ng // 2 + 1 + no // 2 + 1)
-    if normalized:
-        macs += K * (n_path * (max_block + n_taps + 3 * n_path)
-                     + len(groups) * n_path ** 2 / 2)
-    return float(macs)
 
 
 def power_weights(g_hat, groups):

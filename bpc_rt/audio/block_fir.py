@@ -51,6 +51,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from .. import kernels  # noqa: F401 - numba's set-up before the first @njit
 from scipy.fft import next_fast_len
 
 from .mimo_fir import check_block, check_fir

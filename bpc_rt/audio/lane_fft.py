@@ -27,6 +27,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .. import kernels  # noqa: F401 - numba's set-up before the first @njit
+
 __all__ = ["tables", "forward", "inverse_add"]
 
 

@@ -1,23 +1,19 @@
 """numba kernels of bpc-rt: functions over caller-owned arrays, no classes, no config.
 
-Importing this package first lets numba use 512-bit vectors on AVX-512 CPUs
-(see :mod:`bpc_rt.kernels._simd`); it must therefore be imported before any
-other module defines a jitted function.
+Importing this package (which importing any of its modules does) prepares
+numba before any jitted function exists: a writable cache folder
+(:mod:`bpc_rt.jitcache`) and, on AVX-512 CPUs, 512-bit vectors
+(:mod:`bpc_rt.kernels._simd`). Every module of bpc-rt that defines a jitted
+function therefore imports from this package before its first ``@njit``;
+nothing else in bpc-rt imports numba, so ``import bpc_rt`` and the light
+commands (status, devices, config validate) load no kernel.
 """
 
+from ..jitcache import ensure as _ensure_cache
 from ._simd import configure as _configure
 from ._simd import simd_status
 
+_ensure_cache()
 _configure()
 
-from .fxlms import (  # noqa: E402
-    fxlms_block,
-    par_block,
-    par_end,
-    par_wait,
-    pause_loop,
-    worker_loop,
-)
-
-__all__ = ["fxlms_block", "par_block", "par_end", "par_wait", "pause_loop", "worker_loop",
-           "simd_status"]
+__all__ = ["simd_status"]

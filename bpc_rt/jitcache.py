@@ -1,0 +1,81 @@
+"""numba's on-disk cache folder, chosen before the first kernel is decorated.
+
+numba decides at decoration where a ``cache=True`` function keeps its compiled
+code, and raises ``RuntimeError: cannot cache function ...: no locator
+available`` when it finds nowhere to write (a service user with no home, a
+read-only install). :func:`ensure` runs first, once per process:
+
+* ``$NUMBA_CACHE_DIR`` set and writable: numba uses it (the unit's
+  ``CacheDirectory=``);
+* unset: bpc-rt's cache folder (:func:`bpc_rt.store.cache_dir`, e.g.
+  ``~/.cache/bpc-rt/numba``) when it is writable;
+* otherwise a temporary folder, removed at exit (:func:`cleanup`): the kernels
+  compile at every start, and one line on stderr says so and why.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+__all__ = ["choose", "ensure", "cleanup", "cache_state"]
+
+_STATE: dict = {}
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
+def choose() -> tuple[Path | None, bool, str | None]:
+    """(folder, persistent, why not) as :func:`ensure` would choose, with no effect but
+    making the folder: None and False when no writable folder is found."""
+    given = os.environ.get("NUMBA_CACHE_DIR")
+    if given:
+        folder, why = Path(given), f"NUMBA_CACHE_DIR={given} is not writable"
+    else:
+        from .store import cache_dir
+        base = cache_dir()
+        folder = None if base is None else base / "numba"
+        why = ("no cache folder (no $HOME, $XDG_CACHE_HOME or $BPC_RT_CACHE_DIR)"
+               if folder is None else f"{folder} is not writable")
+    if folder is not None and _writable(folder):
+        return folder, True, None
+    return folder, False, why
+
+
+def ensure(stream=None) -> dict:
+    """Point numba at a writable cache folder (before numba decorates anything); return
+    ``{"dir", "persistent", "why"}``."""
+    if _STATE:
+        return _STATE
+    folder, persistent, why = choose()
+    if not persistent:
+        folder = Path(tempfile.mkdtemp(prefix="bpc-rt-numba-"))
+        print(f"numba cache: {why}; compiling into a temporary folder this time (tens of "
+              f"seconds at every start; set NUMBA_CACHE_DIR to a writable folder to keep "
+              f"the compiled kernels)", file=stream or sys.stderr, flush=True)
+    os.environ["NUMBA_CACHE_DIR"] = str(folder)
+    if "numba" in sys.modules:       # imported before us: its config has read the variable
+        import numba
+        numba.config.CACHE_DIR = str(folder)
+    _STATE.update(dir=str(folder), persistent=persistent, why=why)
+    return _STATE
+
+
+def cache_state() -> dict:
+    """What :func:`ensure` chose (empty before it ran)."""
+    return dict(_STATE)
+
+
+def cleanup() -> None:
+    """Remove the temporary cache folder, if :func:`ensure` made one."""
+    if _STATE and not _STATE["persistent"]:
+        shutil.rmtree(_STATE["dir"], ignore_errors=True)
