@@ -497,10 +497,11 @@ class LoopbackBackend:
         return get if get() is not None else None
 
     def prepare(self, callback) -> None:
-        """Compile (or load from numba's cache) the jitted block loop for ``callback``'s
-        engine before the stream starts, so that its first run of blocks does not: a run of
-        no blocks, which touches nothing; and the plant worker's functions
-        (:func:`_warm_worker`)."""
+        """Compile (or load from numba's cache) every kernel the card will run for
+        ``callback``'s engine before the stream starts, so that no block pays for it: the
+        jitted block loop (a run of no blocks, which touches nothing), or else one block
+        of silence through the plant (which is then reset); and the plant worker's
+        functions (:func:`_warm_worker`)."""
         if self.plant_thread:
             _warm_worker(self.dtype)
         get = self._jit_block(callback)
@@ -509,6 +510,15 @@ class LoopbackBackend:
             run_blocks(0, 0, 0, False, self.latency_blocks, _NO_CTRL, 0, self._fifo, -1,
                        self._outdata, self._field, self._indata, self._card_noise,
                        self._fir.args, self._fir.split_args, 0, eng_args, times)
+            return
+        if self.faults is None:
+            card_block(self._fifo, -1, self._outdata, 0, self._field, self._indata,
+                       self._card_noise, 0, self._fir.args)
+        else:
+            self._fir.process(self._fifo[0], self._field)
+        self._fir.reset()
+        self._field[:] = 0.0
+        self._indata[:] = 0.0
 
     def start(self, callback) -> None:
         self._callback = callback

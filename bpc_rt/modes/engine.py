@@ -116,6 +116,9 @@ class RingReader:
         self.blocks_done = blocks_done
         self.next = 0
         self.lost = 0
+        # compiled (or loaded) now, before the stream: the first read would otherwise load
+        # it while the callback fills the ring
+        ring_read(rec, 0, 0, np.empty((rec.shape[1], 0)))
 
     def read(self):
         """(index of the first block returned, (C, n * B) float64 array)."""

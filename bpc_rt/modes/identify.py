@@ -8,6 +8,7 @@ checks against the geometry; the model saved atomically with its metadata.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -15,19 +16,20 @@ import numpy as np
 
 from .. import __version__
 from ..audio.factory import make_backend
-from ..errors import PathModelError
+from ..errors import BpcError, ConfigError, PathModelError, Stopped
 from ..geometry import build_geometry
 from ..hoststeal import steal_note
 from ..identification import (condition_over_frequency, make_excitation, path_quality,
                               solve_paths, wiring_checks)
 from ..kernels.engine_io import C_BADFRAMES, C_BLOCKS, C_XRUN, N_COUNTERS, io_play_record
 from ..progress import Progress
+from ..service.state import identify_digest, write_identify_record
 from ..signals import make_primary
 from ..store import atomic_write_json, save_figure, save_paths
 from .engine import RingReader, audio_thread_first
 from .plan import make_plan
 
-__all__ = ["IdentifyEngine", "IdentifyRun", "run_identify"]
+__all__ = ["IdentifyEngine", "IdentifyRun", "previous_identification", "run_identify"]
 
 
 class IdentifyEngine:
@@ -125,65 +127,183 @@ class IdentifyRun:
         return ["identification has no live tunables; nothing changed"]
 
 
-def _record(cfg, geo, plan, exc, backend=None, service=None):
-    """Run the excitation through the backend; return the recordings (M, N), the backend's
-    description, the xruns, the recorder's lost blocks and the host's stolen share."""
-    from ..service.supervisor import Service, Supervisor
+def _record(cfg, geo, plan, exc, svc, backend=None):
+    """Run the excitation through the backend under ``svc`` (entered); return the
+    recordings (M, N), the backend's description, the xruns, the recorder's lost blocks
+    and the host's stolen share. Raises Stopped when a signal stopped it."""
+    from ..service.supervisor import Supervisor
     run = IdentifyRun(plan, exc)
     be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs),
                                  light_callback=True)
-    svc = service or Service(signals=True)
-    with svc, audio_thread_first(realtime=cfg.audio.backend == "device"):
+    with audio_thread_first(realtime=cfg.audio.backend == "device"):
         try:
             info = Supervisor(be, run, svc, log=lambda s: None, tick_s=0.25).run_loop()
         finally:
             run.bar.close()
-        svc.signals.__exit__()
-        sup_status = {"mode": "stopped", "run": "identify"}
-        if svc.state is not None:
-            svc.state.write_status(dict(run.status(), **sup_status, updated_unix=time.time()))
     if info.signal is not None:
-        raise PathModelError(f"identification stopped by {info.signal} after "
-                             f"{info.blocks * plan.block / plan.fs:.1f} s of "
-                             f"{run.total_blocks * plan.block / plan.fs:.1f} s; no paths "
-                             f"written")
+        raise Stopped(f"identification stopped by {info.signal} after "
+                      f"{info.blocks * plan.block / plan.fs:.1f} s of "
+                      f"{run.total_blocks * plan.block / plan.fs:.1f} s; no paths written")
     return (run.y[:, :exc.table.shape[1]], be.describe(), int(run.engine.counters[C_XRUN]),
             run.ring.lost, info.host_steal_share)
 
 
 def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None, log=None,
                  backend=None, service=None) -> dict:
-    """Identify G_hat (M, J, I) on the configured backend; save it; return the report."""
-    log = log or (lambda s: print(s, flush=True))
+    """Identify G_hat (M, J, I) on the configured backend; save it; return the report.
+
+    Under ``service`` (default: one with signal handlers and no state directory)
+    the watchdog is fed by every stage's progress, a signal stops the run cleanly
+    (:class:`Stopped`, no paths written) and, with a state directory, its
+    ``identify.json`` records the identification: ``measuring`` from the start,
+    then how it ended.
+    """
+    from ..service.supervisor import Service
+    svc = service or Service(signals=True)
+    with svc:
+        state_dir = None if svc.state is None else svc.state.path
+        record = {"outcome": "measuring", "started": _now(),
+                  "pid": os.getpid(), "setup_digest": identify_digest(cfg),
+                  "bpc_rt_version": __version__, "paths_file": str(out or cfg.identify.out)}
+        if state_dir is not None:
+            write_identify_record(state_dir, record)
+        try:
+            rep = _identify(cfg, svc, out=out, report=report, strict=strict, sofa=sofa,
+                            log=log or (lambda s: print(s, flush=True)), backend=backend)
+        except BpcError as err:
+            outcome = "stopped" if isinstance(err, Stopped) else "failed"
+            if state_dir is not None:
+                write_identify_record(state_dir, dict(record, outcome=outcome,
+                                                      reason=str(err), ended=_now()))
+            _status(svc, "stopped", outcome=outcome, reason=str(err))
+            raise
+        outcome = "weak" if rep["weak"] else "written"
+        if state_dir is not None:
+            write_identify_record(state_dir, dict(
+                rep, outcome=outcome, reason=rep["weak"], started=record["started"],
+                ended=_now(), pid=record["pid"], setup_digest=record["setup_digest"]))
+        _status(svc, "stopped", outcome=outcome, reason=rep["weak"], paths=rep["paths_file"])
+        return rep
+
+
+def _status(svc, mode: str, **extra) -> None:
+    """The state directory's status file and systemd's STATUS= outside the stream:
+    ``mode`` solving (the process at work) or stopped."""
+    svc.notify.status(f"identify: {mode}" + (f" ({extra['outcome']})" if "outcome" in extra
+                                             else ""))
+    if svc.state is not None:
+        svc.state.write_status({"pid": os.getpid(), "updated_unix": time.time(),
+                                "life": "stopped" if mode == "stopped" else "running",
+                                "mode": mode, "run": "identify", "status_s": svc.status_s,
+                                **extra})
+
+
+def previous_identification(state_dir, cfg) -> str | None:
+    """What the state directory says of an earlier identification of this set-up, as
+    one line, or None when there is none (then the service may measure).
+
+    The service measures at most once per set-up: whatever ended the last attempt
+    (paths written, weak, failed, stopped, or a process killed while it measured),
+    neither a restart nor a reboot plays its noise again until a person removes
+    the record.
+    """
+    from ..service.state import IDENTIFY_RECORD, read_identify_record
+    rec = read_identify_record(state_dir)
+    if rec is None or rec.get("setup_digest") != identify_digest(cfg):
+        return None
+    where = Path(state_dir) / IDENTIFY_RECORD
+    paths = rec.get("paths_file") or cfg.identify.out
+    outcome = rec.get("outcome")
+    if outcome == "written":
+        what = (f"done for this set-up on {rec.get('ended', '?')}: every path passed its "
+                f"gates (paths in {paths}"
+                + ("" if Path(paths).is_file() else ", now missing") + ")")
+    elif outcome == "measuring":
+        what = (f"started for this set-up on {rec.get('started', '?')} by process "
+                f"{rec.get('pid', '?')}, which never finished (killed, or the machine "
+                f"stopped)")
+    else:
+        what = (f"for this set-up ended {outcome} on {rec.get('ended', '?')}: "
+                f"{rec.get('reason') or '?'}")
+    return (f"identification {what}; nothing played, so that no restart or reboot plays "
+            f"its noise again. Next: mode: control to use the paths, or remove {where} "
+            f"and restart to measure again")
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+class _Alive:
+    """Called whenever the stages after the stream make progress: feeds the watchdog
+    (``Notifier.keepalive``) and refreshes the status every ``status_s``."""
+
+    def __init__(self, svc):
+        self.svc = svc
+        self.next = 0.0
+
+    def __call__(self) -> None:
+        self.svc.notify.keepalive()
+        now = time.monotonic()
+        if now >= self.next:
+            _status(self.svc, "solving")
+            self.next = now + self.svc.status_s
+
+
+def _identify(cfg, svc, *, out, report, strict, sofa, log, backend) -> dict:
     icfg = cfg.identify
     geo = build_geometry(cfg.geometry)
     plan = make_plan(cfg, geo)
     I = plan.path_taps
     out = Path(out or icfg.out)
+    alive = _Alive(svc)
+
+    def _progress(bar):
+        def step(done, total):
+            if svc.signals.stop is not None:
+                raise Stopped(f"identification stopped by {svc.signals.stop} while solving; "
+                              f"no paths written")
+            bar.update(done / total)
+            alive()
+        return step
+
     try:
         exc = make_excitation(icfg, plan.n_sources, plan.fs, I, plan.block)
     except ValueError as exc_err:
-        from ..errors import ConfigError
         raise ConfigError([str(exc_err)]) from None
     log(f"identify: {plan.n_sources} sources x {plan.n_mics} mics, I={I}, fs={plan.fs:g} Hz, "
         f"backend {cfg.audio.backend}; {exc.description}")
     t0 = time.perf_counter()
-    y, be_info, xruns, lost, steal = _record(cfg, geo, plan, exc, backend, service)
+    y, be_info, xruns, lost, steal = _record(cfg, geo, plan, exc, svc, backend)
     t_rec = time.perf_counter() - t0
+    alive()
+    if lost:
+        # blocks the main thread did not read in time: their samples are missing, and the
+        # least squares would fit zeros there
+        if report:
+            atomic_write_json(report, {"paths_file": None, "recorder_lost_blocks": lost,
+                                       "xruns": xruns, "backend": be_info,
+                                       "host_steal_share": steal})
+        raise PathModelError(f"identification lost {lost} recorded block(s) (the main thread "
+                             f"fell behind the card's {plan.block}-frame blocks: another "
+                             f"load on this machine?); {out} not written: run it again")
     s0, s1 = exc.silence
     skip = min(s1 - s0 - 1, 4 * plan.block + I)  # let the card settle
     bg = np.mean(y[:, s0 + skip:s1] ** 2, axis=1)
     bar = Progress("identify: solving", 1.0, eta=True)
     solver: list = []
-    g, per_rep, residual, power = solve_paths(exc.table, y, exc.segments, I, plan.n_sources,
-                                       reg=icfg.regularisation, info=solver,
-                                       progress=lambda a, b: bar.update(a / b))
-    bar.close()
+    try:
+        g, per_rep, residual, power = solve_paths(exc.table, y, exc.segments, I,
+                                                  plan.n_sources, reg=icfg.regularisation,
+                                                  info=solver, progress=_progress(bar))
+    finally:
+        bar.close()
     t_solve = time.perf_counter() - t0 - t_rec
     x_rms = np.array([np.sqrt(np.mean(np.concatenate(
         [exc.table[j, sg.start:sg.stop] for sg in exc.segments if j in sg.sources]) ** 2))
         for j in range(plan.n_sources)])
     q = path_quality(g, per_rep, x_rms, bg, residual, power)
+    alive()
     fl = cfg.loopback.faults
     if cfg.audio.backend == "loopback" and not any(
             getattr(fl, f) for f in ("swap_mics", "swap_sources", "dead_mics", "dead_sources",
@@ -194,9 +314,11 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
         truth = model_paths(cfg, geo, plan)
         if cfg.loopback.plant_speed_of_sound in (None, cfg.acoustics.speed_of_sound):
             q["misalignment_vs_plant_db"] = misalignment_db(g, truth)
+        alive()
     freq, cond = condition_over_frequency(g, plan.fs)
     from ..acoustics.margin import identify_summary
     margin_rep, margin_fine, margin_line = identify_summary(cfg, g, plan)
+    alive()
     findings = wiring_checks(g, geo, dead_db=icfg.dead_db)
     dead = {(f["kind"], c) for f in findings if f["kind"].startswith("dead")
             for c in f["channels"]}
@@ -217,7 +339,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
         "background_power": bg,
         "xruns": xruns,
         "host_steal_share": steal,
-        "weak": _weakness(gates, findings, lost, q, I),
+        "weak": _weakness(gates, findings, q, I),
     }
     rep = {**meta, "paths_file": str(out), "findings": findings, "gates": gates,
            "condition": {"frequency_hz": freq, "cond": cond},
@@ -227,7 +349,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
            "strict": strict}
     _print_summary(log, q, gates, findings, cond, freq, xruns, steal)
     log(margin_line)
-    bad = bool(gates["failures"] or findings or lost)
+    bad = bool(gates["failures"] or findings)
     if strict and bad:
         if report:
             atomic_write_json(report, {**rep, "paths_file": None})
@@ -235,10 +357,12 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
                              f"path gate(s), {len(findings)} wiring finding(s)); "
                              f"{out} not written" + (f"; see {report}" if report else ""))
     save_paths(out, g, fs=plan.fs, block=plan.block, meta=meta)
+    alive()
     written = [str(out)]
     png = out.with_suffix(".png")
     if _plot(g, q, freq, cond, png, plan, margin=margin_fine):
         written.append(str(png))
+    alive()
     if icfg.sofa if sofa is None else sofa:
         from ..sofa import write_sofa
         sofa = out.with_suffix(".sofa")
@@ -246,6 +370,7 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
                    title="bpc-rt secondary paths",
                    comment=exc.description)
         written.append(str(sofa))
+        alive()
     if report:  # after the paths file it names: a kill between the two leaves no lie
         written.append(str(report))
         rep["written"] = written
@@ -258,15 +383,13 @@ def run_identify(cfg, *, out=None, report=None, strict: bool = False, sofa=None,
     return rep
 
 
-def _weakness(gates, findings, lost, q, n_taps) -> str | None:
+def _weakness(gates, findings, q, n_taps) -> str | None:
     """Why these paths are weak, in a few words (None: they pass every check)."""
     why = []
     if gates["failures"]:
         why.append(f"{len(gates['failures'])} path(s) below their gates")
     if findings:
         why.append(f"{len(findings)} wiring finding(s)")
-    if lost:
-        why.append(f"{lost} recorded block(s) lost")
     late = int(np.max(q["delay"])) if np.size(q["delay"]) else 0
     if late + 2 > n_taps:
         why.append(f"a main peak at tap {late} of {n_taps}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 
 __all__ = ["Notifier"]
 
@@ -45,6 +46,7 @@ class Notifier:
             if v > 0:
                 self.watchdog_s = v / 1e6
         self.sent: list[str] = []   # the last few messages, for the status file and tests
+        self._last_ping = None
 
     @property
     def enabled(self) -> bool:
@@ -77,11 +79,24 @@ class Notifier:
         return self.send(f"STATUS={text}")
 
     def watchdog(self) -> bool:
+        self._last_ping = time.monotonic()
         return self.send("WATCHDOG=1")
+
+    def keepalive(self) -> bool:
+        """WATCHDOG=1 if half the watchdog interval has passed since the last ping.
+
+        For the work outside the stream that can outlast ``WatchdogSec`` (a solve, a
+        plot, large files): call it whenever that work makes progress, so that the
+        pings stop when it stalls. False when nothing was sent."""
+        if self.watchdog_s is None:
+            return False
+        now = time.monotonic()
+        if self._last_ping is not None and now - self._last_ping < self.watchdog_s / 2.0:
+            return False
+        return self.watchdog()
 
     def reloading(self) -> bool:
         """RELOADING=1 (with the monotonic time systemd asks for); send ready() after."""
-        import time
         usec = int(time.clock_gettime(time.CLOCK_MONOTONIC) * 1e6)
         return self.send("RELOADING=1", f"MONOTONIC_USEC={usec}")
 

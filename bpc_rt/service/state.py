@@ -29,7 +29,11 @@ from ..errors import BpcError
 from ..store import atomic_write_json, to_jsonable
 
 __all__ = ["CheckpointMismatch", "StateDir", "config_digest", "file_sha256", "array_sha256",
-           "load_checkpoint", "read_status", "CKPT_FORMAT"]
+           "load_checkpoint", "read_status", "CKPT_FORMAT", "identify_digest",
+           "read_identify_record", "write_identify_record", "IDENTIFY_RECORD"]
+
+#: the state directory's record of the last identification (see :func:`identify_digest`)
+IDENTIFY_RECORD = "identify.json"
 
 CKPT_FORMAT = "bpc-rt-checkpoint/1"
 
@@ -70,6 +74,34 @@ def config_digest(cfg) -> str:
     plain = _strip(to_jsonable(to_plain(cfg)))
     text = json.dumps(plain, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+# what an identification's result depends on: a change in any of these asks for a new one
+_IDENTIFY_KEYS = ("fs", "geometry", "acoustics", "audio", "loopback", "identify")
+
+
+def identify_digest(cfg) -> str:
+    """sha256 of what identification's paths depend on (the set-up, the excitation,
+    ``control.path_taps``), not of the control settings or the mode."""
+    from ..config import to_plain
+    plain = to_jsonable(to_plain(cfg))
+    sub = {k: plain.get(k) for k in _IDENTIFY_KEYS}
+    sub["path_taps"] = plain["control"]["path_taps"]
+    text = json.dumps(sub, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def read_identify_record(state_dir) -> dict | None:
+    """The state directory's record of its last identification, or None (none, or not
+    readable: then it is as if none had run)."""
+    try:
+        return json.loads((Path(state_dir) / IDENTIFY_RECORD).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_identify_record(state_dir, record: dict) -> None:
+    atomic_write_json(Path(state_dir) / IDENTIFY_RECORD, record)
 
 
 def file_sha256(path) -> str:
