@@ -119,7 +119,7 @@ def draw_history(ax, hist: dict, *, interior_names=(), trips=(), headline_label=
     ax.axhline(0.0, color="k", lw=0.7)
     mark_trips(ax, trips)
     ax.set_xlim(left=0.0)
-    ax.set_xlabel("time since start (s)")
+    ax.set_xlabel("stream time since start (s)")
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right", fontsize=8, ncol=2)
@@ -133,7 +133,7 @@ def draw_output(ax, hist: dict, *, trips=(), limit=None) -> None:
     if limit is not None:
         ax.axhline(limit, color="0.3", ls="--", lw=0.9, label=f"output limit {limit:g}")
     ax.set_ylabel("output peak\n(full scale)")
-    ax.set_xlabel("time since start (s)")
+    ax.set_xlabel("stream time since start (s)")
     ax.grid(True, alpha=0.3)
     step = _arr(hist.get("step"))
     lines = ax.get_legend_handles_labels()
@@ -204,7 +204,7 @@ def draw_history_map(fig, ax, hist: dict, *, trips=(), label="attenuation (dB)")
     im = ax.imshow(per.T, aspect="auto", extent=ext, cmap="cividis", interpolation="nearest")
     fig.colorbar(im, ax=ax, label=label)
     mark_trips(ax, trips, label=False)
-    ax.set_xlabel("time since start (s)")
+    ax.set_xlabel("stream time since start (s)")
     ax.set_ylabel("error mic number")
 
 
@@ -271,7 +271,11 @@ def figure_title(report: dict, *, what: str = "bpc-rt control",
     n_m = len(report.get("attenuation_mics_db") or [])
     n_s = len((ch.get("outputs") or {}).get("sources") or []) or "?"
     groups = report.get("groups") or []
-    be = (report.get("backend") or {}).get("backend", "?")
+    bk = report.get("backend") or {}
+    be = bk.get("backend", "?")
+    if be == "loopback" and bk.get("paced") is False and report.get("wall_s"):
+        be += (f" (unpaced: {report.get('stream_s', 0):.0f} s of stream in "
+               f"{report['wall_s']:.0f} s)")
     l1 = (f"{what}: {report.get('signal', '?')}; {n_m} mics x {n_s} sources in "
           f"{len(groups)} group(s), fs {report.get('fs', 0):g} Hz, block "
           f"{report.get('block', '?')}, L={report.get('filter_taps', '?')}, step "
@@ -442,26 +446,34 @@ sys.exit(_main(sys.argv[1:]))
 """
 
 
-def write_control_plot(report: dict, report_path, cfg, *, log=print,
-                       background: bool = False):
+def plot_context(report: dict) -> dict:
+    """The keyword arguments of :func:`plot_control_report` that the report itself holds
+    (its geometry's radius, speed of sound, output limit)."""
+    return dict(radius=report.get("sphere_radius_m"), c=report.get("speed_of_sound_m_s"),
+                output_limit=report.get("output_limit"))
+
+
+def write_control_plot(report: dict, report_path, *, log=print, when_stopped: str = "draw"):
     """Draw ``report`` beside ``report_path`` (``R.json`` -> ``R.png``); never raise.
 
-    The geometry's radius and speed of sound come from ``cfg``. With
-    ``background`` (a run stopped by a signal, which must exit within a
-    second) the figure is drawn from the report file already on disk by a
-    detached process that starts its work once the run has exited. Returns
-    the PNG path, or None.
+    ``when_stopped`` says what to do for a run a signal stopped, which must exit
+    within a second: ``draw`` (no hurry), ``background`` (a detached process draws
+    it from the report file on disk once the run has exited) or ``later`` (leave
+    it to ``bpc-rt plot R.json``: the systemd unit's ``ExecStopPost=``, since the
+    unit's stop kills a detached process). Returns the PNG path, or None.
     """
     png = Path(report_path).with_suffix(".png")
-    kw = dict(radius=cfg.geometry.sphere_radius, c=cfg.acoustics.speed_of_sound,
-              output_limit=cfg.control.output_limit)
+    kw = plot_context(report)
     try:
-        if background:
+        if when_stopped == "later":
+            log(f"plot {png}: left to `bpc-rt plot {report_path}` (a signal stopped the run; "
+                f"the service's ExecStopPost draws it)")
+            return None
+        if when_stopped == "background":
             import subprocess
             import sys
             import time
             cmd = [sys.executable, "-c", _AFTER_EXIT, str(report_path), str(png)]
-            cmd += [a for k, v in kw.items() for a in (f"--{k.replace('_', '-')}", str(v))]
             t0 = time.perf_counter()
             p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.DEVNULL, start_new_session=True)
@@ -478,20 +490,42 @@ def write_control_plot(report: dict, report_path, cfg, *, log=print,
     return png
 
 
+def draw_report(report_path, png=None, *, if_stale: bool = False, log=print) -> int:
+    """``bpc-rt plot``: draw a control or reproduce report JSON as its PNG.
+
+    With ``if_stale``, nothing is drawn (or said) when the PNG is newer than the
+    report, and a missing report is not an error (the unit's ExecStopPost after an
+    identification).
+    Returns the exit code.
+    """
+    import json
+
+    from .errors import BpcError
+    rp = Path(report_path)
+    png = Path(png) if png else rp.with_suffix(".png")
+    if if_stale and (not rp.exists() or (png.exists()
+                                         and png.stat().st_mtime >= rp.stat().st_mtime)):
+        return 0        # nothing to draw: quiet (the unit's ExecStopPost after every stop)
+    try:
+        rep = json.loads(rp.read_text())
+    except (OSError, ValueError) as exc:
+        raise BpcError(f"plot: cannot read the report {rp}: {exc}") from None
+    if not isinstance(rep, dict) or "history" not in rep:
+        raise BpcError(f"plot: {rp} is not a control or reproduce report")
+    if not plot_control_report(rep, png, **plot_context(rep)):
+        raise BpcError("plot: matplotlib is not installed (pip install 'bpc-rt[plot]')")
+    log(f"wrote {png}")
+    return 0
+
+
 def _main(argv=None) -> int:
     import argparse
-    import json
     ap = argparse.ArgumentParser(prog="python -m bpc_rt.plots",
                                  description="draw a control report JSON as a PNG")
     ap.add_argument("report")
     ap.add_argument("png")
-    ap.add_argument("--radius", type=float, help="sphere radius, m")
-    ap.add_argument("--c", type=float, help="speed of sound, m/s")
-    ap.add_argument("--output-limit", type=float)
     a = ap.parse_args(argv)
-    rep = json.loads(Path(a.report).read_text())
-    return 0 if plot_control_report(rep, a.png, radius=a.radius, c=a.c,
-                                    output_limit=a.output_limit) else 1
+    return draw_report(a.report, a.png, log=lambda s: None)
 
 
 if __name__ == "__main__":

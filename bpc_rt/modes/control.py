@@ -519,15 +519,16 @@ def service_for(cfg, *, state_dir=None, config_path=None, signals=True) -> Servi
 
 def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backend=None,
                 state_dir=None, warm_start=None, config_path=None, service=None,
-                force=False, target=None, trust_paths=False,
-                accept_weak_paths=False) -> ControlResult:
+                force=False, target=None, trust_paths=False, accept_weak_paths=False,
+                plot_at_stop: str = "background") -> ControlResult:
     """Run the control loop on the configured backend; return (and write) the report.
 
     With a state directory (``state_dir`` or ``service.state_dir``) the weights
     are checkpointed there and a status file is kept; ``warm_start`` (or
     ``service.warm_start``) starts from the newest matching checkpoint. SIGTERM
     or SIGINT stop the run cleanly (fade out, checkpoint, report); SIGHUP
-    re-reads ``config_path``.
+    re-reads ``config_path``. ``plot_at_stop``: how a run stopped by a signal draws its
+    picture (``plots.write_control_plot``'s ``when_stopped``).
     """
     from ..config import load_config
     out = out or (lambda s: print(s, flush=True))
@@ -548,7 +549,11 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                 sha = "from-plant:" + array_sha256(g0)
             else:
                 sha = file_sha256(probe_paths) if Path(probe_paths).is_file() else "?"
-            warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
+            if svc.state.checkpoints():
+                warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
+            else:           # the first start of a service: nothing learnt yet
+                out(f"warm start: no checkpoint yet in {svc.state.ckpt_dir}; starting from "
+                    f"zero weights")
         run = ControlRun(cfg, paths=paths, duration=duration, log=out, warm=warm, force=force,
                          target=target, trust_paths=trust_paths,
                          accept_weak_paths=accept_weak_paths)
@@ -559,15 +564,13 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             f"block {plan.block}, {cfg.signal.kind} ({run.primary.description}), backend "
             f"{be.name}; paths {run.model_label}"
             + ("; until stopped" if run.total_blocks is None else ""))
+        if not getattr(be, "realtime", True):
+            out("the loopback card is unpaced: the stream runs as fast as the CPU allows, "
+                "ahead of the clock (loopback.paced: true plays it in real time)")
         if warm is not None:
             out(f"warm start from {warm['path']} (saved {warm.get('date', '?')}, "
                 f"{warm.get('mean_attenuation_mics_db', float('nan')):.1f} dB, step "
                 f"{warm.get('step', float('nan')):g})")
-        prepare = getattr(be, "prepare", None)      # the loopback card's block loop
-        if prepare is not None:
-            with SlowNotice("compiling the loopback card's block loop (first run after an "
-                            "install or an edit)", after_s=2.0):
-                prepare(run.engine.callback)
         sup = Supervisor(be, run, svc, log=out, reload=load_config)
         with audio_thread_first(realtime=cfg.audio.backend == "device"):
             info = sup.run_loop()
@@ -589,6 +592,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         outcome(rep, run, info)
         if target is not None:
             reproduction_fields(rep, target)
+        stopped_plot = plot_at_stop if info.signal else "draw"
         targets = [Path(report)] if report else []
         if svc.state is not None:
             targets.append(svc.state.path / "report.json")
@@ -598,10 +602,10 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             wpath = Path(report).with_suffix(".weights.npz")
             save_weights(wpath, run.ctl, rep)
             out(f"wrote {report} and {wpath}")
-            write_control_plot(rep, report, cfg, log=out, background=bool(info.signal))
+            write_control_plot(rep, report, log=out, when_stopped=stopped_plot)
         elif svc.state is not None:     # a service run: its picture beside its report
-            write_control_plot(rep, svc.state.path / "report.json", cfg, log=out,
-                               background=bool(info.signal))
+            write_control_plot(rep, svc.state.path / "report.json", log=out,
+                               when_stopped=stopped_plot)
         sup.finish(final_checkpoint=not run.tripped)
         if info.checkpoint:
             out(f"checkpoint {info.checkpoint}")
@@ -620,7 +624,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             f"{rep['callback_ms']['cpu']['p999']:.3f}) of {rep['block_period_ms']:.2f} ms"
             + steal_note(rep["host_steal_share"])
             + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
-    if rep["outcome"] in ("tripped", "diverged"):
+    # a signal's stop is clean whatever the outcome (the report and the status carry it)
+    if rep["outcome"] in ("tripped", "diverged") and not info.signal:
         raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}; control stopped after "
                          f"{info.blocks * plan.block / plan.fs:.1f} s"
                          + (f", report in {report}" if report else ""))

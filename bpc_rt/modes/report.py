@@ -180,6 +180,10 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
         "tone": tone,
         "callback_ms": engine.timing_ms(),
         "block_period_ms": 1e3 * B / fs,
+        # what `bpc-rt plot` needs beyond the figures (the Dirichlet lines, the limit)
+        "sphere_radius_m": float(cfg.geometry.sphere_radius),
+        "speed_of_sound_m_s": float(cfg.acoustics.speed_of_sound),
+        "output_limit": float(cfg.control.output_limit),
         "backend": backend,
         "channels": plan.describe(),
     }

@@ -58,7 +58,9 @@ def status_rows(st: dict, age: float, state_dir) -> list[tuple[str, str]]:
         ("run", str(st.get("run", "?"))),
         ("mode", str(st.get("mode", "?"))),
         ("uptime", _f(st.get("uptime_s"), unit=" s")),
-        ("stream time", _f(st.get("stream_s"), unit=" s")),
+        ("stream time", _f(st.get("stream_s"), unit=" s")
+         + ("" if st.get("realtime", True) else
+            " (an unpaced simulated card: stream time runs ahead of the clock)")),
     ]
     if st.get("run") == "control":
         worst = min(att) if att else None
