@@ -8,7 +8,7 @@ import traceback
 from pathlib import Path
 
 from . import __version__
-from .errors import BpcError, SafetyTrip
+from .errors import EXIT_SOFTWARE, BpcError
 
 PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -131,15 +131,25 @@ def _cmd_run(args) -> int:
     from .errors import PathModelError
     import os
     from .preflight import check_output_file, check_resources
+    from .service.realtime import lock_memory, probe, summary
     path = Path(args.config)
     cfg = load_config(path)
+    # every start says whether it has what a real card needs (docs/service.md)
+    print(summary(probe(), locked=lock_memory() if cfg.audio.backend == "device" else None),
+          flush=True)
     if args.report:
         check_output_file(args.report, "--report")
     check_resources(cfg, "identify" if cfg.mode == "identify" else "control")
     # under systemd, StateDirectory= names the state directory when the config does not
     args.state_dir = args.state_dir or cfg.service.state_dir or os.environ.get("STATE_DIRECTORY")
     if cfg.mode == "identify":
-        from .modes.identify import run_identify
+        from .modes.identify import previous_identification, run_identify
+        done = previous_identification(args.state_dir, cfg) if args.state_dir else None
+        if done:        # a one-shot: measured (or tried) once for this set-up
+            from .service.notify import Notifier
+            print(done, flush=True)
+            Notifier().ready("identification: already done; nothing played")
+            return 0
         run_identify(cfg, report=args.report, strict=False,
                      service=_identify_service(cfg, args.state_dir, path))
         return 0
@@ -151,8 +161,10 @@ def _cmd_run(args) -> int:
     if src != "from-plant" and not Path(src).is_file():
         raise PathModelError(f"control.paths: no secondary-path file {src}; run "
                              f"identification first (mode: identify, identify.out: {src})")
+    # the service's picture at a signal stop: the unit's ExecStopPost (`bpc-rt plot`)
     kw = dict(report=args.report, state_dir=args.state_dir,
-              warm_start=True if args.warm_start else None, config_path=path, force=args.force)
+              warm_start=True if args.warm_start else None, config_path=path, force=args.force,
+              plot_at_stop="later")
     if cfg.mode == "reproduce":
         from .modes.reproduce import run_reproduce
         if not cfg.reproduce.target:
@@ -196,6 +208,27 @@ def _cmd_status(args) -> int:
         print(f"bpc-rt status: {why}", file=sys.stderr)
         return 1
     return 0
+
+
+def _cmd_plot(args) -> int:
+    from .plots import draw_report
+    report = args.report
+    if report is None:
+        import os
+        sd = args.state_dir or os.environ.get("STATE_DIRECTORY")
+        if not sd:
+            from .errors import ConfigError
+            raise ConfigError(["plot: which report? (REPORT, or --state-dir / "
+                               "$STATE_DIRECTORY for its report.json)"])
+        report = Path(sd.split(":")[0]) / "report.json"
+    return draw_report(report, args.png, if_stale=args.if_stale)
+
+
+def _cmd_doctor(args) -> int:
+    from .service.doctor import UNIT_PATH, diagnose, format_findings
+    found, path = diagnose(args.config, unit_path=args.unit or UNIT_PATH)
+    print(format_findings(found, path))
+    return 1 if any(f.level == "FAIL" for f in found) else 0
 
 
 def _cmd_groups(args) -> int:
@@ -393,8 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
         pgc = gsub.add_parser(name, help=hlp)
         pgc.add_argument("--paths", required=True, help="secondary-path file (.npz)")
         pgc.add_argument("--config", help="YAML configuration: its groups, signal band and "
-                                          "normalisation (default: the groups in the paths "
-                                          "file, 0-fs/2)")
+                                          "normalisation (default: the embedded loopback "
+                                          "where the paths are of its size, else the paths "
+                                          "file's groups over 0-fs/2)")
         pgc.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"),
                          help="band in Hz (overrides the signal's)")
         pgc.set_defaults(func=_cmd_groups)
@@ -405,6 +439,25 @@ def build_parser() -> argparse.ArgumentParser:
                                          help="how many groups")
     gsub.choices["suggest"].add_argument("--max-size", type=int,
                                          help="at most this many mics and sources per group")
+
+    pl = sub.add_parser("plot", help="draw a control or reproduce report JSON as its PNG")
+    pl.add_argument("report", nargs="?", help="report JSON (default: report.json of the "
+                                             "state directory)")
+    pl.add_argument("--png", help="PNG to write (default: beside the report)")
+    pl.add_argument("--state-dir", help="the state directory whose report.json to draw "
+                                        "(default: $STATE_DIRECTORY)")
+    pl.add_argument("--if-stale", action="store_true",
+                    help="only when the PNG is missing or older than the report; no report "
+                         "is not an error (the service's ExecStopPost)")
+    pl.set_defaults(func=_cmd_plot)
+
+    pdr = sub.add_parser("doctor", help="check this PC for what the config needs, each "
+                                        "finding with its fix (exit 0: nothing blocks a run)")
+    pdr.add_argument("--config", help="YAML configuration (default: /etc/bpc-rt/lab.yaml if "
+                                      "it exists, else the embedded loopback)")
+    pdr.add_argument("--unit", help="the installed systemd unit (default: "
+                                    "/etc/systemd/system/bpc-rt.service)")
+    pdr.set_defaults(func=_cmd_doctor)
 
     pd = sub.add_parser("devices", help="list audio devices and their channel counts")
     pd.add_argument("--json", action="store_true")
@@ -442,19 +495,19 @@ def main(argv=None) -> int:
     restore = terminate_cleanly()
     try:
         return int(args.func(args) or 0)
-    except SafetyTrip as exc:
-        if args.verbose:
-            traceback.print_exc()
-        print(f"SafetyTrip: {exc}", file=sys.stderr)
-        return 3
     except BpcError as exc:
         if args.verbose:
             traceback.print_exc()
         print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return exc.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - a bug: say so, with the traceback
+        traceback.print_exc()
+        print(f"bpc-rt: unexpected error (a bug, please report it with the traceback "
+              f"above): {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_SOFTWARE
     finally:
         restore()
 
@@ -467,6 +520,8 @@ def entry() -> None:
     code = main()
     sys.stdout.flush()
     sys.stderr.flush()
+    if "bpc_rt.jitcache" in sys.modules:         # a temporary numba cache, if one was made
+        sys.modules["bpc_rt.jitcache"].cleanup()
     os._exit(code)
 
 

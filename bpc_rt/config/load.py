@@ -52,6 +52,29 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
     if cfg.acoustics.ir_taps > cfg.acoustics.ir_fft_size:
         errors.append(f"acoustics.ir_taps: must be <= acoustics.ir_fft_size "
                       f"({cfg.acoustics.ir_fft_size}), got {cfg.acoustics.ir_taps}")
+    _placeholder_checks(cfg, errors)
+
+
+#: what a template leaves for the user to fill in (configs/lab-30x30.yaml)
+PLACEHOLDER = "FILL IN"
+
+
+def _placeholder_checks(cfg: Config, errors: list[str]) -> None:
+    """A template's ``FILL IN`` left in any text field is an error naming the field."""
+    from .schema import to_plain
+
+    def walk(v, path):
+        if isinstance(v, str) and PLACEHOLDER.lower() in v.lower():
+            hint = ("a substring of the card's name: `bpc-rt devices` lists them"
+                    if path == "audio.device" else "the value this set-up needs")
+            errors.append(f"{path}: still the template's placeholder {v!r}; fill in {hint}")
+        elif isinstance(v, dict):
+            for k, x in v.items():
+                walk(x, f"{path}.{k}" if path else str(k))
+        elif isinstance(v, (list, tuple)):
+            for i, x in enumerate(v):
+                walk(x, f"{path}[{i}]")
+    walk(to_plain(cfg), "")
 
 
 def _channels_text(chans) -> str:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -353,14 +354,17 @@ def _setup(args):
     g, meta = read_paths(args.paths)
     fs = meta.get("fs") or 2048.0
     M, J, I = g.shape
-    groups = None
-    normalized = True
-    freqs, label = full_band(fs, I), f"0-{fs / 2:g} Hz"
-    if args.config:
-        from ..config import load_config
-        from ..geometry import groups_from_config
-        from ..signals import make_primary
-        cfg = load_config(args.config)
+    from ..config import load_config
+    from ..geometry import groups_from_config
+    from ..signals import make_primary
+    # the config's grouping, signal band and normalisation: --config, or the embedded
+    # default as for every other command where the paths are of its size; else the
+    # grouping the paths file names, over 0-fs/2
+    cfg = load_config(args.config or Path(__file__).resolve().parents[1] / "configs"
+                      / "loopback.yaml")
+    groups, normalized = None, True
+    freqs, label = full_band(fs, I), f"0-{fs / 2:g} Hz (no --config)"
+    if args.config or (cfg.geometry.n_mics, cfg.fs) == (M, fs):
         groups = groups_from_config(cfg.geometry.groups, M, J)
         normalized = cfg.control.normalized
         freqs, label = band_of_signal(make_primary(cfg.signal, fs), fs)
