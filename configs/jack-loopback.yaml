@@ -4,7 +4,10 @@
 #   jackd -n bpc -d dummy -r 2048 -p 32 -C 34 -P 31 &
 #   JACK_DEFAULT_SERVER=bpc python tools/jack_plant.py --server bpc \
 #       --config configs/jack-loopback.yaml &
+#   JACK_DEFAULT_SERVER=bpc bpc-rt identify --config configs/jack-loopback.yaml
 #   JACK_DEFAULT_SERVER=bpc bpc-rt control --config configs/jack-loopback.yaml
+# (identification writes out/jack-paths.npz, which control.paths names: on a device
+# the paths are measured through the stream, never taken from the plant)
 fs: 2048
 
 geometry:
@@ -52,7 +55,7 @@ signal:
   reference: internal
 
 control:
-  paths: from-plant
+  paths: out/jack-paths.npz
   path_taps: 200
   filter_taps: 10
   step: 0.03
@@ -62,3 +65,6 @@ control:
   off_s: 2
   fade_s: 0.5
   measure_s: 4
+
+identify:
+  out: out/jack-paths.npz   # what control.paths reads
