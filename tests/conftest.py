@@ -40,3 +40,46 @@ def run_counting_allocations():
         return json.loads(res.stdout.strip().splitlines()[-1])
 
     return run
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of the live child processes of ``pid`` (from /proc)."""
+    import os
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            if int(fields[1]) != pid or fields[0] == "Z":
+                continue
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except (OSError, IndexError, ValueError):
+            continue
+        out.append((int(d), cmd))
+    return out
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_process_left_behind():
+    """After each test module: no child process of the test run may outlive it (a server,
+    a controller, a background plot drawer would compete with the next module's real-time
+    processes). Any left is killed, and the module that left it named."""
+    import os
+    import signal
+    import warnings
+    yield
+    # the interpreter's own helpers live as long as the test run: not a test's
+    left = [(pid, cmd) for pid, cmd in _children(os.getpid())
+            if "multiprocessing.resource_tracker" not in cmd
+            and "multiprocessing.forkserver" not in cmd]
+    for pid, _ in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except (OSError, ChildProcessError):
+            pass
+    if left:
+        warnings.warn(f"processes left behind, killed: {left}", stacklevel=1)

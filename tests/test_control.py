@@ -165,8 +165,9 @@ def test_jitted_block_loop_gives_the_same_run(monkeypatch, thread):
     assert cards[0].loop_blocks == round(fast["stream_s"] * plan.fs / plan.block)
     assert cards[1].loop_blocks == 0
     if thread == "on":
+        # how often the card's thread took a block over is the race's (the bits are the
+        # same either way: test_loopback's late-worker test forces it)
         assert cards[0].plant_thread and cards[0].loop_wakes > 0
-        assert cards[0].plant_takeovers > 0 and cards[1].plant_takeovers > 0
     for key in ("attenuation_mics_db", "attenuation_interior_db", "mean_attenuation_mics_db",
                 "stream_s", "xruns"):
         assert np.array_equal(fast[key], slow[key]), key

@@ -16,6 +16,8 @@ import urllib.request
 
 import pytest
 
+from conftest import ROOT
+
 from bpc_rt.live import make_server, parse_listen
 
 BPC = [sys.executable, "-m", "bpc_rt"]
@@ -26,18 +28,32 @@ KEYS = ("mode", "attenuation_mics_db", "mean_attenuation_mics_db", "attenuation_
 
 @pytest.fixture(scope="module")
 def running(tmp_path_factory):
-    """A real ``bpc-rt control --duration 0 --state-dir D`` (unpaced loopback)."""
+    """A real ``bpc-rt control --duration 0 --state-dir D`` on the paced loopback card: in
+    real time, as on a lab PC, so that it leaves the CPUs to the status commands under
+    test (unpaced, its engine and plant worker would take both of this machine's)."""
+    import yaml
     d = tmp_path_factory.mktemp("state")
-    p = subprocess.Popen(BPC + ["control", "--duration", "0", "--state-dir", str(d)],
+    data = yaml.safe_load((ROOT / "configs" / "loopback.yaml").read_text())
+    data["loopback"]["paced"] = True
+    cfg = d.parent / "paced.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    p = subprocess.Popen(BPC + ["control", "--config", str(cfg), "--duration", "0",
+                                "--state-dir", str(d)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     t0 = time.monotonic()
-    while not (d / "status.json").exists():
+    while not (d / "status.json").exists() or json.loads(
+            (d / "status.json").read_text()).get("mode") != "adapting":
         assert p.poll() is None, p.stderr.read()
-        assert time.monotonic() - t0 < 90, "no status.json after 90 s"
+        assert time.monotonic() - t0 < 120, "not adapting after 120 s"
         time.sleep(0.2)
     yield d
     p.send_signal(signal.SIGTERM)
-    p.wait(timeout=30)
+    try:
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 def _get(url, method="GET"):
@@ -151,10 +167,11 @@ def test_serve_listens_on_localhost_by_default(running):
         assert _listening_addresses(port) == ["0100007F"]      # 127.0.0.1, nothing else
         assert _get(f"http://127.0.0.1:{port}/status.json")[0] == 200
         p.send_signal(signal.SIGINT)
-        assert p.wait(timeout=10) == 0
+        assert p.wait(timeout=20) == 0
     finally:
         if p.poll() is None:
             p.kill()
+            p.wait()
 
 
 def test_watch_redraws_and_ctrl_c_exits_0(running):
@@ -162,9 +179,14 @@ def test_watch_redraws_and_ctrl_c_exits_0(running):
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=dict(os.environ, COLUMNS="120", TERM="xterm",
                                   FORCE_COLOR="1", TTY_INTERACTIVE="1"))
-    time.sleep(4.0)
-    p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=10)
+    try:
+        time.sleep(4.0)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=20)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
     assert p.returncode == 0, err
     # rich forced to a terminal redraws in place: the table is drawn more than once
     assert out.count("attenuation per error mic") >= 2, out[-2000:]

@@ -318,6 +318,8 @@ def test_systemd_unit_and_lab_template(tmp_path):
     assert sv["StateDirectory"] == "bpc-rt" and "LimitRTPRIO" in sv and "LimitMEMLOCK" in sv
     assert "RestrictRealtime" not in sv and "sound.target" in cp["Unit"]["After"]
     assert sv["ExecStart"].split()[1:3] == ["run", "--config"]
+    assert sv["ExecStopPost"].split()[1:] == ["plot", "--if-stale"]
+    assert "MPLCONFIGDIR=" in unit.read_text() and "jackd.service" in cp["Unit"]["After"]
     if shutil.which("systemd-analyze"):
         # the unit as systemd reads it, with ExecStart pointing at this bpc-rt
         exe = Path(sys.executable).with_name("bpc-rt")
@@ -329,7 +331,9 @@ def test_systemd_unit_and_lab_template(tmp_path):
                if "bpc-rt.service:" in ln and ("Unknown" in ln or "Failed to parse" in ln
                                                  or "Invalid" in ln)]
         assert not bad, r.stderr
-    assert main(["config", "validate", str(CONFIGS / "lab-30x30.yaml")]) == 0
+    text = (CONFIGS / "lab-30x30.yaml").read_text().replace('"FILL IN"', '"MADI"')
+    (tmp_path / "lab.yaml").write_text(text)
+    assert main(["config", "validate", str(tmp_path / "lab.yaml")]) == 0
 
 
 def test_from_plant_is_refused_on_a_device(tmp_path, capsys):
