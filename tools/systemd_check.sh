@@ -244,9 +244,9 @@ sleep 5
 t0=$(now)
 ct systemctl stop bpc-rt
 t_ret=$(now)
-x=$(show ExecMainExitTimestamp)
-exit_at=$(date -d "$x" +%s.%N 2>/dev/null || echo 0)
-stop_s=$(awk -v a="$t0" -v b="$exit_at" 'BEGIN { printf "%.2f", b - a }')
+# from the stop (the unit left "active") to the main process's exit, on systemd's clock
+stop_s=$(usec_diff "$(show ActiveExitTimestampMonotonic)" \
+  "$(show ExecMainExitTimestampMonotonic)")
 st=$(show ExecMainStatus)
 [ "$st" = 0 ] && awk -v s="$stop_s" 'BEGIN { exit !(s < 1.0) }'
 check $? "stop: the process exited $st ${stop_s} s after systemctl stop (< 1)"
@@ -276,6 +276,9 @@ check $ok "watchdog: SIGSTOP'd process killed and restarted in $(( $(date +%s) -
 log "a typo in the config, then systemctl restart"
 ct cp /etc/bpc-rt/lab.yaml /etc/bpc-rt/lab.yaml.good
 ct sed -i 's/^  step:/  stpe:/' /etc/bpc-rt/lab.yaml
+# the steps above started the unit 5 times within a minute: clear systemd's start count
+# (StartLimitBurst=5), as a person would, so that the restart meets the config, not the limit
+ct systemctl reset-failed bpc-rt
 nr0=$(show NRestarts); since=$(date +%s)
 ct systemctl restart bpc-rt 2>/dev/null
 sleep 15
@@ -309,6 +312,10 @@ echo "$out" > "$WORK/status.txt"
 log "doctor on this container, then with the real-time limit taken away"
 ct /opt/bpc-rt/.venv/bin/bpc-rt doctor > "$WORK/doctor-good.txt" 2>&1; rc=$?
 check $rc "doctor on the installed container: exit $rc ($(tail -n 1 "$WORK/doctor-good.txt"))"
+ct runuser -u bpc-rt -- /opt/bpc-rt/.venv/bin/bpc-rt doctor > "$WORK/doctor-service-user.txt" \
+  2>&1; rc=$?
+check $rc "doctor as the service user: exit $rc: $(grep 'real-time (this' \
+  "$WORK/doctor-service-user.txt" | sed 's/  */ /g')"
 ct mkdir -p /etc/systemd/system/bpc-rt.service.d
 ctsh 'printf "[Service]\nLimitRTPRIO=0\n" > /etc/systemd/system/bpc-rt.service.d/no-rt.conf'
 ct systemctl daemon-reload
@@ -345,6 +352,14 @@ if [ $IMAGE -eq 1 ] && command -v podman >/dev/null; then
     2>/dev/null | grep -ci pytest' 2>&1)
   ! echo "$out" | grep -q "HOST-VENV\|HOST-OUT\|GIT" && [ "$(echo "$out" | tail -n 1)" = 0 ]
   check $? "the image holds no host .venv, out/ or .git, and no test extras"
+  if [ $QUICK -eq 0 ]; then
+    out=$(podman run --rm --runtime runc --ulimit nofile=20000:20000 --ulimit \
+      nproc=8192:8192 bpc-rt-check 2>&1)
+    echo "$out" > "$WORK/image-make-run.log"
+    echo "$out" | grep -q "OUTCOME: converged"
+    check $? "make run in the image: $(echo "$out" | grep -o 'attenuation: error mics [0-9.]* dB' \
+      | head -n 1)"
+  fi
 fi
 echo "systemd_check: $FAILS check(s) failed; logs in $WORK"
 exit $FAILS

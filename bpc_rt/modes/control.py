@@ -9,6 +9,7 @@ and, at the end or on SIGTERM/SIGINT, fades out and writes the report JSON.
 from __future__ import annotations
 
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -575,11 +576,17 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         with audio_thread_first(realtime=cfg.audio.backend == "device"):
             info = sup.run_loop()
         run.engine.stop_control()
-        rep = build_report(cfg, plan, run.engine, run.primary, run.off_win.get(), run.on_win.get(),
-                      run.model_label, duration_done=info.blocks * plan.block / plan.fs,
-                      wall=info.wall_s, stream_s=info.stream_blocks * plan.block / plan.fs,
-                      warm_s=run.warm_s, lost=run.ring.lost,
-                      backend=be.describe(), tripped=run.tripped, g_hat=run.g_hat)
+        # a stop before control began measured nothing with control on: its figures are NaN
+        began = run.on_win.filled > 0
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rep = build_report(cfg, plan, run.engine, run.primary, run.off_win.get(),
+                               run.on_win.get(), run.model_label,
+                               duration_done=info.blocks * plan.block / plan.fs,
+                               wall=info.wall_s,
+                               stream_s=info.stream_blocks * plan.block / plan.fs,
+                               warm_s=run.warm_s, lost=run.ring.lost, backend=be.describe(),
+                               tripped=run.tripped, g_hat=run.g_hat)
         rep["host_steal_share"] = info.host_steal_share
         rep["stopped_by"] = info.signal
         rep["warm_start"] = None if warm is None else warm["path"]
@@ -590,6 +597,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         rep["history"] = run.history.to_dict()
         rep["trip_count"] = run.safety.n_trips
         outcome(rep, run, info)
+        if not began:
+            rep["outcome_reason"] = ((rep["outcome_reason"] or "") + " before control began: "
+                                     "nothing measured with control on").strip()
         if target is not None:
             reproduction_fields(rep, target)
         stopped_plot = plot_at_stop if info.signal else "draw"
@@ -612,18 +622,25 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         names = plan.interior_names
         out(f"OUTCOME: {rep['outcome']}" + (f": {rep['outcome_reason']}"
                                              if rep.get("outcome_reason") else ""))
-        out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean, "
-            f"broadband)" + (f", {rep['tone']['mean_attenuation_mics_db']:.1f} dB at "
-                             f"{rep['tone']['frequency_hz']:g} Hz" if rep["tone"] else "")
-            + "; interior: "
-            + ", ".join(f"{nm} {a:.1f} dB" for nm, a in zip(names, rep["attenuation_interior_db"],
-                                                             strict=True))
-            + f"; xruns {rep['xruns']}" + _xrun_causes(rep)
-            + f"; callback median {rep['callback_ms']['median']:.3f} ms, "
-            f"p99.9 {rep['callback_ms']['p999']:.3f} ms (CPU "
-            f"{rep['callback_ms']['cpu']['p999']:.3f}) of {rep['block_period_ms']:.2f} ms"
-            + steal_note(rep["host_steal_share"])
-            + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
+        if not began:
+            out(f"attenuation: none measured (stopped {rep['duration_s']:.1f} s into the run, "
+                f"before control began at {cfg.control.off_s:g} s"
+                + (f"; stopped by {info.signal} in {info.stop_s:.2f} s)" if info.signal
+                   else ")"))
+        else:
+            out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean, "
+                f"broadband)" + (f", {rep['tone']['mean_attenuation_mics_db']:.1f} dB at "
+                                 f"{rep['tone']['frequency_hz']:g} Hz" if rep["tone"] else "")
+                + "; interior: "
+                + ", ".join(f"{nm} {a:.1f} dB" for nm, a in
+                            zip(names, rep["attenuation_interior_db"], strict=True))
+                + f"; xruns {rep['xruns']}" + _xrun_causes(rep)
+                + f"; callback median {rep['callback_ms']['median']:.3f} ms, "
+                f"p99.9 {rep['callback_ms']['p999']:.3f} ms (CPU "
+                f"{rep['callback_ms']['cpu']['p999']:.3f}) of {rep['block_period_ms']:.2f} ms"
+                + steal_note(rep["host_steal_share"])
+                + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
+
     # a signal's stop is clean whatever the outcome (the report and the status carry it)
     if rep["outcome"] in ("tripped", "diverged") and not info.signal:
         raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}; control stopped after "

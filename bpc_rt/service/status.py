@@ -12,6 +12,8 @@ STALE_S = 5.0   # a status older than this (or 3 status periods) means the run i
 def _alive(pid) -> bool:
     try:
         os.kill(int(pid), 0)
+    except PermissionError:     # alive, another user's (the service's, to a lab user)
+        return True
     except (OSError, TypeError, ValueError):
         return False
     return True
