@@ -118,3 +118,60 @@ def test_control_on_jack_dummy_server(tmp_path):
     assert held >= 20.0, why
     if rep["xruns"] == 0 and plant_xruns == 0:
         assert rep["mean_attenuation_mics_db"] >= 20.0, why
+
+
+def test_xruns_the_server_reports_are_counted(tmp_path):
+    """The plant client stopped (SIGSTOP) for 50 ms while identification streams: JACK
+    logs the plant's missed cycles and tells every client, and bpc-rt's report counts
+    each (PortAudio flags the next callback). jackd also logs xruns of the PortAudio
+    client at the stream's stop, when no callback runs to be told: those are in its log
+    and not in the report (README, "Run it on JACK")."""
+    import signal
+
+    import yaml
+
+    from bpc_rt.audio.jackd import JackServer, unique_server_name
+    if shutil.which("jackd") is None:
+        pytest.fail("jackd is missing: install jackd2 (tools/install-system-deps.sh)")
+    d = yaml.safe_load((CONFIGS / "jack-loopback.yaml").read_text())
+    d["identify"] = {"duration_s": 3, "repetitions": 2, "silence_s": 1,
+                     "out": str(tmp_path / "p.npz")}
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    ready, rep = tmp_path / "ready", tmp_path / "r.json"
+    with JackServer(unique_server_name("bpcx"), fs=2048, period=32, n_capture=34,
+                    n_playback=31) as srv:
+        log = Path(srv._log.name)
+        plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name, "--config",
+                                  str(cfg), "--ready-file", str(ready)], env=srv.env(),
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        ident = None
+        try:
+            deadline = time.monotonic() + 30
+            while not ready.exists():
+                assert plant.poll() is None and time.monotonic() < deadline
+                time.sleep(0.05)
+            ident = subprocess.Popen([sys.executable, "-m", "bpc_rt", "identify", "--config",
+                                      str(cfg), "--report", str(rep)], env=srv.env(),
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True)
+            for line in ident.stdout:          # well inside the stream
+                if re.search(r"measuring: +[3-6]\d%", line):
+                    break
+            before = log.read_text(errors="replace").count("was not finished")
+            plant.send_signal(signal.SIGSTOP)
+            time.sleep(0.05)
+            plant.send_signal(signal.SIGCONT)
+            time.sleep(0.5)
+            around = log.read_text(errors="replace").count("was not finished") - before
+            out = ident.communicate(timeout=120)[0]
+        finally:
+            plant.kill()
+            plant.wait()
+            if ident is not None and ident.poll() is None:
+                ident.kill()
+                ident.wait()
+    assert ident.returncode == 0, out[-2000:]
+    xruns = json.loads(rep.read_text())["xruns"]
+    assert around >= 1, log.read_text()[-2000:]
+    assert xruns >= around, (xruns, around, log.read_text()[-2000:])

@@ -33,7 +33,7 @@ class Finding:
 
 
 _SHOWN = ("User", "LimitRTPRIO", "LimitMEMLOCK", "RestrictRealtime", "Environment",
-          "CacheDirectory", "StateDirectory")
+          "CacheDirectory", "StateDirectory", "MainPID")
 
 
 def _systemctl_show(name: str = "bpc-rt.service") -> dict[str, list[str]] | None:
@@ -169,6 +169,17 @@ def _realtime(cfg, unit, user):
                            "LimitRTPRIO=95 and no RestrictRealtime= in the unit"))
     else:
         out.append(Finding("ok", f"real-time ({user})", f"the unit gives LimitRTPRIO={rt}"))
+    running = _running_limits(unit)
+    if running is not None:
+        pid, rt_now, ml_now = running
+        short = rt_now in ("0", "") or ml_now != "unlimited"
+        out.append(Finding(bad if short else "ok", f"real-time ({user}, running)",
+                           f"the running service (pid {pid}) has RLIMIT_RTPRIO {rt_now or '?'}"
+                           f", RLIMIT_MEMLOCK {ml_now or '?'}"
+                           + (" although the unit asks for more (a container that may not "
+                              "raise them, or a manager that could not)" if short else ""),
+                           "run it where systemd may raise the limits (CAP_SYS_RESOURCE)"
+                           if short else ""))
     if ml != "infinity":
         out.append(Finding(bad, f"memory lock ({user})", f"LimitMEMLOCK={ml or 'unset'}: "
                            f"bpc-rt locks its memory only when the limit is unlimited",
@@ -177,6 +188,20 @@ def _realtime(cfg, unit, user):
         out.append(Finding("ok", f"memory lock ({user})", "the unit gives "
                            "LimitMEMLOCK=infinity"))
     return out
+
+
+def _running_limits(unit):
+    """(pid, RLIMIT_RTPRIO, RLIMIT_MEMLOCK) of the running service, soft limits as
+    /proc prints them, or None when it does not run (or /proc does not say)."""
+    pid = (unit.get("MainPID") or ["0"])[-1]
+    if pid in ("", "0"):
+        return None
+    try:
+        lines = Path(f"/proc/{pid}/limits").read_text().splitlines()
+    except OSError:
+        return None
+    soft = {ln[:26].strip(): ln[26:].split()[0] for ln in lines[1:] if len(ln) > 26}
+    return pid, soft.get("Max realtime priority", ""), soft.get("Max locked memory", "")
 
 
 def _audio_group(cfg, user):
