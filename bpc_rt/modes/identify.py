@@ -193,6 +193,7 @@ def _status(svc, mode: str, **extra) -> None:
                                              else ""))
     if svc.state is not None:
         svc.state.write_status({"pid": os.getpid(), "updated_unix": time.time(),
+                                "updated": _now(),
                                 "life": "stopped" if mode == "stopped" else "running",
                                 "mode": mode, "run": "identify", "status_s": svc.status_s,
                                 **extra})
