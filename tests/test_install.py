@@ -17,7 +17,7 @@ import time
 import pytest
 import yaml
 from conftest import CONFIGS, ROOT
-from test_service import FakeSystemd
+from test_service import FakeSystemd, _merge_yaml
 
 from bpc_rt.cli import main
 from bpc_rt.errors import EXIT_CODES
@@ -30,15 +30,8 @@ SMALL = {"geometry": {"n_mics": 8, "mic_layout": "fibonacci", "groups": None},
 
 
 def _cfg(tmp_path, name="lab.yaml", **sections):
-    data = yaml.safe_load((CONFIGS / "loopback.yaml").read_text())
-    for sec, upd in {**SMALL, **sections}.items():
-        if isinstance(upd, dict):
-            data.setdefault(sec, {}).update(upd)
-        else:
-            data[sec] = upd
-    p = tmp_path / name
-    p.write_text(yaml.safe_dump(data))
-    return p
+    """The embedded loopback at 8 mics, with ``sections`` merged in (test_service's)."""
+    return _merge_yaml(tmp_path, name, **{**SMALL, **sections})
 
 
 def _bpc(args, *, env=None, timeout=300):

@@ -587,7 +587,10 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                                stream_s=info.stream_blocks * plan.block / plan.fs,
                                warm_s=run.warm_s, lost=run.ring.lost, backend=be.describe(),
                                tripped=run.tripped, g_hat=run.g_hat)
-        svc.notify.keepalive()          # the watchdog, through the report and the plot
+        # the watchdog, through the report and the plot of a run that ended by itself (after
+        # STOPPING=1 systemd's stop timeout applies, and no ping is due)
+        alive = (lambda: None) if info.signal else svc.notify.keepalive
+        alive()
         rep["host_steal_share"] = info.host_steal_share
         rep["stopped_by"] = info.signal
         rep["warm_start"] = None if warm is None else warm["path"]
@@ -617,7 +620,7 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         elif svc.state is not None:     # a service run: its picture beside its report
             write_control_plot(rep, svc.state.path / "report.json", log=out,
                                when_stopped=stopped_plot)
-        svc.notify.keepalive()
+        alive()
         sup.finish(final_checkpoint=not run.tripped)
         if info.checkpoint:
             out(f"checkpoint {info.checkpoint}")
