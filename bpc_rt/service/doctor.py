@@ -201,7 +201,9 @@ def _running_limits(unit):
     except OSError:
         return None
     soft = {ln[:26].strip(): ln[26:].split()[0] for ln in lines[1:] if len(ln) > 26}
-    return pid, soft.get("Max realtime priority", ""), soft.get("Max locked memory", "")
+    ml = soft.get("Max locked memory", "")
+    return (pid, soft.get("Max realtime priority", ""),
+            f"{int(ml) / 2 ** 20:g} MiB" if ml.isdigit() else ml)
 
 
 def _audio_group(cfg, user):
