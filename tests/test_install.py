@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import yaml
 from conftest import CONFIGS, ROOT
@@ -166,7 +167,10 @@ def test_watchdog_fed_through_the_solve_and_a_signal_stops_cleanly(tmp_path):
     assert any(t > solving[0] + 0.5 for t in pings)            # fed while it solves
     gaps = [b - a for a, b in zip([ready[0]] + pings, pings + [sock.msgs[-1][0]],
                                       strict=True)]
-    assert max(gaps) < 2.0, max(gaps)
+    worst = int(np.argmax(gaps))
+    t_end = ([ready[0]] + pings)[worst] + gaps[worst]
+    assert max(gaps) < 2.0, (max(gaps), [(round(t - ready[0], 2), m) for t, m in sock.msgs
+                                         if t_end - 3.0 <= t <= t_end + 0.5])
     assert json.loads((sd / "identify.json").read_text())["outcome"] in ("written", "weak")
 
     (sd / "identify.json").unlink()

@@ -54,8 +54,9 @@ class Notifier:
 
     @property
     def ping_interval_s(self) -> float | None:
-        """How often to send WATCHDOG=1 (half of WatchdogSec), or None."""
-        return None if self.watchdog_s is None else self.watchdog_s / 2.0
+        """How often to send WATCHDOG=1 (a third of WatchdogSec: a late tick under load
+        still leaves a margin), or None."""
+        return None if self.watchdog_s is None else self.watchdog_s / 3.0
 
     def send(self, *lines: str) -> bool:
         """Send one datagram of ``lines``; False if there is no socket or it failed."""
@@ -83,7 +84,7 @@ class Notifier:
         return self.send("WATCHDOG=1")
 
     def keepalive(self) -> bool:
-        """WATCHDOG=1 if half the watchdog interval has passed since the last ping.
+        """WATCHDOG=1 if a quarter of the watchdog interval has passed since the last ping.
 
         For the work outside the stream that can outlast ``WatchdogSec`` (a solve, a
         plot, large files): call it whenever that work makes progress, so that the
@@ -91,7 +92,7 @@ class Notifier:
         if self.watchdog_s is None:
             return False
         now = time.monotonic()
-        if self._last_ping is not None and now - self._last_ping < self.watchdog_s / 2.0:
+        if self._last_ping is not None and now - self._last_ping < self.watchdog_s / 4.0:
             return False
         return self.watchdog()
 
