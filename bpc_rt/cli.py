@@ -19,6 +19,13 @@ def _cmd_config_validate(args) -> int:
     cfg = load_config(args.file)
     for command in ("control", "identify", "simulate freq"):
         check_resources(cfg, command)
+    if cfg.geometry.positions_file:     # the measured positions, read and checked
+        from .geometry import build_geometry
+        from .positions import check_counts
+        geo = build_geometry(cfg.geometry)
+        check_counts(cfg, geo)
+        for note in geo.notes:
+            print(note)
     print("ok")
     return 0
 

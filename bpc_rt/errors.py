@@ -18,9 +18,12 @@ EXIT_CODES = {
         False),
     5: ("device", "the audio device or server is unavailable or failed (it may come "
                   "back: restarted, within the unit's start limit)", True),
+    6: ("degrading", "the run ended worse than its best and falling (a path that changed, "
+                     "a loudspeaker wired backwards): a person must look", False),
     70: ("software", "an unexpected error, a bug (a traceback in the log)", True),
 }
 EXIT_OK, EXIT_CONFIG, EXIT_USAGE, EXIT_SAFETY, EXIT_NOT_SAVED, EXIT_DEVICE = 0, 1, 2, 3, 4, 5
+EXIT_DEGRADING = 6
 EXIT_SOFTWARE = 70
 
 
@@ -61,6 +64,12 @@ class SafetyTrip(BpcError):
     """The safety layer stopped the run (divergence, NaN, over-level)."""
 
     exit_code = EXIT_SAFETY
+
+
+class Degrading(BpcError):
+    """The run ended worse than its best, the error rising."""
+
+    exit_code = EXIT_DEGRADING
 
 
 class NotSaved(BpcError):

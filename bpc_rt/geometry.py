@@ -276,6 +276,7 @@ class Geometry:
     mic_weights: np.ndarray | None = None
     n_physical: int | None = None
     weighted_interior: tuple = ()
+    notes: tuple = ()            # warnings about measured positions, one line each
 
     @property
     def n_mics(self) -> int:
@@ -301,10 +302,11 @@ def build_geometry(gcfg) -> Geometry:
     images of its mics. The file is checked (:mod:`bpc_rt.positions`).
     """
     r = gcfg.sphere_radius
-    measured = {}
+    measured, notes = {}, ()
     if getattr(gcfg, "positions_file", None):
         from .positions import read_positions
         measured = read_positions(gcfg)
+    notes = tuple(measured.pop("warnings", ()))
     if "mics" in measured:
         mics = measured["mics"]
     elif gcfg.mic_layout == "paper":
@@ -341,4 +343,5 @@ def build_geometry(gcfg) -> Geometry:
                     interior_names=tuple(m.name for m in gcfg.interior_mics),
                     groups=groups_from_config(gcfg.groups, len(mics), n_src),
                     sphere_radius=r, mic_weights=weights, n_physical=n_phys,
-                    weighted_interior=tuple(int(i) for i in np.flatnonzero(w_int > 0)))
+                    weighted_interior=tuple(int(i) for i in np.flatnonzero(w_int > 0)),
+                    notes=notes)

@@ -13,15 +13,16 @@ three paths and nothing else:
 
 Only GET and HEAD are answered; every other method gets 405, every other
 path 404, and no path reaches the file system beyond ``status.json``. The
-server listens on 127.0.0.1 unless told otherwise.
+server listens on 127.0.0.1 unless told otherwise (``[::1]:PORT`` for IPv6),
+and bounds what a client can take (:class:`StatusServer`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import threading
 import time
-from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 from .errors import BpcError
@@ -196,7 +197,8 @@ function show(s) {
   set('callback', 'median ' + fmt(cb.median, 3) + ' ms, p99.9 ' + fmt(cb.p999, 3) +
       ' ms, max ' + fmt(cb.max, 3) + ' ms of ' + fmt(s.block_period_ms, 2) +
       ' ms; CPU p99.9 ' + fmt((cb.cpu || {}).p999, 3) + ' ms');
-  set('checkpoint_age_s', fmt(s.checkpoint_age_s, 0, ' s'));
+  set('checkpoint_age_s', fmt(s.checkpoint_unix != null ?
+      Date.now() / 1000 - s.checkpoint_unix : s.checkpoint_age_s, 0, ' s'));
   const inter = document.getElementById('interior');
   inter.replaceChildren();
   for (const [name, a] of Object.entries(s.attenuation_interior_db || {}))
@@ -241,59 +243,155 @@ _HEADERS = {
 }
 
 
-class _Handler(BaseHTTPRequestHandler):
-    """GET/HEAD of three fixed paths; every other method 405, every other path 404."""
+#: the request line and headers together (a browser's GET is well under 2 kB)
+MAX_HEAD_BYTES = 16384
+#: connections served at once; each one beyond gets 503 and is closed
+MAX_CONNECTIONS = 256
+#: a client has this long to send its request, and to take the answer, s
+CLIENT_TIMEOUT_S = 5.0
 
-    server_version = "bpc-rt-status"
-    state_dir: Path = Path(".")
-    quiet = True
+_REASONS = {200: "OK", 400: "Bad Request", 404: "Not Found", 405: "Method Not Allowed",
+            408: "Request Timeout", 431: "Request Header Fields Too Large",
+            503: "Service Unavailable", 505: "HTTP Version Not Supported"}
 
-    def _send(self, code: int, body: bytes, ctype: str, *, head: bool = False,
-              extra: dict | None = None) -> None:
-        self.send_response(code)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        for k, v in {**_HEADERS, **(extra or {})}.items():
-            self.send_header(k, v)
-        self.end_headers()
-        if not head:
-            self.wfile.write(body)
 
-    def _get(self, head: bool) -> None:
-        path = self.path.split("?", 1)[0].split("#", 1)[0]
+def _response(code: int, body: bytes, ctype: str, *, head: bool = False,
+              extra: dict | None = None) -> bytes:
+    lines = [f"HTTP/1.1 {code} {_REASONS[code]}", "Server: bpc-rt-status",
+             f"Content-Type: {ctype}", f"Content-Length: {len(body)}", "Connection: close"]
+    lines += [f"{k}: {v}" for k, v in {**_HEADERS, **(extra or {})}.items()]
+    return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + (b"" if head else body)
+
+
+def _text(code: int, msg: str, **kw) -> bytes:
+    return _response(code, (msg + "\n").encode(), "text/plain; charset=utf-8", **kw)
+
+
+class StatusServer:
+    """The read-only status page: one asyncio loop, so that idle or slow clients cost a
+    coroutine each, not a thread, and cannot starve the others.
+
+    Bounded: the request head to :data:`MAX_HEAD_BYTES` (431 beyond), the time to
+    send it and to take the answer to :data:`CLIENT_TIMEOUT_S` (then closed),
+    :data:`MAX_CONNECTIONS` at once (503 beyond); one request per connection. Only
+    HTTP/1.x GET and HEAD of three fixed paths are answered.
+
+    ``serve_forever()`` runs the loop in the calling thread until ``shutdown()``
+    (from another thread) or KeyboardInterrupt; ``server_address`` is bound at
+    construction.
+    """
+
+    def __init__(self, state_dir, host: str = "127.0.0.1", port: int = 8765, *,
+                 max_connections: int = MAX_CONNECTIONS, timeout_s: float = CLIENT_TIMEOUT_S):
+        import socket
+        self.state_dir = Path(state_dir)
+        self.max_connections = int(max_connections)
+        self.timeout_s = float(timeout_s)
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        try:
+            self.socket = socket.create_server((host, port), family=family, backlog=128)
+        except OSError as exc:
+            raise BpcError(f"--serve {host}:{port}: cannot listen: "
+                           f"{exc.strerror or exc}") from None
+        self.server_address = self.socket.getsockname()
+        self.active = 0
+        self._loop = None
+        self._stop = None
+        self._done = threading.Event()
+
+    # -- life ----------------------------------------------------------------------
+    def serve_forever(self, poll_interval: float | None = None) -> None:
+        import asyncio
+        self._done.clear()
+        try:
+            asyncio.run(self._main())
+        finally:
+            self._done.set()
+
+    async def _main(self) -> None:
+        import asyncio
+        self._loop = asyncio.get_running_loop()
+        self._loop.set_exception_handler(lambda loop, ctx: None)   # a client's hang-up
+        self._stop = asyncio.Event()
+        srv = await asyncio.start_server(self._client, sock=self.socket,
+                                         limit=MAX_HEAD_BYTES)
+        async with srv:
+            await self._stop.wait()
+
+    def shutdown(self) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._stop.set)
+            self._done.wait(5.0)
+
+    def server_close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.socket.close()
+
+    # -- one client ------------------------------------------------------------------
+    async def _client(self, reader, writer) -> None:
+        import asyncio
+        self.active += 1
+        try:
+            if self.active > self.max_connections:
+                answer = _text(503, "busy: too many connections", extra={"Retry-After": "1"})
+            else:
+                try:
+                    head = await asyncio.wait_for(self._read_head(reader), self.timeout_s)
+                except TimeoutError:
+                    head = None
+                    answer = _text(408, "request timed out")
+                except (asyncio.LimitOverrunError, ValueError):
+                    head = None
+                    answer = _text(431, "request head too large")
+                except (asyncio.IncompleteReadError, ConnectionError):
+                    return                          # the client went away
+                if head is not None:
+                    answer = self._answer(head)
+            writer.write(answer)
+            await asyncio.wait_for(writer.drain(), self.timeout_s)
+        except (OSError, TimeoutError, ConnectionError):
+            pass                                    # a client that hangs up or stalls
+        finally:
+            self.active -= 1
+            writer.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(writer.wait_closed(), 1.0)
+
+    @staticmethod
+    async def _read_head(reader) -> bytes:
+        """The request line and headers (up to the blank line), at most MAX_HEAD_BYTES."""
+        got = b""
+        while True:
+            line = await reader.readuntil(b"\n")
+            got += line
+            if len(got) > MAX_HEAD_BYTES:
+                raise ValueError("head too large")
+            if line in (b"\r\n", b"\n"):
+                return got
+            if len(got) == len(line) and len(line.split()) < 3:
+                return got                          # no version: answered with 400
+
+    def _answer(self, head: bytes) -> bytes:
+        words = head.split(b"\n", 1)[0].decode("latin-1").split()
+        if len(words) != 3:
+            return _text(400, "bad request: expected METHOD PATH HTTP/1.x")
+        method, target, version = words
+        if not version.startswith("HTTP/1."):
+            return _text(505, "HTTP/1.0 and HTTP/1.1 only")
+        if method not in ("GET", "HEAD"):
+            return _text(405, "read-only: GET and HEAD only", extra={"Allow": "GET, HEAD"})
+        h = method == "HEAD"
+        path = target.split("?", 1)[0].split("#", 1)[0]
         if path in ("/", "/index.html"):
-            self._send(200, _PAGE.encode(), "text/html; charset=utf-8", head=head)
-        elif path == "/app.js":
-            self._send(200, _SCRIPT.encode(), "text/javascript; charset=utf-8", head=head)
-        elif path == "/status.json":
-            body = json.dumps(to_jsonable(status_payload(self.state_dir)),
-                              default=str).encode()
-            self._send(200, body, "application/json", head=head)
-        else:
-            self._send(404, b"not found\n", "text/plain; charset=utf-8", head=head)
-
-    def do_GET(self) -> None:       # noqa: N802 (http.server's naming)
-        self._get(head=False)
-
-    def do_HEAD(self) -> None:      # noqa: N802
-        self._get(head=True)
-
-    def _refuse(self) -> None:
-        # a body the client may have sent is not read: the connection closes
-        self.close_connection = True
-        self._send(HTTPStatus.METHOD_NOT_ALLOWED, b"read-only: GET and HEAD only\n",
-                   "text/plain; charset=utf-8", extra={"Allow": "GET, HEAD",
-                                                       "Connection": "close"})
-
-    def __getattr__(self, name):
-        # http.server looks up do_<METHOD>: every method but GET and HEAD is refused
-        if name.startswith("do_"):
-            return self._refuse
-        raise AttributeError(name)
-
-    def log_message(self, format, *args) -> None:  # noqa: A002
-        if not self.quiet:
-            super().log_message(format, *args)
+            return _response(200, _PAGE.encode(), "text/html; charset=utf-8", head=h)
+        if path == "/app.js":
+            return _response(200, _SCRIPT.encode(), "text/javascript; charset=utf-8", head=h)
+        if path == "/status.json":
+            body = json.dumps(to_jsonable(status_payload(self.state_dir)), default=str).encode()
+            return _response(200, body, "application/json", head=h)
+        return _text(404, "not found", head=h)
 
 
 def parse_listen(text: str | None) -> tuple[str, int]:
@@ -312,16 +410,9 @@ def parse_listen(text: str | None) -> tuple[str, int]:
 
 
 def make_server(state_dir, host: str = "127.0.0.1", port: int = 8765, *,
-                quiet: bool = True) -> ThreadingHTTPServer:
+                quiet: bool = True) -> StatusServer:
     """A bound (not yet serving) read-only status server for ``state_dir``."""
-    handler = type("StatusHandler", (_Handler,), {"state_dir": Path(state_dir),
-                                                  "quiet": quiet})
-    try:
-        srv = ThreadingHTTPServer((host, port), handler)
-    except OSError as exc:
-        raise BpcError(f"--serve {host}:{port}: cannot listen: {exc.strerror or exc}") from None
-    srv.daemon_threads = True
-    return srv
+    return StatusServer(state_dir, host, port)
 
 
 def serve_status(state_dir, listen: str | None = None, *, log=print) -> int:
@@ -330,7 +421,8 @@ def serve_status(state_dir, listen: str | None = None, *, log=print) -> int:
     host, port = parse_listen(listen)
     srv = make_server(state_dir, host, port)
     h, p = srv.server_address[:2]
-    log(f"serving http://{h}:{p}/ read-only from {Path(state_dir) / 'status.json'} "
+    shown = f"[{h}]" if ":" in h else h
+    log(f"serving http://{shown}:{p}/ read-only from {Path(state_dir) / 'status.json'} "
         f"(GET/HEAD only); Ctrl-C stops")
     if h not in ("127.0.0.1", "::1", "localhost"):
         log(f"WARNING: listening on {h}, beyond localhost: anyone who can reach it can read "

@@ -436,10 +436,12 @@ def plot_control_report(report: dict, path, *, radius: float | None = None,
 
 # the background drawer: at the lowest priority, it waits for the run to exit (its parent
 # changes) before it imports anything heavy, so the run's stop keeps its one second
+# the detached drawer waits for the run to exit (a stop takes under a second), at most 3 s:
+# a parent that lives on (a run inside a longer process) does not delay the picture a minute
 _AFTER_EXIT = """import os, sys, time
 os.nice(19)
 parent, t0 = os.getppid(), time.monotonic()
-while os.getppid() == parent and time.monotonic() - t0 < 60:
+while os.getppid() == parent and time.monotonic() - t0 < 3:
     time.sleep(0.05)
 from bpc_rt.plots import _main
 sys.exit(_main(sys.argv[1:]))
@@ -453,8 +455,10 @@ def plot_context(report: dict) -> dict:
                 output_limit=report.get("output_limit"))
 
 
-def write_control_plot(report: dict, report_path, *, log=print, when_stopped: str = "draw"):
-    """Draw ``report`` beside ``report_path`` (``R.json`` -> ``R.png``); never raise.
+def write_control_plot(report: dict, report_path, *, log=print, when_stopped: str = "draw",
+                       strict: bool = False):
+    """Draw ``report`` beside ``report_path`` (``R.json`` -> ``R.png``); never raise
+    (``strict``: an OSError writing the file propagates, for the caller to name).
 
     ``when_stopped`` says what to do for a run a signal stopped, which must exit
     within a second: ``draw`` (no hurry), ``background`` (a detached process draws
@@ -483,6 +487,11 @@ def write_control_plot(report: dict, report_path, *, log=print, when_stopped: st
         if not plot_control_report(report, png, **kw):
             log("no plot: matplotlib is not installed (pip install 'bpc-rt[plot]')")
             return None
+    except OSError as exc:
+        if strict:
+            raise
+        log(f"WARNING: plot {png} not written: {exc}")
+        return None
     except Exception as exc:  # a picture must never cost a run its checkpoint
         log(f"WARNING: plot {png} not written: {type(exc).__name__}: {exc}")
         return None

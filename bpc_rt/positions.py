@@ -20,7 +20,8 @@ YAML::
     interior: [[x, y, z], ...]     # optional: else from geometry.interior_mics
 
 Checked for plausibility, and refused in one line naming the file and the
-row: mics within ``MIC_TOLERANCE`` of the sphere, sources outside it,
+row: mics within ``MIC_TOLERANCE`` of the sphere (and named in a warning beyond
+``geometry.positions_tolerance_m``, as are sources off theirs), sources outside it,
 interior mics inside it, no two transducers closer than ``MIN_SPACING_M``,
 and the counts matching the channel maps, the groups and the interior names.
 """
@@ -116,6 +117,25 @@ def read_positions(gcfg) -> dict:
     scale = _SCALE[gcfg.positions_units]
     out = {k: np.asarray(v, np.float64).reshape(-1, 3) * scale for k, v in rows.items() if v}
     _check(path, gcfg, out, where)
+    out["warnings"] = _off_sphere(path, gcfg, out, where)
+    return out
+
+
+def _off_sphere(path, gcfg, pos: dict, where: dict) -> list[str]:
+    """One line for each mic or source farther than ``positions_tolerance_m`` off its
+    sphere (within the refusal's 15 %: the model's positions are then that far wrong)."""
+    tol = gcfg.positions_tolerance_m
+    out = []
+    for key, radius, what in (("mics", gcfg.sphere_radius, "mic"),
+                              ("sources", gcfg.source_radius, "source")):
+        if key not in pos:
+            continue
+        off = np.linalg.norm(pos[key], axis=1) - radius
+        for i in np.flatnonzero(np.abs(off) > tol):
+            out.append(f"WARNING: {path} {where[key][i]}: {what} {i + 1} is "
+                       f"{1e3 * abs(off[i]):.0f} mm {'outside' if off[i] > 0 else 'inside'} "
+                       f"its sphere (r = {radius:g} m; tolerance "
+                       f"geometry.positions_tolerance_m = {1e3 * tol:.0f} mm)")
     return out
 
 

@@ -103,7 +103,9 @@ def test_paths_file_mismatch_is_one_line(tmp_path, capsys):
 
 
 def test_divergence_trips_fades_out_and_keeps_the_report(tmp_path):
-    cfg = _cfg(control={"step": 3.0, "duration_s": 20.0})
+    cfg = _cfg(control={"duration_s": 20.0},
+               loopback={"faults": {"events": [{"kind": "step_spike", "at_s": 5.0,
+                                                "factor": 100}]}})
     report = tmp_path / "r.json"
     with pytest.raises(SafetyTrip, match="tripped: stopped after .*error power far above "
                                          "control off"):

@@ -154,12 +154,14 @@ def test_closed_loop_ends_where_the_block_variant_does():
                       "inputs": {"reference": 1, "error_mics": "2-15"},
                       "outputs": {"sources": "1-14", "primary": 15}},
             "signal": {"kind": "tone", "frequency_hz": 260, "level": 0.5},
-            "control": {"path_taps": 128, "filter_taps": 24, "step": 0.03,
+            # (at step 0.03 this set-up overshoots: 13 dB above control off at 3 s, a trip)
+            "control": {"path_taps": 128, "filter_taps": 24, "step": 0.015,
                         "variant": variant, "duration_s": 8, "off_s": 1, "measure_s": 2},
         })
         reps[variant] = run_control(cfg, out=lambda s: None).report
     a, b = reps["block"], reps["fd-block"]
     assert b["outcome"] == "converged" and b["xruns"] == 0 and b["variant"] == "fd-block"
+    assert a["trip_count"] == b["trip_count"] == 0
     assert a["mean_attenuation_mics_db"] >= 15.0
     assert abs(b["mean_attenuation_mics_db"] - a["mean_attenuation_mics_db"]) < 0.5
 

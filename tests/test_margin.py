@@ -12,7 +12,7 @@ from bpc_rt.acoustics.margin import (frequency_response, full_band, grouping_mar
 from bpc_rt.audio.plant import model_paths
 from bpc_rt.cli import main
 from bpc_rt.config import load_config, validate_data
-from bpc_rt.errors import SafetyTrip
+from bpc_rt.errors import GroupingError, SafetyTrip
 from bpc_rt.geometry import build_geometry
 from bpc_rt.modes.control import run_control
 from bpc_rt.modes.groups import suggest_groups
@@ -76,8 +76,10 @@ def test_three_by_four_refused_in_one_line_and_force_trips(tmp_path, capsys):
     assert err.count("\n") == 0 and err.startswith("GroupingError: ")
     assert "at 300.0 Hz" in err and "margin -0.0" in err
     assert "t=" not in cap.out                     # refused before the stream started
-    with pytest.raises(SafetyTrip, match="^(tripped|diverged): "):
+    with pytest.raises(SafetyTrip, match="^(tripped|diverged): ") as e:
         run_control(load_config(cfg_path), duration=20, force=True, out=lambda s: None)
+    # the trip names the grouping, not the step
+    assert "likely cause: the grouping" in str(e.value) or "diverged" in str(e.value)
 
 
 def test_suggest_finds_a_stable_split_that_converges(tmp_path, capsys):
@@ -211,8 +213,13 @@ def test_identify_reports_the_negative_margin(tmp_path):
     m = json.loads((tmp_path / "r.json").read_text())["grouping_margin"]
     assert m["band"] == "300 Hz" and m["worst_margin"] < 0 and not m["stable"]
     assert m["full_band"]["worst_margin"] < 0 and len(m["full_band"]["margin"]) > 100
-    assert any(s.startswith("grouping: 3 group(s)") and "control will refuse" in s
-               for s in lines)
+    said = [s for s in lines if s.startswith("grouping: 3 group(s)")]
+    assert len(said) == 1 and "control refuses it" in said[0]
+    # one rule in the same words: control's refusal of the same set-up
+    with pytest.raises(GroupingError) as e:
+        run_control(cfg, paths=tmp_path / "p.npz", trust_paths=True, accept_weak_paths=True,
+                    out=lambda s: None)
+    assert said[0].startswith(f"grouping: {e.value}")
     assert (tmp_path / "p.png").stat().st_size > 10000 and rep["grouping_margin"]
 
 

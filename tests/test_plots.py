@@ -63,7 +63,9 @@ def test_broadband_run_writes_its_png_with_the_eigenfrequencies(tmp_path):
 
 
 def test_tripped_run_shows_its_trips(tmp_path):
-    cfg = _cfg(control={"step": 3.0, "duration_s": 20.0})
+    cfg = _cfg(control={"duration_s": 20.0},
+               loopback={"faults": {"events": [{"kind": "step_spike", "at_s": 5.0,
+                                                "factor": 100}]}})
     report = tmp_path / "trip.json"
     with pytest.raises(SafetyTrip):
         run_control(cfg, report=report, out=lambda s: None)

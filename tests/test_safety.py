@@ -12,7 +12,7 @@ from bpc_rt.cli import main
 from bpc_rt.config import load_config, validate_data
 from bpc_rt.errors import ConfigError, SafetyTrip
 from bpc_rt.geometry import build_geometry
-from bpc_rt.kernels.engine_io import TRIP_BAD_INPUT, TRIP_SLOW
+from bpc_rt.kernels.engine_io import TRIP_BAD_INPUT, TRIP_OUT
 from bpc_rt.modes.control import run_control
 from bpc_rt.modes.plan import make_plan
 from bpc_rt.store import save_paths
@@ -81,7 +81,12 @@ def test_a_fast_divergence_is_stopped_within_100_ms(case, tmp_path):
         if trip["first_clip_t_s"] is not None:
             # muted (10 ms fade) within 100 ms of the first clipped block
             assert trip["t_s"] + 0.01 - trip["first_clip_t_s"] <= 0.1, trip
-    assert rep["mean_attenuation_mics_db"] <= 0.0 < rep["trips"][0]["error_vs_off_db"]
+    # (the spike's first trip can come from the outputs' growth, before the error passes
+    # control off: 90 ms after the spike, at -10 dB)
+    assert rep["mean_attenuation_mics_db"] <= 0.0 < max(t["error_vs_off_db"]
+                                                      for t in rep["trips"])
+    if case == "spike":
+        assert rep["trips"][0]["t_s"] - 6.0 <= 0.2
     # the steps of the recoveries: halved after each trip
     steps = [t["step"] for t in rep["trips"]]
     assert steps[1] == pytest.approx(steps[0] / 2) and steps[2] == pytest.approx(steps[0] / 4)
@@ -104,14 +109,16 @@ def test_a_flipped_source_in_the_paths_file_is_named_and_exits_3(tmp_path, capsy
     assert "source 1 alone" in err and "re-identify" in err
     assert "OUTCOME: tripped" in cap.out
     rep = json.loads(report.read_text())
-    assert rep["outcome"] == "tripped" and rep["mean_attenuation_mics_db"] <= 0.0
-    assert rep["samples_over_full_scale"] == 0
+    assert rep["outcome"] == "tripped" and rep["samples_over_full_scale"] == 0
     first = rep["trips"][0]
-    assert first["code"] == TRIP_SLOW and first["one_source"] == 0
-    # tripped within 10 s of the error power passing control off
-    series = _lines_db(cap.out.splitlines())
-    passed = next(t for t, a in series if t > 5 and a <= 0.0)
-    assert first["t_s"] - passed <= 10.0, (passed, first["t_s"])
+    assert first["code"] == TRIP_OUT and rep["trips"][-1]["one_source"] == 0
+    # caught by the outputs' growth, before the error came back to control off, and
+    # before the outputs grew 10 dB above their first second of control
+    h = rep["history"]
+    before = [o for t, o in zip(h["t_s"], h["output_ratio_db"], strict=True)
+              if t <= first["t_s"]]
+    assert max(before) - before[0] <= 10.0, before
+    assert all(a > 0 for t, a in _lines_db(cap.out.splitlines()) if 5 < t <= first["t_s"])
 
 
 def test_a_source_flipped_mid_run_is_named():

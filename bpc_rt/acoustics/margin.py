@@ -243,59 +243,88 @@ def full_band(fs: float, n_taps: int, fmax: float | None = None) -> np.ndarray:
 def describe(res: MarginResult) -> str:
     """One line: worst margin, where, and the negative bands."""
     bands = _bands(res.negative_hz, res.frequency_hz)
-    txt = (f"margin worst {res.worst:+.4f} at {res.worst_hz:.1f} Hz "
-           f"({'stable' if res.stable else 'UNSTABLE'}); dominance worst "
-           + ", ".join(f"{v:.2f}" for v in res.dominance.min(axis=0)))
+    txt = (f"margin worst {res.worst:+.3g} at {res.worst_hz:.1f} Hz; dominance worst "
+           + ", ".join(f"{v:.3g}" for v in res.dominance.min(axis=0)))
     if bands:
         shown = ", ".join(f"{a:.0f}-{b:.0f}" if b > a else f"{a:.0f}" for a, b in bands[:6])
         txt += f"; negative at {shown} Hz" + (" ..." if len(bands) > 6 else "")
     return txt
 
 
-def require_convergent(cfg, g_hat: np.ndarray, plan, primary, *, duration: float,
-                       force: bool = False, out=None) -> MarginResult:
-    """Refuse, before the stream starts, a grouping that diverges on this signal.
+@dataclass
+class Verdict:
+    """One rule for a grouping, said in the same words by ``identify``, ``groups check``
+    and ``control``: the margin over the band, and, where it is negative, how fast the
+    worst mode grows at this step, leakage and signal power against the run's adapting
+    time. ``kind``: ``stable``; ``leaky`` (negative, but the leakage outweighs the
+    growth) and ``slow`` (it grows slower than the run adapts): control runs it;
+    ``diverges``: control refuses it (unless --force)."""
+    result: MarginResult
+    kind: str
+    efold_s: float
+    adapt_s: float
+    text: str
 
-    The margin over the signal's band (:func:`band_of_signal`). Where it is
-    negative a mode of the weights grows; :func:`growth_rate` says how fast
-    for this step, leakage, filter length and signal power. If it grows at
-    least e-fold (8.7 dB) within the run's adapting time (``duration`` less
-    ``control.off_s`` and ``control.fade_s``), :class:`GroupingError` names the
-    worst frequency, the margin and the e-fold time, unless ``force`` (then
-    it only says so through ``out``). A negative margin that grows slower is
-    said through ``out`` and the run goes on.
-    """
-    out = out or (lambda s: None)
-    c = cfg.control
-    freqs, label = band_of_signal(primary, plan.fs)
-    res = grouping_margin(g_hat, plan.groups, plan.fs, freqs, normalized=c.normalized)
+    @property
+    def refused(self) -> bool:
+        return self.kind == "diverges"
+
+
+def grouping_verdict(g_hat: np.ndarray, groups, fs: float, freqs, label: str, *, control,
+                     primary, duration: float) -> Verdict:
+    """The :class:`Verdict` of ``groups`` over ``freqs`` for a run of ``duration`` s
+    (``inf``: until stopped) with ``control``'s step, leakage and filter length."""
+    c = control
+    freqs = np.atleast_1d(np.asarray(freqs, dtype=np.float64))
+    res = grouping_margin(g_hat, groups, fs, freqs, normalized=c.normalized)
+    adapt = max(duration - c.off_s - c.fade_s, 0.0)
+    head = (f"{len(groups)} group(s) on {label}: margin {res.worst:+.3g} at "
+            f"{res.worst_hz:.1f} Hz")
     if res.stable:
-        return res
-    frac = 1.0 if primary.is_tone else (len(freqs) * _bin(freqs, plan.fs)) / (plan.fs / 2)
-    rate = growth_rate(g_hat, plan.groups, plan.fs, freqs, ref_power=primary.power,
+        return Verdict(res, "stable", np.inf, adapt, f"{head}: stable")
+    frac = 1.0 if primary.is_tone else (len(freqs) * _bin(freqs, fs)) / (fs / 2)
+    rate = growth_rate(g_hat, groups, fs, freqs, ref_power=primary.power,
                        tone=primary.is_tone, band_fraction=min(frac, 1.0), step=c.step,
                        leakage=c.leakage, n_taps=c.filter_taps, normalized=c.normalized)
-    adapt = max(duration - c.off_s - c.fade_s, 0.0)
     worst = float(rate.max())
     efold = np.inf if worst <= 0 else 1.0 / worst
-    head = (f"{len(plan.groups)} group(s) on {label}: margin {res.worst:+.4f} at "
-            f"{res.worst_hz:.1f} Hz (an eigenvalue of G_bd^H G with a negative real part: "
-            f"no step fixes it)")
+    head += (" (an eigenvalue of G_bd^H G with a negative real part: no step fixes it)")
     if not np.isfinite(efold):
-        out(f"warning: {head}, but the leakage ({c.leakage:g}) outweighs that mode's growth "
-            f"at this step and signal power, by the linear estimate: running")
-        return res
+        return Verdict(res, "leaky", efold, adapt,
+                       f"{head}, but the leakage ({c.leakage:g}) outweighs that mode's growth "
+                       f"at this step and signal power, by the linear estimate: control "
+                       f"runs it")
     head += f", a mode grows e-fold every {efold:.3g} s"
+    run = "an endless run's" if not np.isfinite(adapt) else f"the run's {adapt:g} s of"
     if efold > adapt:
-        out(f"warning: {head}, slower than this run's {adapt:g} s of adaptation: running "
-            f"(a longer run will diverge)")
-        return res
-    msg = (f"{head}, within this run's {adapt:g} s of adaptation: it will diverge; try "
-           f"`bpc-rt groups suggest --groups {len(plan.groups)}`, or --force")
-    if not force:
-        raise GroupingError(msg)
-    out(f"WARNING (--force): {msg}")
-    return res
+        return Verdict(res, "slow", efold, adapt,
+                       f"{head}, slower than {run} adaptation: control runs it (a longer "
+                       f"run diverges)")
+    return Verdict(res, "diverges", efold, adapt,
+                   f"{head}, within {run} adaptation: it diverges, and control refuses it; "
+                   f"try `bpc-rt groups suggest --groups {len(groups)}`, or --force")
+
+
+def run_verdict(cfg, g_hat: np.ndarray, plan, primary, *, duration: float) -> Verdict:
+    """:func:`grouping_verdict` of a config's run (its grouping, signal band, control)."""
+    freqs, label = band_of_signal(primary, plan.fs)
+    return grouping_verdict(g_hat, plan.groups, plan.fs, freqs, label, control=cfg.control,
+                            primary=primary, duration=duration)
+
+
+def require_convergent(cfg, g_hat: np.ndarray, plan, primary, *, duration: float,
+                       force: bool = False, out=None) -> Verdict:
+    """Refuse, before the stream starts, a grouping that diverges on this signal
+    (:func:`grouping_verdict`): :class:`GroupingError` unless ``force``; a negative
+    margin that control runs anyway is said through ``out``."""
+    out = out or (lambda s: None)
+    v = run_verdict(cfg, g_hat, plan, primary, duration=duration)
+    if v.kind == "stable":
+        return v
+    if v.refused and not force:
+        raise GroupingError(v.text)
+    out(("WARNING (--force): " if v.refused else "warning: ") + v.text)
+    return v
 
 
 def _bin(freqs: np.ndarray, fs: float) -> float:
@@ -334,7 +363,8 @@ def growth_rate(g_hat: np.ndarray, groups, fs: float, freqs, *, ref_power: float
 
 
 def identify_summary(cfg, g_hat: np.ndarray, plan) -> tuple[dict, MarginResult, str]:
-    """The margin of the configured grouping for ``bpc-rt identify``'s report and plot.
+    """The configured grouping's verdict for ``bpc-rt identify``'s report and plot (the
+    rule control applies, for a run of ``control.duration_s``).
 
     Returns
     -------
@@ -343,13 +373,12 @@ def identify_summary(cfg, g_hat: np.ndarray, plan) -> tuple[dict, MarginResult, 
     line : str, one line for the log
     """
     from ..signals import make_primary
-    freqs, label = band_of_signal(make_primary(cfg.signal, plan.fs), plan.fs)
-    norm = cfg.control.normalized
-    band = grouping_margin(g_hat, plan.groups, plan.fs, freqs, normalized=norm)
+    primary = make_primary(cfg.signal, plan.fs)
+    dur = cfg.control.duration_s or np.inf
+    v = run_verdict(cfg, g_hat, plan, primary, duration=dur)
     fine = grouping_margin(g_hat, plan.groups, plan.fs, full_band(plan.fs, g_hat.shape[-1]),
-                           normalized=norm)
-    rep = {"band": label, **band.to_dict(), "full_band": fine.to_dict()}
-    line = (f"grouping: {len(plan.groups)} group(s), band {label}: {describe(band)}"
-            + ("" if band.stable else " -- control will refuse it; see `bpc-rt groups "
-               "suggest`"))
+                           normalized=cfg.control.normalized)
+    rep = {"band": band_of_signal(primary, plan.fs)[1], **v.result.to_dict(),
+           "verdict": v.kind, "verdict_text": v.text, "full_band": fine.to_dict()}
+    line = f"grouping: {v.text}; {describe(v.result)}"
     return rep, fine, line

@@ -11,6 +11,10 @@ from .model import Config
 from .schema import _MISSING, build
 
 
+#: a normalised step of this or more diverges (normalised LMS converges for 0 < step < 2)
+NORMALIZED_STEP_MAX = 2.0
+
+
 def _cross_checks(cfg: Config, errors: list[str]) -> None:
     """Checks between fields, once every field is well-typed and in range."""
     g = cfg.geometry
@@ -42,6 +46,10 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
         _group_checks(g, errors)
     _audio_checks(cfg, errors)
     _delay_checks(cfg, errors)
+    if cfg.control.normalized and not cfg.control.step < NORMALIZED_STEP_MAX:
+        errors.append(f"control.step: {cfg.control.step:g} is a normalised step of "
+                      f"{NORMALIZED_STEP_MAX:g} or more, where normalised LMS cannot converge "
+                      f"(it must lie in (0, {NORMALIZED_STEP_MAX:g}); 0.01-0.3 is usual)")
     if cfg.control.variant == "fd-block" and cfg.control.parallel:
         errors.append("control.parallel: the fd-block variant runs on one thread; "
                       "set control.parallel: false (or control.variant: block)")

@@ -137,6 +137,10 @@ class GeometryConfig:
         None, doc="measured positions (CSV or YAML): mics, sources and interior mics; "
                   "what it gives replaces the formula (see bpc_rt/geometry.py)")
     positions_units: Literal["m", "cm", "mm"] = spec("m", doc="units of positions_file")
+    positions_tolerance_m: float = spec(
+        0.01, range=(0.0, 1.0), doc="a measured mic (source) farther than this off the mic "
+                                    "(source) sphere is named in a warning; beyond 15 % of "
+                                    "the radius a mic is refused")
 
 
 @dataclass(frozen=True)
@@ -353,6 +357,13 @@ class SafetyConfig:
                                    doc="trip when the weights' norm grows this far above its "
                                        "value at the best attenuation while the mics are not "
                                        "quieter than control off")
+    output_growth_db: float = spec(
+        3.0, range=(1.0, 9.0),
+        doc="trip when the outputs' power, against the reference's, grows this far above its "
+            "level at the best attenuation since the last trip ...")
+    output_error_db: float = spec(2.0, range=(0.5, 20.0),
+                                  doc="... while the attenuation has fallen this far below "
+                                      "that best")
     on_trip: Literal["recover", "stop"] = spec(
         "recover", doc="recover: fade out, roll the weights back to the last good copy, "
                        "multiply the step by step_factor, resume; stop: end the run (exit 3)")

@@ -47,8 +47,9 @@ C_HOLD = 22   # main thread: outputs on, adaptation frozen (the stop's fade-out)
 N_COUNTERS = 24
 
 # trip codes (counters[C_TRIP])
-TRIP_NAN_OUT, TRIP_CLIP, TRIP_FAST, TRIP_MIC, TRIP_SLOW, TRIP_BAD_INPUT, TRIP_MAIN = \
-    1, 2, 3, 4, 5, 6, 7
+# (TRIP_MAIN and TRIP_OUT are the main thread's own trips, decided once a second)
+TRIP_NAN_OUT, TRIP_CLIP, TRIP_FAST, TRIP_MIC, TRIP_SLOW, TRIP_BAD_INPUT, TRIP_MAIN, TRIP_OUT = \
+    1, 2, 3, 4, 5, 6, 7, 8
 
 # det: the detector's state (callback)
 D_E_SHORT, D_E_LONG, D_X_SHORT, D_X_LONG, D_Y_LONG, D_RATIO_S, D_RATIO_L = 0, 1, 2, 3, 4, 5, 6

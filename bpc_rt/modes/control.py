@@ -19,7 +19,7 @@ import numpy as np
 from .. import __version__
 from ..acoustics.margin import require_convergent
 from ..audio.factory import make_backend
-from ..errors import ConfigError, SafetyTrip
+from ..errors import BpcError, ConfigError, Degrading, NotSaved, SafetyTrip
 from ..geometry import build_geometry
 from ..hoststeal import steal_note
 from ..kernels.engine_io import C_CLIPPED, D_RATIO_L, P_OFF_RATIO
@@ -27,13 +27,14 @@ from ..metrics import db_ratio, rms
 from ..plots import write_control_plot
 from ..progress import SlowNotice
 from ..signals import make_primary
-from ..service.state import array_sha256, config_digest, file_sha256
+from ..service.state import BAD_OUTCOMES, array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
 from ..store import atomic_write_json
 from .engine import C_XRUN, Engine, RingReader, audio_thread_first, xrun_causes_text
 from .plan import Plan, make_plan
-from .report import History, build_report, outcome, reproduction_fields, save_weights
-from .safety import Safety
+from .report import (History, Trend, build_report, outcome, reproduction_fields,
+                     save_weights)
+from .safety import Safety, output_ratio_db
 
 __all__ = ["ControlResult", "ControlRun", "run_control", "build_controller", "load_model",
            "service_for"]
@@ -149,6 +150,8 @@ class ControlRun:
             raise ConfigError([f"--duration: {duration:g} s leaves no time to adapt after "
                                f"control.off_s + control.fade_s = {c.off_s + c.fade_s:g} s"])
         self.geo = geo = build_geometry(cfg.geometry)
+        for note in geo.notes:
+            log(note)
         self.plan = plan = make_plan(cfg, geo)
         self.target = target
         if target is None:
@@ -160,8 +163,9 @@ class ControlRun:
                 f"target {target.meta.get('description', '')}".strip(), False, 0.0)
         self.g_hat, self.model_label = load_model(cfg, geo, plan, paths, trust=trust_paths,
                                                   accept_weak=accept_weak_paths)
-        require_convergent(cfg, self.g_hat, plan, primary,
-                           duration=np.inf if forever else duration, force=force, out=log)
+        self.grouping = require_convergent(cfg, self.g_hat, plan, primary,
+                                           duration=np.inf if forever else duration,
+                                           force=force, out=log)
         self.paths_sha256 = _model_checksum(cfg, paths, self.g_hat)
         _warn_dirichlet(cfg, geo, primary, plan.fs, log)
         peak = primary.level if primary.is_tone else float(np.abs(primary.table).max())
@@ -215,6 +219,8 @@ class ControlRun:
         self.silent_mics: set[int] = set()
         self.clipping_mics: dict[int, float] = {}
         self.history = History(plan.n_mics, plan.n_interior)
+        self.trend = Trend()
+        self.n_fade = int(np.ceil(c.fade_s * fs / B))
         self.step_events = [e for e in cfg.loopback.faults.events if e.kind == "step_spike"] \
             if cfg.audio.backend == "loopback" else []
         self._spiked = {}
@@ -255,6 +261,15 @@ class ControlRun:
             self._release = None
         self._step_events(k)
         self.safety.poll(k)
+        if self.off_power is not None and self._settled(k, 0):
+            self.safety.check_output(k, -self.error_vs_off_db(), "tick")
+
+    def _settled(self, k: int, after: int) -> bool:
+        """Control on and faded in (after its start or the last resume), ``after`` blocks
+        since, and no trip in force."""
+        s = self.safety
+        began = max(self.n_off, s.resumed_k or 0) + self.n_fade + after
+        return s.recovering is None and s.final is None and k >= began
 
     @property
     def tripped(self):
@@ -294,9 +309,6 @@ class ControlRun:
         if self.off_power is not None and k > self.n_off and now.shape[1]:
             p_now = np.maximum(rms(now[self.mic_sl]) ** 2, 1e-30)
             self.a_mics_each = 10 * np.log10(self.off_power / p_now)
-            self.a_mics = float(10 * np.log10(self.off_power.sum() / p_now.sum()))
-            self.a_int = db_ratio(rms(self.off_win.get()[self.int_sl]), rms(now[self.int_sl]))
-            ratio_db = self.error_vs_off_db()
             silent = np.flatnonzero(p_now < 1e-7 * self.off_power)
             for m in silent:
                 if int(m) not in self.silent_mics:
@@ -304,11 +316,19 @@ class ControlRun:
                     self.log(f"WARNING at t={t:.1f} s: mic {m + 1} reads almost nothing "
                              f"({self.a_mics_each[m]:.0f} dB below control off, beyond what "
                              f"control can do): a dead input? Its attenuation is not "
-                             f"believable, and the field there is not controlled")
+                             f"believable, and the field there is not controlled; it is left "
+                             f"out of the mean")
             if self.target is None:
                 self._clipping_mics(now[self.mic_sl], t)
+            keep = self.counted_mics()
+            self.a_mics = float(10 * np.log10(self.off_power[keep].sum() / p_now[keep].sum()))
+            self.a_int = db_ratio(rms(self.off_win.get()[self.int_sl]), rms(now[self.int_sl]))
+            ratio_db = self.error_vs_off_db()
             self.safety.note_good(k, self.weights_snapshot, ratio_db)
             self.safety.check_weights(k, self.weights_snapshot(), ratio_db)
+            if self._settled(k, self.per_s):
+                self.trend.add(t, self.a_mics)
+                self.safety.check_output(k, self.a_mics, "second")
             state = "adapt" if self.safety.recovering is None else "trip "
         else:
             state = "off  "
@@ -320,8 +340,29 @@ class ControlRun:
         self.lines.append(line)
         if self.off_power is not None and k > self.n_off:
             self.history.add(t, self.a_mics, self.a_mics_each, self.a_int, self.peak,
-                             self.step)
+                             self.step, output_ratio_db(self.engine))
         return line
+
+    def excluded_mics(self) -> dict:
+        """{0-based mic: why} left out of the headlines: dead or near-silent with control
+        off (next to the others), gone silent since, or clipping."""
+        out = {}
+        if self.off_power is not None:
+            floor = 1e-6 * float(np.median(self.off_power))
+            for m in np.flatnonzero(self.off_power < floor):
+                out[int(m)] = "dead with control off (reads almost nothing)"
+        for m in self.silent_mics:
+            out.setdefault(m, "went silent during the run (a dead input?)")
+        for m, peak in self.clipping_mics.items():
+            out.setdefault(m, f"clips at +/-{peak:.4g}")
+        return out
+
+    def counted_mics(self) -> np.ndarray:
+        """The mics the headline counts (all of them if every one is excluded)."""
+        keep = np.ones(self.plan.n_mics, dtype=bool)
+        ex = list(self.excluded_mics())
+        keep[ex] = False
+        return keep if keep.any() else np.ones_like(keep)
 
     def _clipping_mics(self, seg: np.ndarray, t: float) -> None:
         """Name a mic whose input sits at its own peak, to the bit, on many samples.
@@ -340,7 +381,8 @@ class ControlRun:
                 self.log(f"WARNING at t={t:.1f} s: mic {m + 1} clips at +/-{peak[m]:.4g} "
                          f"({int(n_at[m])} samples of the last second at exactly that "
                          f"value): its preamp or converter saturates, and the controller "
-                         f"sees a distorted error there; lower that input's gain")
+                         f"sees a distorted error there; lower that input's gain (it is "
+                         f"left out of the mean)")
 
     def finished(self, k):
         return self.tripped is not None or (self.total_blocks is not None
@@ -390,10 +432,14 @@ class ControlRun:
         return (f"{self.mode_name()}: {self.a_mics:.1f} dB at the error mics, "
                 f"out peak {self.peak:.3f}, xruns {int(self.engine.counters[C_XRUN])}")
 
-    def checkpoint(self):
-        if self.off_power is None or self.tripped:
-            return None          # nothing learnt yet, or weights not to be trusted
-        return self.weights_snapshot(), {
+    def checkpoint(self, outcome: str | None = None):
+        """(weights, meta) worth a warm start, or None: nothing learnt yet, a trip (or its
+        recovery), the mics no quieter than control off, or (at the end) a run whose
+        outcome says its weights went wrong."""
+        if self.off_power is None or self.tripped or self.safety.recovering is not None \
+                or not self.a_mics > 0.0 or outcome in BAD_OUTCOMES:
+            return None
+        return self.weights_snapshot(), {"outcome": outcome,
             "step": self.step, "leakage": self.leakage,
             "config_digest": config_digest(self.cfg), "paths_sha256": self.paths_sha256,
             "paths": self.model_label, "stream_s": self.k * self.B / self.fs,
@@ -422,8 +468,23 @@ class ControlRun:
         out += [f"control.safety.{n}: {getattr(old_c.safety, n)} -> "
                 f"{getattr(new_c.safety, n)}"
                 for n in _differences(to_plain(old_c.safety), to_plain(new_c.safety), skip=set())]
-        self.step, self.leakage = new_c.step, new_c.leakage
-        self.ctl.set_tunables(step=new_c.step, leakage=new_c.leakage)
+        # only what the file changed, and never a step above the one the safety layer set
+        # at its last trip: a reload is a tunable's change, not a reset of the safety state
+        if new_c.leakage != old_c.leakage:
+            self.leakage = new_c.leakage
+        if new_c.step != old_c.step:
+            step, cap = new_c.step, self.safety.step_cap
+            if cap is not None and step > cap:
+                out.append(f"control.step held at {cap:g}: the safety layer set it at the trip "
+                           f"at t={self.safety.last_trip_t:.1f} s, and a reload never raises "
+                           f"it above that (a restart does)")
+                step = cap
+            self.step = step
+        elif self.safety.step_cap is not None and self.step != new_c.step:
+            out.append(f"control.step stays {self.step:g} (set by the safety layer at the "
+                       f"trip at t={self.safety.last_trip_t:.1f} s; the file's "
+                       f"{new_c.step:g} is unchanged)")
+        self.ctl.set_tunables(step=self.step, leakage=self.leakage)
         self._apply_safety(new)
         self.safety.cfg = new_c.safety          # trips, step factor, resume: live too
         ignored = _differences(to_plain(self.cfg), to_plain(new),
@@ -551,7 +612,11 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             else:
                 sha = file_sha256(probe_paths) if Path(probe_paths).is_file() else "?"
             if svc.state.checkpoints():
-                warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha)
+                warm = svc.state.newest_matching(config_digest=digest, paths_sha256=sha,
+                                                 log=out)
+                if warm is None:
+                    out(f"warm start: no usable checkpoint in {svc.state.ckpt_dir}; starting "
+                        f"from zero weights")
             else:           # the first start of a service: nothing learnt yet
                 out(f"warm start: no checkpoint yet in {svc.state.ckpt_dir}; starting from "
                     f"zero weights")
@@ -586,7 +651,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                                wall=info.wall_s,
                                stream_s=info.stream_blocks * plan.block / plan.fs,
                                warm_s=run.warm_s, lost=run.ring.lost, backend=be.describe(),
-                               tripped=run.tripped, g_hat=run.g_hat)
+                               tripped=run.tripped, g_hat=run.g_hat,
+                               excluded=run.excluded_mics())
         # the watchdog, through the report and the plot of a run that ended by itself (after
         # STOPPING=1 systemd's stop timeout applies, and no ping is due)
         alive = (lambda: None) if info.signal else svc.notify.keepalive
@@ -606,22 +672,39 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                                      "nothing measured with control on").strip()
         if target is not None:
             reproduction_fields(rep, target)
+        saves = _EndWrites(out)
+        # in order of value: the weights (a warm start's), the report, then the picture
+        if svc.state is not None:
+            got = run.checkpoint(outcome=rep["outcome"])
+            if got is None and run.off_power is not None:
+                out(f"no final checkpoint: the run ended {rep['outcome']}"
+                    + ("" if rep["outcome"] in BAD_OUTCOMES else
+                       f" with the mics at {run.a_mics:.1f} dB")
+                    + "; its weights are no warm start (the older checkpoints stay)")
+            elif got is not None:
+                saved = saves.attempt("checkpoint", lambda: svc.state.save_checkpoint(
+                    got[0], meta=got[1]))
+                if saved is not None:
+                    info.checkpoint = str(saved)
         stopped_plot = plot_at_stop if info.signal else "draw"
         targets = [Path(report)] if report else []
         if svc.state is not None:
             targets.append(svc.state.path / "report.json")
-        for t in targets:
-            atomic_write_json(t, rep)
+        wrote = [t for t in targets
+                 if saves.attempt(f"report {t}", lambda t=t: atomic_write_json(t, rep))]
         if report:
             wpath = Path(report).with_suffix(".weights.npz")
-            save_weights(wpath, run.ctl, rep)
-            out(f"wrote {report} and {wpath}")
-            write_control_plot(rep, report, log=out, when_stopped=stopped_plot)
-        elif svc.state is not None:     # a service run: its picture beside its report
-            write_control_plot(rep, svc.state.path / "report.json", log=out,
-                               when_stopped=stopped_plot)
+            if saves.attempt(f"weights {wpath}", lambda: save_weights(wpath, run.ctl, rep)):
+                out(f"wrote {report} and {wpath}" if Path(report) in wrote
+                    else f"wrote {wpath}")
+        for t in wrote[:1]:       # the picture beside the first report written
+            saves.attempt(f"plot {t.with_suffix('.png')}", lambda t=t: write_control_plot(
+                rep, t, log=out, when_stopped=stopped_plot, strict=True))
         alive()
-        sup.finish(final_checkpoint=not run.tripped)
+        extra = {"outcome": rep["outcome"], "outcome_reason": rep.get("outcome_reason"),
+                 "not_saved": saves.failed}
+        if not sup.finish(final_checkpoint=False, extra=extra) and saves.failed:
+            out("the status file could not say so either")
         if info.checkpoint:
             out(f"checkpoint {info.checkpoint}")
         names = plan.interior_names
@@ -636,6 +719,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
             out(f"attenuation: error mics {rep['mean_attenuation_mics_db']:.1f} dB (mean, "
                 f"broadband)" + (f", {rep['tone']['mean_attenuation_mics_db']:.1f} dB at "
                                  f"{rep['tone']['frequency_hz']:g} Hz" if rep["tone"] else "")
+                + (" (left out: " + ", ".join(f"mic {m} {why}" for m, why in
+                                               rep["excluded_mics"].items()) + ")"
+                   if rep["excluded_mics"] else "")
                 + "; interior: "
                 + ", ".join(f"{nm} {a:.1f} dB" for nm, a in
                             zip(names, rep["attenuation_interior_db"], strict=True))
@@ -647,8 +733,36 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                 + (f"; stopped by {info.signal} in {info.stop_s:.2f} s" if info.signal else ""))
 
     # a signal's stop is clean whatever the outcome (the report and the status carry it)
+    where = (f"; control stopped after {info.blocks * plan.block / plan.fs:.1f} s"
+             + (f", report in {report}" if report and not saves.failed else ""))
     if rep["outcome"] in ("tripped", "diverged") and not info.signal:
-        raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}; control stopped after "
-                         f"{info.blocks * plan.block / plan.fs:.1f} s"
-                         + (f", report in {report}" if report else ""))
+        raise SafetyTrip(f"{rep['outcome']}: {rep['outcome_reason']}{where}")
+    if saves.failed:
+        raise NotSaved(f"the run ended ({rep['outcome']}) but could not save: "
+                       + "; ".join(saves.failed))
+    if rep["outcome"] == "degrading" and not info.signal:
+        raise Degrading(f"degrading: {rep['outcome_reason']}{where}")
     return ControlResult(report=rep, lines=list(run.lines))
+
+
+class _EndWrites:
+    """The end of a run's writes: each failure is one line naming the file and the cause,
+    and the next write is still attempted."""
+
+    def __init__(self, log):
+        self.log = log
+        self.failed: list[str] = []
+
+    def attempt(self, what: str, write):
+        """``write()``'s result (True when it returns None), or None when it failed."""
+        try:
+            got = write()
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+        except BpcError as exc:
+            why = str(exc)
+        else:
+            return True if got is None else got
+        self.failed.append(f"{what}: {why}")
+        self.log(f"NOT SAVED: {what}: {why}")
+        return None

@@ -378,6 +378,7 @@ def _setup(args):
     if bad:
         raise ConfigError([f"geometry.groups: channel {bad[0] + 1} beyond the paths file's "
                            f"{M} mics x {J} sources"])
+    args._cfg, args._primary = cfg, make_primary(cfg.signal, fs)
     if getattr(args, "band", None):
         lo, hi = args.band
         grid = full_band(fs, I)
@@ -400,10 +401,19 @@ def cmd_check(args) -> int:
     import json
     from pathlib import Path
 
-    from ..acoustics.margin import describe, full_band
+    import dataclasses
+
+    from ..acoustics.margin import describe, full_band, grouping_verdict
     from ..store import to_jsonable
     g, fs, groups, freqs, label, normalized, _ = _setup(args)
-    res = grouping_margin(g, groups, fs, freqs, normalized=normalized)
+    # control's rule, with the config's step, leakage, filter length and run length (the
+    # embedded default's when no --config applies)
+    cfg = args._cfg
+    verdict = grouping_verdict(g, groups, fs, freqs, label,
+                               control=dataclasses.replace(cfg.control, normalized=normalized),
+                               primary=args._primary,
+                               duration=cfg.control.duration_s or np.inf)
+    res = verdict.result
     fine = grouping_margin(g, groups, fs, full_band(fs, g.shape[-1]), normalized=normalized)
     png = Path(args.plot) if args.plot else Path(args.paths).with_suffix(".margin.png")
     wrote = plot_margin({f"{len(groups)} group(s)": fine}, _shade(freqs, fs, g.shape[-1]), png,
@@ -413,8 +423,9 @@ def cmd_check(args) -> int:
         d = res.to_dict()
         d["band"] = label
         d["full_band"] = {"frequency_hz": fine.frequency_hz, "margin": fine.margin}
+        d["verdict"], d["verdict_text"] = verdict.kind, verdict.text
         print(json.dumps(to_jsonable(d), indent=1))
-        return 0 if res.stable else 1
+        return 1 if verdict.refused else 0
     print(f"groups check: {args.paths}, {g.shape[0]} mics x {g.shape[1]} sources, "
           f"{len(groups)} group(s), band {label} ({len(freqs)} frequencies)")
     print(f"{'group':>5}  {'mics':<24} {'sources':<24} {'dominance worst':>15} "
@@ -426,9 +437,10 @@ def cmd_check(args) -> int:
               f"{dmed[k]:>7.3f}")
     print(f"band {label}: {describe(res)}")
     print(f"0-{fs / 2:g} Hz: {describe(fine)}")
+    print(f"grouping: {verdict.text}")
     if wrote:
         print(f"wrote {png}")
-    return 0 if res.stable else 1
+    return 1 if verdict.refused else 0
 
 
 def cmd_suggest(args) -> int:
@@ -456,7 +468,7 @@ def cmd_suggest(args) -> int:
               f"(best {b.result.worst:+.4f} at {b.result.worst_hz:.1f} Hz); try fewer groups "
               f"or a larger --max-size")
         return 1
-    print(f"best: {b.name}, worst margin {b.result.worst:+.4f} at {b.result.worst_hz:.1f} Hz")
+    print(f"best: {b.name}, worst margin {b.result.worst:+.3g} at {b.result.worst_hz:.1f} Hz")
     print(f"to keep the current grouping's convergence speed, scale control.step by "
           f"{step_scale(g, groups, b.groups):.3g} (the normalised step divides by the "
           f"power summed over a group; see docs/grouping.md)")

@@ -254,6 +254,8 @@ class _Alive:
 def _identify(cfg, svc, *, out, report, strict, sofa, log, backend) -> dict:
     icfg = cfg.identify
     geo = build_geometry(cfg.geometry)
+    for note in geo.notes:
+        log(note)
     plan = make_plan(cfg, geo)
     I = plan.path_taps
     out = Path(out or icfg.out)

@@ -9,6 +9,7 @@ stopped) comes first and is never flattering.
 from __future__ import annotations
 
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
 from .engine import C_BADFRAMES, C_FIRST_XRUN, C_XRUN, XRUN_CAUSES
 
-__all__ = ["History", "build_report", "outcome", "reproduction_fields", "save_weights"]
+__all__ = ["History", "Trend", "build_report", "outcome", "reproduction_fields", "save_weights"]
 
 
 class History:
@@ -30,9 +31,9 @@ class History:
         self.every = 1
         self.seen = 0
         self.t, self.mics, self.peak, self.step = [], [], [], []
-        self.per_mic, self.interior = [], []
+        self.per_mic, self.interior, self.out_db = [], [], []
 
-    def add(self, t, a, per_mic, interior, peak, step):
+    def add(self, t, a, per_mic, interior, peak, step, out_db=None):
         self.seen += 1
         if (self.seen - 1) % self.every:
             return
@@ -42,15 +43,54 @@ class History:
         self.interior.append(np.round(np.asarray(interior, float), 2))
         self.peak.append(float(peak))
         self.step.append(float(step))
+        self.out_db.append(None if out_db is None else round(float(out_db), 2))
         if len(self.t) >= self.size:
-            for name in ("t", "mics", "peak", "step", "per_mic", "interior"):
+            for name in ("t", "mics", "peak", "step", "per_mic", "interior", "out_db"):
                 setattr(self, name, getattr(self, name)[::2])
             self.every *= 2
 
     def to_dict(self):
         return {"t_s": self.t, "mics_db": self.mics, "per_mic_db": self.per_mic,
                 "interior_db": self.interior, "output_peak": self.peak, "step": self.step,
+                # the sources' summed output power against the reference's, dB
+                "output_ratio_db": self.out_db,
                 "every_s": self.every}
+
+
+class Trend:
+    """The per-second attenuation since the last trip (control on, faded in): the
+    median of the last ``window_s``, the best such median, the slope of the last
+    ``slope_s``. Bounded: it keeps the last ``slope_s`` values and one best."""
+
+    def __init__(self, window_s: int = 5, slope_s: int = 10):
+        self.window = int(window_s)
+        self.values = deque(maxlen=max(int(slope_s), self.window))
+        self.reset()
+
+    def reset(self) -> None:
+        self.values.clear()
+        self.n = 0
+        self.best = None            # (median, t at the window's end)
+        self.t = None
+
+    def add(self, t: float, a_db: float) -> None:
+        self.values.append(float(a_db))
+        self.n += 1
+        self.t = float(t)
+        med = self.last()
+        if self.n >= self.window and (self.best is None or med > self.best[0]):
+            self.best = (med, self.t)
+
+    def last(self) -> float:
+        """The median of the last ``window_s`` values (fewer if fewer came)."""
+        return float(np.median(list(self.values)[-self.window:]))
+
+    def slope(self) -> float:
+        """dB per second (least squares) over the values kept; 0 with fewer than 3."""
+        if len(self.values) < 3:
+            return 0.0
+        y = np.asarray(self.values)
+        return float(np.polyfit(np.arange(y.size, dtype=float), y, 1)[0])
 
 
 def reproduction_fields(rep, target) -> None:
@@ -89,26 +129,62 @@ def reproduction_fields(rep, target) -> None:
             sp["reproduction_error_interior_db"] = -np.asarray(sp["attenuation_interior_db"])
 
 
-def outcome(rep, run, info) -> None:
-    """``outcome``: converged | tripped | diverged | stopped, said first, never flattering.
+#: converged: the last window within this of the best since the last trip ...
+CONVERGED_WITHIN_DB = 1.0
+#: ... and the attenuation falling no faster than this, dB/s
+FALLING_DB_S = 0.1
 
-    A run that ended on a trip reports, as its headline, no better than the
-    error at the trip; one whose mics end louder than control off is
-    ``diverged`` whatever ended it.
+
+def outcome(rep, run, info) -> None:
+    """``outcome``: converged | stopped | degrading | tripped | diverged, never flattering.
+
+    - tripped: the safety layer ended the run, a trip recurred, or a trip left too
+      little time since (less than the trend's window) to say the run recovered;
+      the headline is then no better than the error at the trip;
+    - diverged: the error mics ended louder than control off, whatever ended the run;
+    - degrading: the last window's median attenuation more than
+      :data:`CONVERGED_WITHIN_DB` below the best since the last trip, or falling
+      faster than :data:`FALLING_DB_S`;
+    - converged (stopped, when a signal ended it): none of these.
     """
     head = rep["mean_attenuation_mics_db"]
+    s, tr = run.safety, run.trend
+    last_t = s.events[-1]["t_s"] if s.events else None
     if run.tripped:
-        at = run.safety.events[-1]["error_vs_off_db"] if run.safety.events else 0.0
+        at = s.events[-1]["error_vs_off_db"] if s.events else 0.0
         rep["mean_attenuation_mics_db"] = min(head, -at)
         rep["outcome"], rep["outcome_reason"] = "tripped", run.tripped
     elif head <= 0.0:
         rep["outcome"] = "diverged"
         rep["outcome_reason"] = (f"the error mics ended {-head:.1f} dB louder than with "
                                  f"control off")
+    elif s.n_trips >= 2:
+        rep["outcome"] = "tripped"
+        rep["outcome_reason"] = (f"the safety layer tripped {s.n_trips} times (the last at "
+                                 f"t={last_t:.1f} s: {s.events[-1]['reason']})")
+    elif s.n_trips and tr.n < tr.window:
+        rep["outcome"] = "tripped"
+        rep["outcome_reason"] = (f"tripped at t={last_t:.1f} s and resumed only {tr.n} s "
+                                 f"before the end, too little to say it recovered")
+    elif tr.best is not None and (tr.last() < tr.best[0] - CONVERGED_WITHIN_DB
+                                  or tr.slope() < -FALLING_DB_S):
+        rep["outcome"] = "degrading"
+        rep["outcome_reason"] = (f"the error mics ended at {tr.last():.1f} dB (median of the "
+                                 f"last {tr.window} s), {tr.best[0] - tr.last():.1f} dB below "
+                                 f"their best ({tr.best[0]:.1f} dB at t={tr.best[1]:.0f} s)"
+                                 + (f", falling {-tr.slope():.2f} dB/s" if tr.slope() < 0
+                                    else "")
+                                 + ": the paths may have changed (re-identify them: bpc-rt "
+                                 "identify)")
     elif info.signal:
         rep["outcome"], rep["outcome_reason"] = "stopped", f"by {info.signal}"
     else:
         rep["outcome"], rep["outcome_reason"] = "converged", None
+    rep["trend"] = {"last_median_db": tr.last() if tr.n else None,
+                    "best_median_db": tr.best[0] if tr.best else None,
+                    "best_t_s": tr.best[1] if tr.best else None,
+                    "slope_db_s": tr.slope(), "seconds_since_trip": tr.n,
+                    "window_s": tr.window}
 
 
 def save_weights(path: Path, ctl, rep) -> None:
@@ -117,24 +193,33 @@ def save_weights(path: Path, ctl, rep) -> None:
 
 
 def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_done, wall, warm_s,
-            lost, backend, tripped, g_hat, stream_s=None) -> dict:
+            lost, backend, tripped, g_hat, stream_s=None, excluded=None) -> dict:
+    """The run's figures. ``excluded``: {0-based mic: why} left out of every headline
+    (a dead or clipping mic), still in the per-mic figures."""
     fs, B = plan.fs, plan.block
     M, Q = plan.n_mics, plan.n_interior
     mic_sl, int_sl = slice(1, 1 + M), slice(1 + M, 1 + M + Q)
+    excluded = dict(excluded or {})
+    keep = np.ones(M, dtype=bool)
+    keep[[m for m in excluded if 0 <= m < M]] = False
+    if not keep.any():
+        keep[:] = True             # every mic suspect: nothing better to count
     # the headline: broadband power, control off against the last measure_s of control on,
     # summed over the error mics (one mic much louder is not averaged away)
     att = db_ratio(rms(off), rms(on))
     p_off, p_on = rms(off[mic_sl]) ** 2, rms(on[mic_sl]) ** 2
-    headline = float(10 * np.log10(max(p_off.sum(), 1e-30) / max(p_on.sum(), 1e-30)))
+    headline = float(10 * np.log10(max(p_off[keep].sum(), 1e-30)
+                                   / max(p_on[keep].sum(), 1e-30)))
     measure = ("broadband power at the error mics, control off / on over the last "
-               "measure_s, summed over the mics")
+               "measure_s, summed over the mics"
+               + (" (less the mics in excluded_mics)" if not keep.all() else ""))
     tone = None
     if primary.is_tone:
         f0 = primary.frequency_hz
         t_att = db_ratio(tone_amplitude(off, f0, fs), tone_amplitude(on, f0, fs))
         tone = {"frequency_hz": f0, "measure": f"amplitude at {f0:g} Hz (Hann lock-in)",
                 "attenuation_mics_db": t_att[mic_sl],
-                "mean_attenuation_mics_db": float(np.mean(t_att[mic_sl])),
+                "mean_attenuation_mics_db": float(np.mean(t_att[mic_sl][keep])),
                 "attenuation_interior_db": t_att[int_sl]}
     rep = {
         "bpc_rt_version": __version__,
@@ -160,7 +245,10 @@ def build_report(cfg, plan, engine, primary, off, on, model_label, *, duration_d
         "warm_up_s": warm_s,
         "attenuation_mics_db": att[mic_sl],
         "mean_attenuation_mics_db": headline,
-        "paper_mean_attenuation_mics_db": float(np.mean(att[mic_sl])),
+        "paper_mean_attenuation_mics_db": float(np.mean(att[mic_sl][keep])),
+        "excluded_mics": {str(m + 1): why for m, why in sorted(excluded.items())},
+        # each error mic's rms, full scale 1: control off, and over the last measure_s
+        "rms_off_mics": np.sqrt(p_off), "rms_on_mics": np.sqrt(p_on),
         "attenuation_interior_db": att[int_sl],
         "interior_mic_names": list(plan.interior_names),
         "xruns": int(engine.counters[C_XRUN]),

@@ -17,10 +17,11 @@ from collections import deque
 import numpy as np
 
 from ..kernels.engine_io import (C_ADAPT, C_BADIN, C_FIRST_CLIP, C_TRIP_BLOCK, C_TRIP_CH,
-                                 D_RATIO_L, P_OFF_RATIO, TRIP_BAD_INPUT, TRIP_CLIP, TRIP_FAST,
-                                 TRIP_MAIN, TRIP_MIC, TRIP_NAN_OUT, TRIP_SLOW)
+                                 D_RATIO_L, D_X_LONG, D_Y_LONG, P_OFF_RATIO, TRIP_BAD_INPUT,
+                                 TRIP_CLIP, TRIP_FAST, TRIP_MAIN, TRIP_MIC, TRIP_NAN_OUT,
+                                 TRIP_OUT, TRIP_SLOW)
 
-__all__ = ["TRIP_TEXT", "Safety"]
+__all__ = ["TRIP_TEXT", "Safety", "output_ratio_db"]
 
 TRIP_TEXT = {
     TRIP_NAN_OUT: "non-finite controller output",
@@ -30,7 +31,14 @@ TRIP_TEXT = {
     TRIP_SLOW: "error power lastingly above control off",
     TRIP_BAD_INPUT: "non-finite input samples",
     TRIP_MAIN: "the weights grow without bound while the mics are not quieter",
+    TRIP_OUT: "the outputs grew while the attenuation fell from its best",
 }
+
+
+def output_ratio_db(eng) -> float:
+    """The sources' summed long-window output power against the reference's, dB."""
+    return float(10.0 * np.log10(max(eng.det[D_Y_LONG], 1e-30)
+                                 / max(eng.det[D_X_LONG], 1e-30)))
 
 
 def _names(idx, what):
@@ -56,6 +64,11 @@ class Safety:
         self.final = None          # the message of the trip that ended the run
         self.best = None           # (weights, long-window error ratio, weight norm, t)
         self.best_ysrc = None      # the sources' output powers then
+        self.peak = {}             # measure: (best attenuation since the last trip, outputs
+                                   # then), dB (see check_output)
+        self.step_cap = None       # the step the last trip's recovery set (a reload's ceiling)
+        self.last_trip_t = None
+        self.resumed_k = None      # the block the last recovery resumed at
         self.clip_mark = np.zeros_like(self.eng.srcclip)
         self.n_trips = 0
         self.last_cause = None
@@ -86,14 +99,22 @@ class Safety:
             top = np.argsort(-y)
             out["output_power_top_db"] = round(float(10 * np.log10(
                 max(y[top[0]], 1e-30) / max(y[top[1]], 1e-30))), 1)
-            if grew and y[top[0]] > 3.0 * y[top[1]] and out["one_source"] is None:
+            # (the outputs' own trip comes early, before one has grown tenfold: there a
+            # dominant source is named when its share of the output has grown since the best)
+            share_grew = (ref[top[0]] / max(ref.sum(), 1e-30)) * 1.5 < y[top[0]] / max(
+                y.sum(), 1e-30)
+            out["top_share_grew"] = bool(share_grew)
+            dominant = y[top[0]] > 3.0 * y[top[1]] or (order[0] == top[0]
+                                                       and y[top[0]] > 2.0 * y[top[1]])
+            if (grew or (code == TRIP_OUT and share_grew)) and dominant and \
+                    out["one_source"] is None:
                 out["one_source"] = int(top[0])
         xs = max(e.det[3], 1e-30)
         rose = np.flatnonzero(e.emic / xs > 4.0 * e.offmic)
         out["mics_rose"] = [int(m) for m in rose]
         if code in (TRIP_MIC, TRIP_BAD_INPUT) and channel >= 0:
             out["one_mic"] = int(channel)
-        elif len(rose) == 1:
+        elif len(rose) == 1 and code != TRIP_OUT:    # (the outputs' trip: a source's doing)
             out["one_mic"] = int(rose[0])
         return out
 
@@ -113,6 +134,13 @@ class Safety:
         return "; ".join(parts)
 
     def likely_cause(self, code, ev) -> str:
+        v = getattr(self.run, "grouping", None)
+        if code != TRIP_BAD_INPUT and v is not None and v.kind != "stable":
+            return (f"the grouping: its margin is negative ({v.result.worst:+.3g} at "
+                    f"{v.result.worst_hz:.1f} Hz), a mode no step fixes"
+                    + (", and the run was forced past the pre-flight's refusal"
+                       if v.refused else "")
+                    + "; split the mics and sources differently (bpc-rt groups suggest)")
         if code == TRIP_BAD_INPUT:
             who = f"mic {ev['one_mic'] + 1}" if ev["one_mic"] is not None else "an input"
             return f"{who} delivers non-finite samples: check its cable, preamp and converter"
@@ -138,6 +166,31 @@ class Safety:
                 self.best = (w, ratio_db, float(np.linalg.norm(w)), k * self.B / self.fs)
                 self.best_ysrc = self.eng.ysrc.copy()
 
+    def check_output(self, k: int, a_db: float, measure: str) -> None:
+        """The main thread's trip on a divergence the callback's limits let through, with
+        control on (faded in): the outputs' power against the reference's (long window)
+        grew ``output_growth_db`` above its level at the best attenuation since the last
+        trip, while the attenuation ``a_db`` fell ``output_error_db`` below that best.
+        ``measure`` names the attenuation (each has its own best): ``tick``, the
+        detector's long window at every tick (a fast divergence), or ``second``, the
+        headline's over the last second (smoother: a slow one, sooner). A healthy run's
+        outputs grow while its error falls; a loudspeaker wired backwards (the others
+        compensating) drives the outputs up while the error creeps back."""
+        if self.recovering is not None or self.final is not None:
+            return
+        out_db = output_ratio_db(self.eng)
+        peak = self.peak.get(measure)
+        if peak is None or a_db > peak[0]:
+            self.peak[measure] = (float(a_db), out_db)
+            return
+        grow, fell = out_db - peak[1], peak[0] - a_db
+        if grow > self.cfg.output_growth_db and fell > self.cfg.output_error_db:
+            self.eng.fade_out(0.01)
+            self.eng.counters[C_ADAPT] = 0
+            self.trip(k, TRIP_OUT, -1, main=True, extra={
+                "outputs_grew_db": round(float(grow), 1),
+                "attenuation_fell_db": round(float(fell), 1)})
+
     def check_weights(self, k: int, weights: np.ndarray, ratio_db: float) -> None:
         """The main thread's own trip: the weights grow without bound, the mics not quieter."""
         if self.best is None or self.recovering is not None or self.final is not None:
@@ -149,7 +202,8 @@ class Safety:
             self.eng.counters[C_ADAPT] = 0
             self.trip(k, TRIP_MAIN, -1, main=True)
 
-    def trip(self, k: int, code: int, channel: int, *, main: bool = False) -> None:
+    def trip(self, k: int, code: int, channel: int, *, main: bool = False,
+             extra: dict | None = None) -> None:
         e = self.eng
         t = k * self.B / self.fs
         kb = int(e.counters[C_TRIP_BLOCK]) if not main else k
@@ -162,8 +216,17 @@ class Safety:
         rec = {"t_s": kb * self.B / self.fs, "code": int(code), "reason": text,
                "error_vs_off_db": float(at_db), "step": self.run.step,
                "first_clip_t_s": (first_clip * self.B / self.fs if clipped_before else None),
-               **{k2: v for k2, v in ev.items()}}
+               **{k2: v for k2, v in ev.items()}, **(extra or {})}
+        if extra:
+            text += "".join(f"; {n.replace('_db', '').replace('_', ' ')} {v:g} dB"
+                            for n, v in extra.items())
+            rec["reason"] = text
         self.n_trips += 1
+        self.last_trip_t = rec["t_s"]
+        self.peak = {}
+        trend = getattr(self.run, "trend", None)
+        if trend is not None:
+            trend.reset()
         if len(self.events) < 200:
             self.events.append(rec)
         self.window.append(t)
@@ -206,6 +269,7 @@ class Safety:
             w = self.best[0] if self.best is not None else np.zeros_like(self.run.ctl.weights)
             if r["code"] != TRIP_BAD_INPUT:
                 self.run.set_step(self.run.step * self.cfg.step_factor)
+                self.step_cap = self.run.step
             e.stage_weights(w)
             r["stage"] = "loading"
             return
@@ -213,6 +277,7 @@ class Safety:
             self.clip_mark[:] = e.srcclip
             e.ack_trip()
             e.start_control(self.run.cfg.control.fade_s)
+            self.resumed_k = k
             self.log(f"resumed at t={k * self.B / self.fs:.2f} s from the weights of "
                      + (f"t={self.best[3]:.1f} s" if self.best else "zero")
                      + f", step {self.run.step:g}")

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BpcError
-from ..store import atomic_write_json, to_jsonable
+from ..store import atomic_write_bytes, atomic_write_json, to_jsonable
 
 __all__ = ["CheckpointMismatch", "StateDir", "config_digest", "file_sha256", "array_sha256",
            "load_checkpoint", "read_status", "CKPT_FORMAT", "identify_digest",
@@ -134,6 +134,20 @@ def load_checkpoint(path) -> dict:
     return out
 
 
+#: outcomes whose weights are never a warm start
+BAD_OUTCOMES = ("tripped", "diverged", "degrading")
+
+
+def _bad_record(ck: dict) -> str | None:
+    """Why a checkpoint's own record rules it out as a warm start, or None."""
+    if ck.get("outcome") in BAD_OUTCOMES:
+        return f"its run ended {ck['outcome']}"
+    a = ck.get("mean_attenuation_mics_db")
+    if a is not None and not a > 0.0:
+        return f"its recorded attenuation is {a:.1f} dB (louder than control off)"
+    return None
+
+
 class StateDir:
     """A controller's state directory, locked for the life of the run.
 
@@ -156,21 +170,27 @@ class StateDir:
 
     # -- life ------------------------------------------------------------------
     def open(self) -> StateDir:
+        """Lock the directory (``flock`` on its own descriptor: no file deleted or made
+        inside it can release the lock) and tidy what a killed process left."""
         try:
             self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path / "lock", os.O_RDWR | os.O_CREAT, 0o666)
+            fd = os.open(self.path, os.O_RDONLY | os.O_DIRECTORY)
         except OSError as exc:
             raise BpcError(f"state directory {self.path}: {exc.strerror}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            other = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
             os.close(fd)
+            other = "?"
+            with contextlib.suppress(OSError):
+                other = (self.path / "lock").read_text().strip() or "?"
             raise BpcError(f"state directory {self.path} is in use by another bpc-rt "
                            f"(pid {other})") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._lock_fd = fd
+        # who holds it, for the message above (the lock is the directory's, not this file's;
+        # a full or read-only disk only loses the name)
+        with contextlib.suppress(OSError):
+            atomic_write_bytes(self.path / "lock", f"{os.getpid()}\n".encode())
         for tmp in self.ckpt_dir.glob(".*.tmp"):      # left by a process that died
             with contextlib.suppress(OSError):
                 tmp.unlink()
@@ -221,21 +241,27 @@ class StateDir:
         self.last_checkpoint_path = str(path)
         return path
 
-    def newest_matching(self, *, config_digest: str, paths_sha256: str) -> dict:
-        """The newest checkpoint whose config digest and paths checksum match.
+    def newest_matching(self, *, config_digest: str, paths_sha256: str,
+                        log=None) -> dict | None:
+        """The newest checkpoint whose config digest and paths checksum match, and whose
+        run had not gone wrong (its outcome tripped, diverged or degrading, or its
+        recorded attenuation below zero: such weights are never a warm start).
 
-        Raises CheckpointMismatch naming why the newest one does not fit when
-        none does (or that there is none).
+        Each checkpoint passed over for damage or a bad record is named through
+        ``log`` (one line each); when those are all there is, None (start from zero
+        weights). Raises CheckpointMismatch naming why the newest one does not fit
+        when one was made for another configuration or paths file (or there is none).
         """
+        log = log or (lambda s: None)
         files = self.checkpoints()
         if not files:
             raise CheckpointMismatch(f"--warm-start: no checkpoint in {self.ckpt_dir}")
-        first_reason = None
+        mismatch = None
         for p in reversed(files):
             try:
                 ck = load_checkpoint(p)
             except BpcError as exc:
-                first_reason = first_reason or str(exc)
+                log(f"warm start: skipped {exc}")
                 continue
             why = []
             if ck.get("config_digest") != config_digest:
@@ -243,11 +269,18 @@ class StateDir:
                            "signal differ)")
             if ck.get("paths_sha256") != paths_sha256:
                 why.append(f"another secondary-path model ({ck.get('paths', '?')})")
-            if not why:
-                return ck
-            first_reason = first_reason or f"{p.name} was made with " + " and ".join(why)
+            if why:
+                mismatch = mismatch or f"{p.name} was made with " + " and ".join(why)
+                continue
+            bad = _bad_record(ck)
+            if bad:
+                log(f"warm start: skipped {p.name}: {bad}")
+                continue
+            return ck
+        if mismatch is None:
+            return None
         raise CheckpointMismatch(f"--warm-start: no checkpoint in {self.ckpt_dir} fits this "
-                                 f"run: {first_reason}; nothing started (remove the state "
+                                 f"run: {mismatch}; nothing started (remove the state "
                                  f"directory's checkpoints, or run without --warm-start)")
 
     # -- status ----------------------------------------------------------------

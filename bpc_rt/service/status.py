@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 
 __all__ = ["judge", "format_status", "status_rows", "STALE_S"]
 
@@ -89,7 +90,21 @@ def status_rows(st: dict, age: float, state_dir) -> list[tuple[str, str]]:
                      f"{_f(cb.get('p999'), '{:.3f}')} ms, max {_f(cb.get('max'), '{:.3f}')} ms"
                      f" of {_f(st.get('block_period_ms'), '{:.2f}')} ms; its thread's CPU"
                      f" p99.9 {_f((cb.get('cpu') or {}).get('p999'), '{:.3f}')} ms"),
-        ("checkpoint", f"{st.get('checkpoint') or '-'} "
-                       f"({_f(st.get('checkpoint_age_s'), '{:.0f}', ' s old')})"),
+        ("checkpoint", f"{st.get('checkpoint') or '-'} ({_checkpoint_age(st, age)})"),
     ]
+    if st.get("outcome"):
+        rows.insert(5, ("outcome", str(st["outcome"]) + (f": {st['outcome_reason']}"
+                                                         if st.get("outcome_reason") else "")))
+    if st.get("not_saved"):
+        rows.append(("NOT SAVED", "; ".join(st["not_saved"])))
     return rows
+
+
+def _checkpoint_age(st: dict, age: float) -> str:
+    """The checkpoint's age from now: its time when the status has it, else the age
+    it had when the status was written plus the status's own age."""
+    t = st.get("checkpoint_unix")
+    if t is not None:
+        return _f(time.time() - float(t), "{:.0f}", " s old")
+    a = st.get("checkpoint_age_s")
+    return _f(None if a is None else float(a) + age, "{:.0f}", " s old")

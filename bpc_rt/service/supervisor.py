@@ -127,6 +127,7 @@ class Supervisor:
         # is stream time wall time? (a device, or a paced loopback card)
         self.realtime = paced if paced is not None else getattr(backend, "realtime", True)
         self.info = StopInfo()
+        self._failing = {}         # the state directory's writes that fail ("checkpoint", ...)
 
     # -- the loop --------------------------------------------------------------
     def run_loop(self) -> StopInfo:
@@ -237,25 +238,34 @@ class Supervisor:
         except BpcError:
             eng.mute()
 
-    def finish(self, *, final_checkpoint: bool = True) -> None:
-        """After the run wrote its report: the final checkpoint and status."""
+    def finish(self, *, final_checkpoint: bool = True, extra: dict | None = None) -> bool:
+        """After the run wrote its report: the final checkpoint (unless the run saved
+        its own) and the status; False when the status could not be written."""
         if final_checkpoint and self.svc.state is not None:
             self._checkpoint()
-        self._status(self.info.blocks, "stopped")
+        return self._status(self.info.blocks, "stopped", extra=extra)
 
     # -- duties ------------------------------------------------------------------
     def _checkpoint(self) -> None:
+        """A checkpoint of the run's weights; a failing disk is said once, not at every
+        checkpoint, and the run goes on (the older checkpoints stay)."""
         got = self.run.checkpoint()
         if got is None:
             return
         weights, meta = got
         try:
             p = self.svc.state.save_checkpoint(weights, meta=meta)
-            self.info.checkpoint = str(p)
         except BpcError as exc:
-            self.log(f"WARNING: {exc}")
+            if not self._failing.get("checkpoint"):
+                self.log(f"WARNING: {exc}; checkpoints stop until the disk takes them again "
+                         f"(the run goes on; older checkpoints are kept)")
+            self._failing["checkpoint"] = True
+            return
+        if self._failing.pop("checkpoint", False):
+            self.log(f"checkpoints resumed: {p}")
+        self.info.checkpoint = str(p)
 
-    def _status(self, k: int, life: str) -> None:
+    def _status(self, k: int, life: str, extra: dict | None = None) -> bool:
         st = self.svc.state
         text = self.run.notify_text()
         if life == "running":
@@ -272,6 +282,7 @@ class Supervisor:
             "uptime_s": now - self.svc.started_unix,
             "stream_s": k * self.B / self.fs,
             "checkpoint_age_s": ck_age,
+            "checkpoint_unix": st.last_checkpoint_t,
             "checkpoint": st.last_checkpoint_path,
             "summary": text,
             "status_s": self.svc.status_s,
@@ -280,10 +291,19 @@ class Supervisor:
         status.update(self.run.status())
         if life != "running":
             status["mode"] = life if life == "stopped" else "stopping"
+        status.update(extra or {})
         try:
             st.write_status(status)
         except OSError as exc:
-            self.log(f"WARNING: status file {st.status_path}: {exc}")
+            if not self._failing.get("status") or life != "running":
+                self.log(f"WARNING: status file {st.status_path} not written: "
+                         f"{exc.strerror or exc}" + ("; said once while it lasts"
+                                                     if life == "running" else ""))
+            self._failing["status"] = True
+            return False
+        if self._failing.pop("status", False) and life == "running":
+            self.log(f"status file {st.status_path} written again")
+        return True
 
     def _reload(self) -> None:
         self.svc.notify.reloading()
