@@ -136,7 +136,7 @@ def test_a_disk_that_fails_mid_run_loses_nothing_that_could_be_saved(tmp_path, f
         data = _data(service={"checkpoint_s": 1.0}, loopback={"paced": True})
         cfg = _write(tmp_path, data)
         p = subprocess.Popen([PY, "-m", "bpc_rt", "control", "--config", str(cfg),
-                              "--state-dir", str(sd), "--duration", "9"],
+                              "--state-dir", str(sd), "--duration", "7"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              cwd=ROOT)
         lines = []

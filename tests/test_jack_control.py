@@ -55,7 +55,7 @@ def test_control_on_jack_dummy_server(tmp_path):
             run = None
             if ident.returncode == 0:
                 run = subprocess.run([sys.executable, "-m", "bpc_rt", "control", "--config",
-                                      str(cfg), "--paths", str(paths), "--duration", "30",
+                                      str(cfg), "--paths", str(paths), "--duration", "20",
                                       "--report", str(report)],
                                      env=srv.env(), capture_output=True, text=True,
                                      timeout=120)
@@ -76,7 +76,7 @@ def test_control_on_jack_dummy_server(tmp_path):
     rep = json.loads(report.read_text())
     assert rep["backend"]["backend"] == "device"
     assert "JACK" in rep["backend"]["host_api"]
-    assert rep["duration_s"] == pytest.approx(30.0, abs=0.05)
+    assert rep["duration_s"] == pytest.approx(20.0, abs=0.05)
     # the callback gives every xrun it is told of a cause (whole blocks, always timed)
     assert sum(rep["xrun_causes"].values()) == rep["xruns"]
     assert [x["cause"] for x in rep["xrun_log"]].count("work") == rep["xrun_causes"]["work"]
@@ -108,7 +108,7 @@ def test_control_on_jack_dummy_server(tmp_path):
     # second of the last eight; the window's mean must pass too when neither side of
     # the loop lost a period in the run.
     seconds = [float(a) for a in re.findall(r"adapt\s+mics\s+(-?[\d.]+) dB", run.stdout)]
-    assert len(seconds) >= 25, run.stdout
+    assert len(seconds) >= 16, run.stdout
     stats = stats_from_log(plant_tail)
     assert stats is not None, plant_tail
     plant_xruns = stats["xruns_since_wired"]

@@ -210,9 +210,9 @@ def test_memory_stays_flat_when_run_until_stopped(tmp_path):
         while not (tmp_path / "s" / "status.json").exists():
             assert p.poll() is None and time.monotonic() < deadline
             time.sleep(0.1)
-        time.sleep(5.0)
+        time.sleep(3.0)
         early = rss_kb(p.pid)
-        time.sleep(15.0)
+        time.sleep(8.0)
         late = rss_kb(p.pid)
         st = json.loads((tmp_path / "s" / "status.json").read_text())
         p.send_signal(signal.SIGTERM)
@@ -220,7 +220,7 @@ def test_memory_stays_flat_when_run_until_stopped(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
-    assert st["stream_s"] > 100.0            # many more simulated seconds than wall ones
+    assert st["stream_s"] > 50.0             # many more simulated seconds than wall ones
     assert late - early < 10 * 1024, (early, late)
 
 

@@ -144,7 +144,8 @@ def _detect(rep: dict, onset: float | None, lines: list[str], warn: str | None =
         ref = before[-1] if onset > rows[0][0] and before else rows[0][1]
         upto = t_det if t_det is not None else t[-1]
         during = [(a, b, c) for a, b, c in rows if onset <= a <= upto + 1e-9]
-        growth = max([b for _, b, _ in during] or [ref]) - ref
+        # (None: detected within the second, before the per-second history saw it)
+        growth = max(b for _, b, _ in during) - ref if during else None
         if during:     # against the outputs at the best attenuation before the detection
             best = max(during, key=lambda r: r[2])
             vs_best = max(b for a, b, _ in during if a >= best[0]) - best[1]
@@ -283,7 +284,7 @@ def scenarios(base: dict, duration: float):
                     sd.mkdir()
                     _fill(mnt)
                 r.start()
-                r.wait_for(r"^t=\s*[0-9.]+ s\s+adapt")
+                r.wait_for(rf"^t=\s*{off + 2.0:.1f} s")     # a checkpoint or two written
                 if kind == "full-mid-run":
                     _fill(mnt)
                 elif kind == "read-only-mid-run":
@@ -298,6 +299,7 @@ def scenarios(base: dict, duration: float):
         return go
 
     return [
+        ("sigkill-on-jack", sigkill_on_jack),
         ("healthy", healthy),
         ("flip-at-start", flip_start),
         ("two-flipped-at-start", lambda w: flip_start(w, (j1, j2), "two-flipped-at-start")),
@@ -322,6 +324,85 @@ def scenarios(base: dict, duration: float):
         ("full-mid-run", disk("full-mid-run")),
         ("read-only-mid-run", disk("read-only-mid-run")),
     ]
+
+
+def sigkill_on_jack(work) -> dict:
+    """SIGKILL of a controller on JACK's dummy driver: how soon its outputs fall silent.
+
+    A probe client records, every period, the loudest sample of the controller's
+    output ports (the primary plays from the first block); the controller is killed
+    while they play. Silent means every period from the first silent one on."""
+    if shutil.which("jackd") is None:
+        return {"ok": None, "outcome": "needs jackd"}
+    import jack
+    import numpy as np
+
+    from bpc_rt.audio.jackd import JackServer, unique_server_name
+    from bpc_rt.audio.plant import model_paths
+    from bpc_rt.config import load_config
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.store import save_paths
+    cfg_path = ROOT / "configs" / "jack-loopback.yaml"
+    cfg = load_config(cfg_path)
+    geo = build_geometry(cfg.geometry)
+    plan = make_plan(cfg, geo)
+    d = work / "sigkill-on-jack"
+    d.mkdir(parents=True, exist_ok=True)
+    paths = d / "paths.npz"
+    save_paths(paths, model_paths(cfg, geo, plan), fs=plan.fs, block=plan.block, meta={})
+    period = cfg.audio.block
+    with JackServer(unique_server_name("bpck"), fs=int(cfg.fs), period=period,
+                    n_capture=cfg.audio.channels_in, n_playback=cfg.audio.channels_out) as srv:
+        probe = jack.Client("probe", servername=srv.name, no_start_server=True)
+        ins = [probe.inports.register(f"in_{i}") for i in range(cfg.audio.channels_out)]
+        ring = np.zeros((1 << 14, 2))
+        n = [0]
+
+        @probe.set_process_callback
+        def _process(frames):
+            m = max(float(np.abs(p.get_array()).max()) for p in ins)
+            ring[n[0] % ring.shape[0]] = (probe.last_frame_time, m)
+            n[0] += 1
+        probe.activate()
+        env = srv.env(os.environ)
+        ctl = subprocess.Popen(BPC + ["control", "--config", str(cfg_path), "--paths",
+                                      str(paths), "--trust-paths", "--duration", "0"],
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True, cwd=ROOT)
+        try:
+            t_end, wired = time.monotonic() + 120, False
+            while time.monotonic() < t_end and not wired:
+                outs = probe.get_ports(r"PortAudio.*:out_", is_audio=True, is_output=True)
+                if len(outs) >= len(ins):
+                    outs.sort(key=lambda p: int(p.name.rsplit("_", 1)[1]))
+                    for a, b in zip(outs, ins, strict=False):
+                        probe.connect(a, b)
+                    wired = True
+                time.sleep(0.05)
+            time.sleep(1.5)                                 # playing
+            playing = float(ring[max(0, n[0] - 20):n[0], 1].max()) if n[0] else 0.0
+            t_kill = probe.frame_time
+            ctl.kill()
+            ctl.wait(10)
+            time.sleep(1.0)
+        finally:
+            if ctl.poll() is None:
+                ctl.kill()
+                ctl.wait(10)
+            probe.deactivate()
+            probe.close()
+    rows = ring[:min(n[0], ring.shape[0])]
+    after = rows[rows[:, 0] >= t_kill]
+    loud = np.flatnonzero(after[:, 1] > 0)
+    last_loud = after[loud[-1], 0] if loud.size else t_kill - period
+    late = (last_loud + period - t_kill) / period        # periods of sound after the kill
+    ok = wired and playing > 0 and late <= 1.0 and len(after) > 10
+    return {"detected_after": f"{late:.2f} periods", "outcome": "silent" if late <= 1.0
+            else "still playing", "exit": ctl.returncode, "ok": bool(ok),
+            "said": f"outputs at {playing:.3f} before the kill, silent from "
+                    f"{max(late, 0.0):.2f} period(s) after it ({len(after)} periods seen "
+                    f"after it)"}
 
 
 def _fill(mnt: Path) -> None:
