@@ -324,16 +324,16 @@ def test_the_status_page_listens_on_ipv6_loopback(page):
     assert got.startswith(b"HTTP/1.1 200") and b'"running": true' in got
 
 
-# -- the rows of tools/fault_matrix.py that need a process and a signal ---------------------
+# -- the rows of tools/fault_matrix.py that need a process and a signal (the damaged
+# checkpoint's row is the unit test above, through StateDir) -----------------------------
 
 def test_fault_matrix_rows_on_another_setup(tmp_path):
     cfg = _write(tmp_path, _data(**SMALL))
     rows = tmp_path / "rows.json"
     p = subprocess.run([PY, str(ROOT / "tools" / "fault_matrix.py"), "--config", str(cfg),
-                        "--only", "sighup-after-trip,damaged-newest-checkpoint,"
-                        "lock-file-deleted", "--json", str(rows)],
+                        "--only", "sighup-after-trip,lock-file-deleted", "--json", str(rows)],
                        capture_output=True, text=True, cwd=ROOT, timeout=600)
     got = {r["fault"]: r for r in json.loads(rows.read_text())}
     assert p.returncode == 0, p.stdout + p.stderr
-    assert set(got) == {"sighup-after-trip", "damaged-newest-checkpoint", "lock-file-deleted"}
+    assert set(got) == {"sighup-after-trip", "lock-file-deleted"}
     assert all(r["ok"] for r in got.values()), got
