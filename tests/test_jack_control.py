@@ -166,8 +166,15 @@ def test_xruns_the_server_reports_are_counted(tmp_path):
             around = log.read_text(errors="replace").count("was not finished") - before
             out = ident.communicate(timeout=120)[0]
         finally:
-            plant.kill()
-            plant.wait()
+            # the plant leaves the server cleanly (SIGTERM): with the plant killed outright,
+            # each run left jackd's semaphores in /dev/shm, and after eight runs no JACK
+            # server would start on this machine ("Too many servers already active")
+            plant.terminate()
+            try:
+                plant.wait(10)
+            except subprocess.TimeoutExpired:
+                plant.kill()
+                plant.wait()
             if ident is not None and ident.poll() is None:
                 ident.kill()
                 ident.wait()
