@@ -283,6 +283,9 @@ def scenarios(base: dict, duration: float):
                 if kind == "full-at-start":
                     sd.mkdir()
                     _fill(mnt)
+                elif kind == "read-only-at-start":      # a state directory made before
+                    (sd / "checkpoints").mkdir(parents=True)
+                    subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
                 r.start()
                 r.wait_for(rf"^t=\s*{off + 2.0:.1f} s")     # a checkpoint or two written
                 if kind == "full-mid-run":
@@ -322,6 +325,7 @@ def scenarios(base: dict, duration: float):
         ("lock-file-deleted", lock_deleted),
         ("full-at-start", disk("full-at-start")),
         ("full-mid-run", disk("full-mid-run")),
+        ("read-only-at-start", disk("read-only-at-start")),
         ("read-only-mid-run", disk("read-only-mid-run")),
     ]
 
