@@ -409,8 +409,7 @@ def parse_listen(text: str | None) -> tuple[str, int]:
     return host, p
 
 
-def make_server(state_dir, host: str = "127.0.0.1", port: int = 8765, *,
-                quiet: bool = True) -> StatusServer:
+def make_server(state_dir, host: str = "127.0.0.1", port: int = 8765) -> StatusServer:
     """A bound (not yet serving) read-only status server for ``state_dir``."""
     return StatusServer(state_dir, host, port)
 
