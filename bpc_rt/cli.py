@@ -469,6 +469,11 @@ def build_parser() -> argparse.ArgumentParser:
     pd = sub.add_parser("devices", help="list audio devices and their channel counts")
     pd.add_argument("--json", action="store_true")
     pd.set_defaults(func=_cmd_devices)
+
+    # listed for --help; main() hands its arguments to the plant's own parser
+    sub.add_parser("jack-plant", add_help=False,
+                   help="play a config's simulated plant as a JACK client between a "
+                        "controller's ports (JACK's dummy driver: a card with no hardware)")
     return p
 
 
@@ -491,6 +496,10 @@ def terminate_cleanly():
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["jack-plant"]:
+        from .audio.jack_plant import main as jack_plant
+        return jack_plant(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):

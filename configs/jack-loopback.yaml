@@ -1,8 +1,8 @@
 # The device backend on a real audio server with no sound card: JACK's dummy
-# driver, 34 inputs / 31 outputs at 2048 Hz, and tools/jack_plant.py playing
+# driver, 34 inputs / 31 outputs at 2048 Hz, and bpc-rt jack-plant playing
 # this config's simulated plant between the controller's PortAudio ports.
 #   jackd -n bpc -d dummy -r 2048 -p 32 -C 34 -P 31 &
-#   JACK_DEFAULT_SERVER=bpc python tools/jack_plant.py --server bpc \
+#   JACK_DEFAULT_SERVER=bpc bpc-rt jack-plant --server bpc \
 #       --config configs/jack-loopback.yaml &
 #   JACK_DEFAULT_SERVER=bpc bpc-rt identify --config configs/jack-loopback.yaml
 #   JACK_DEFAULT_SERVER=bpc bpc-rt control --config configs/jack-loopback.yaml
@@ -41,7 +41,7 @@ audio:
   inputs: {reference: 1, error_mics: "2-31", interior_mics: "32-33"}
   outputs: {sources: "1-30", primary: 31}
 
-# the plant that tools/jack_plant.py plays, and the from-plant model: through
+# the plant that bpc-rt jack-plant plays, and the from-plant model: through
 # PortAudio and JACK (blocksize 32) the loop takes 2 blocks (measured)
 loopback:
   latency_blocks: 2      # the card's block latency

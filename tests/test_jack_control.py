@@ -1,7 +1,7 @@
 """`bpc-rt control` for real through sounddevice, PortAudio and a JACK server.
 
 jackd's dummy driver gives a real 34-in / 31-out audio device with no sound
-card; tools/jack_plant.py plays the simulated plant of the same config
+card; bpc-rt jack-plant plays the simulated plant of the same config
 between the controller's PortAudio ports. Both get a server name of their
 own, so the test never meets a user's server.
 """
@@ -18,9 +18,8 @@ import numpy as np
 import pytest
 from conftest import CONFIGS, ROOT
 
-PLANT = ROOT / "tools" / "jack_plant.py"
-sys.path.insert(0, str(ROOT / "tools"))
-from jack_plant import stats_from_log  # noqa: E402
+PLANT = [sys.executable, "-m", "bpc_rt", "jack-plant"]   # the plant as a JACK client
+from bpc_rt.audio.jack_plant import stats_from_log  # noqa: E402
 
 
 def test_control_on_jack_dummy_server(tmp_path):
@@ -36,7 +35,7 @@ def test_control_on_jack_dummy_server(tmp_path):
     with JackServer(unique_server_name("bpcc"), fs=2048, period=32, n_capture=34,
                     n_playback=31) as srv:
         plant_log = open(tmp_path / "plant.log", "w")
-        plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name,
+        plant = subprocess.Popen([*PLANT, "--server", srv.name,
                                   "--config", str(cfg), "--ready-file", str(ready)],
                                  env=srv.env(), stdout=plant_log, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL)
@@ -142,7 +141,7 @@ def test_xruns_the_server_reports_are_counted(tmp_path):
     with JackServer(unique_server_name("bpcx"), fs=2048, period=32, n_capture=34,
                     n_playback=31) as srv:
         log = Path(srv._log.name)
-        plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name, "--config",
+        plant = subprocess.Popen([*PLANT, "--server", srv.name, "--config",
                                   str(cfg), "--ready-file", str(ready)], env=srv.env(),
                                  stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
         ident = None

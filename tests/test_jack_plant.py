@@ -1,4 +1,4 @@
-"""End to end: private jackd (dummy) + tools/jack_plant.py + a sounddevice stream.
+"""End to end: private jackd (dummy) + bpc-rt jack-plant + a sounddevice stream.
 
 The controller side is a real PortAudio duplex stream (34 in / 31 out, 2048 Hz)
 on the JACK host API, run in a child process so that PortAudio initializes
@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PLANT = ROOT / "tools" / "jack_plant.py"
+PLANT = [sys.executable, "-m", "bpc_rt", "jack-plant"]   # the plant as a JACK client
 FS, PERIOD, N_OUT, N_IN, N_TAPS = 2048, 32, 34, 31, 8
 AMP = 0.5
 SPACING = 64           # samples between the impulses of successive channels
@@ -206,7 +206,7 @@ def test_duplex_stream_through_jack_plant(tmp_path, device, blocksize, loop_dela
         plant_out = open(tmp_path / "plant.out", "w+")
         plant_err = open(tmp_path / "plant.err", "w+")
         plant = subprocess.Popen(
-            [sys.executable, str(PLANT), "--server", srv.name, "--plant", str(plant_npz),
+            [*PLANT, "--server", srv.name, "--plant", str(plant_npz),
              "--ready-file", str(ready)], env=srv.env(), stdout=plant_out, stderr=plant_err,
             stdin=subprocess.DEVNULL)
         try:

@@ -133,192 +133,28 @@ def _record(card, n_in, n_out, n_samples, drive, at_block=None):
     return rec
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_card_inputs_bit_for_bit_the_same_for_any_block_size(dtype):
-    """Same output samples, same latency in samples: the same input bits, block 16 or 64,
-    whichever the plant's arithmetic."""
+@pytest.mark.parametrize("block, lat, dtype, tol", [(16, 4, "float32", 1e-6),
+                                                  (64, 1, "float32", 1e-6),
+                                                  (36, 2, "float64", 1e-7)])
+def test_card_inputs_are_the_plants_convolution_after_the_latency(block, lat, dtype, tol):
+    """Whatever the block and latency, each input is the sum over the outputs of the
+    drive delayed by the latency and convolved with the plant's path (scipy's lfilter),
+    to the plant arithmetic's rounding."""
+    from scipy.signal import lfilter
     cfg, geo, plan = _setup(4)
     plant = build_plant(cfg, geo, plan)
     rng = np.random.default_rng(3)
-    n = 64 * 24
+    n = block * 30
     drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
-    a = _record(LoopbackBackend(plant, fs=plan.fs, block=16, latency_blocks=4, dtype=dtype),
-                plan.n_in, plan.n_out, n, drive)
-    b = _record(LoopbackBackend(plant, fs=plan.fs, block=64, latency_blocks=1, dtype=dtype),
-                plan.n_in, plan.n_out, n, drive)
-    assert np.abs(a).max() > 0.01
-    assert np.array_equal(a, b)
-
-
-@pytest.mark.parametrize("block, lat, paced, split", [
-    (16, 1, False, None), (64, 2, False, None), (48, 1, False, False), (48, 1, False, True),
-    (20, 1, False, True), (16, 1, True, True)])
-def test_plant_thread_gives_the_same_bits(block, lat, paced, split):
-    """The plant split between the card's thread and the worker, beside the callback: the
-    card's inputs are bit-for-bit the serial card's, unpaced (the worker spinning) and
-    paced (the worker asleep between blocks, woken by each request), blocks of a power of
-    two and not (48: boundaries of several levels inside each block, the worker's share),
-    with the smallest level's in-block part in the card's thread (``split``: a ring of
-    its own) or not; the thread ends with the card."""
-    import threading
-    cfg, geo, plan = _setup(lat)
-    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
-    rng = np.random.default_rng(7)
-    n = 64 * (6 if paced else 30)         # paced: 24 blocks of 7.8 ms, longer than a spin
-    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
-    serial = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat)
-    threaded = LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat,
-                               plant_thread=True, paced=paced, plant_split=split)
-    assert not serial.plant_thread and threaded.plant_thread
-    if split is not None:
-        assert threaded.plant_split == split and threaded.describe()["plant_split"] == split
-    a = _record(serial, plan.n_in, plan.n_out, n, drive)
-    b = _record(threaded, plan.n_in, plan.n_out, n, drive)
-    assert np.abs(a).max() > 0.01
-    assert np.array_equal(a, b)
-    assert not any(t.name == "bpc-loopback-plant" for t in threading.enumerate())
-
-
-_WARM_CHECK = """
-import numpy as np
-from bpc_rt.audio import loopback as lb
-from bpc_rt.audio.plant import PlantModel
-fns = (lb._serve, lb._post, lb._finish, lb._ctrl_get, lb._ctrl_set)
-h = np.random.default_rng(0).standard_normal((3, 2, 40))
-plant = PlantModel(h=h, noise_rms=np.zeros(3), speed_of_sound=340.0)
-for dtype, thread in (("float32", True), ("float64", False)):
-    card = lb.LoopbackBackend(plant, fs=2000.0, block=16, dtype=dtype, plant_thread=thread)
-    card.prepare(lambda *a: None)
-    print(dtype, [len(f.signatures) for f in fns])
-    card.start(lambda i, o, f, t, s: o.fill(0.1))   # a run loads nothing more
-    card.advance(40)
-    card.stop()
-    print(dtype, [len(f.signatures) for f in fns])
-"""
-
-
-def test_prepare_loads_the_plant_workers_functions():
-    """``prepare`` loads the plant worker's jitted functions before the stream (in a fresh
-    process: each is a dispatcher loaded at its first call, which would otherwise be the
-    worker's first block, inside the stream), with the types a run then calls them with;
-    a card without a worker loads none."""
-    import subprocess
-    import sys
-    out = subprocess.run([sys.executable, "-c", _WARM_CHECK], capture_output=True, text=True,
-                         timeout=300, check=True).stdout.split("\n")
-    assert out[0] == "float32 [1, 1, 1, 1, 1]"
-    assert out[1] == "float32 [1, 1, 1, 1, 1]"          # the run used what prepare loaded
-    assert out[2] == "float64 [1, 1, 1, 1, 1]"          # no float64 worker: nothing more
-    assert out[3] == "float64 [1, 1, 1, 1, 1]"
-
-
-@pytest.mark.parametrize("block, split", [(16, False), (48, False), (48, True)])
-def test_plant_worker_late_loses_the_block_with_the_same_bits(monkeypatch, block, split):
-    """A worker that has not taken a block when the card's thread has run its own part
-    (descheduled, or asleep) loses it to the card's thread, which runs the block's whole
-    plant itself, its run-ahead part too: the card's inputs are still bit-for-bit the
-    serial card's. Here the worker plays the first blocks, then stops for good (its
-    stop flag, set in block 6's callback: it ends after the block it is on), as a worker
-    descheduled from then on, and the card's thread plays the rest. (A worker put to
-    sleep between blocks instead, ``IDLE_S`` 0, won the race for every block in 2 of 8
-    runs at blocks of 48 with the split: its run-ahead outlasted the card's return to
-    Python, so a request never found it asleep.)"""
-    from bpc_rt.audio import loopback
-    monkeypatch.setattr(loopback._PlantWorker, "SPINS", 1)
-    monkeypatch.setattr(loopback._PlantWorker, "nudge", lambda self: None)   # gone
-    cfg, geo, plan = _setup(1)
-    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
-    rng = np.random.default_rng(8)
-    n = 64 * 30
-    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
-    serial = LoopbackBackend(plant, fs=plan.fs, block=block)
-    threaded = LoopbackBackend(plant, fs=plan.fs, block=block, plant_thread=True,
-                               plant_split=split)
-
-    def stop_worker(k):
-        if k == 6:
-            loopback._ctrl_set(threaded._worker.ctrl, loopback.R_STOP, 1)
-
-    a = _record(serial, plan.n_in, plan.n_out, n, drive)
-    b = _record(threaded, plan.n_in, plan.n_out, n, drive, stop_worker)
-    assert np.abs(a).max() > 0.01
-    assert np.array_equal(a, b)
-    assert 0 < threaded.plant_takeovers <= n // block
-    assert threaded.plant_takeovers >= n // block - 7     # the worker played 0-6 at most
-    assert threaded.describe()["plant_takeovers"] == threaded.plant_takeovers
-
-
-def test_split_pays_where_other_levels_work_inside_the_block():
-    """The smallest level moves to the head's thread only where the other levels have
-    boundaries inside a block worth at least the head: never at blocks that divide the
-    second level's (only the smallest has boundaries inside them), nor with no levels; at
-    36 or 48 for a long plant, yes."""
-    from bpc_rt.audio.mimo_fir import MimoFir
-    h = np.random.default_rng(0).standard_normal((12, 10, 256))
-    pays = {b: MimoFir(h, b).split_pays(b) for b in (16, 32, 36, 48)}
-    assert pays == {16: False, 32: False, 36: True, 48: True}
-    # 64 (one boundary of the level of 32 inside a block) is the model's to weigh: the
-    # head's four blocks of 16 against it, about even on this small plant
-    assert not MimoFir(h[:, :, :16], 48).split_pays(48)      # no levels: nothing to move
-    assert MimoFir(h, 48).levels[0][0] == 16
-
-
-@pytest.mark.parametrize("idle_s, most, least", [(None, 2, 0), (0.0005, None, 15)])
-def test_unpaced_worker_stays_awake_through_a_slow_callback(monkeypatch, idle_s, most,
-                                                            least):
-    """An unpaced card's worker spins (``IDLE_S``, 20 ms) through callbacks of 3 ms (longer
-    than the 1.5 ms it spun before, after which every block found it asleep and woke it):
-    it goes to sleep at most once or twice in 20 blocks, even where the card's thread takes
-    blocks over (this plant's head is short); with a bound shorter than the callback,
-    nearly every block finds it asleep (so the count can fail)."""
-    import time as _time
-    from bpc_rt.audio import loopback
-    if idle_s is not None:
-        monkeypatch.setattr(loopback._PlantWorker, "IDLE_S", idle_s)
-    cfg, geo, plan = _setup(1)
-    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
-    card = LoopbackBackend(plant, fs=plan.fs, block=16, plant_thread=True)
-
-    def cb(indata, outdata, frames, t, status):
-        _time.sleep(0.003)
-        outdata.fill(0.0)
-
-    card.prepare(cb)
-    card.start(cb)
-    card.advance(20)
-    sleeps = card._worker.sleeps
-    card.stop()
-    assert sleeps >= least and (most is None or sleeps <= most)
-
-
-def test_plant_thread_config_and_faults():
-    """auto follows the CPUs the process may use and is off for a light callback and a
-    paced card; a card with faults stays serial."""
-    import os
-
-    from bpc_rt.audio.factory import make_backend
-    cfg, geo, plan = _setup(1, "loopback: {plant_thread: 'on', snr_db: null}")
-    card = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
-    assert card.plant_thread and card.describe()["plant_thread"] is True
-    cfg, geo, plan = _setup(1, "loopback: {plant_thread: 'off', snr_db: null}")
-    assert not make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
-    cfg, geo, plan = _setup(1)
-    assert cfg.loopback.plant_thread == "auto"
-    auto = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
-    assert auto == (len(os.sched_getaffinity(0)) >= 2)
-    light = make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs), light_callback=True)
-    assert not light.plant_thread                  # identification's callback: serial
-    cfg, geo, plan = _setup(1, "loopback: {paced: true, snr_db: null}")
-    assert not make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
-    cfg, geo, plan = _setup(1, "loopback: {plant_thread: 'on', snr_db: null}")
-    assert make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs),
-                        light_callback=True).plant_thread       # 'on' is on
-    cfg, geo, plan = _setup(1, """
-loopback:
-  plant_thread: 'on'
-  faults: {events: [{kind: dead_mic, at_s: 0.1, channel: 1}]}
-""")
-    assert not make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs)).plant_thread
+    got = _record(LoopbackBackend(plant, fs=plan.fs, block=block, latency_blocks=lat,
+                                  dtype=dtype), plan.n_in, plan.n_out, n, drive)
+    d = lat * block
+    late = np.zeros_like(drive, dtype=np.float64)
+    late[d:] = drive[:n - d]
+    want = np.array([sum(lfilter(plant.h[i, o], 1.0, late[:, o]) for o in range(plan.n_out))
+                     for i in range(plan.n_in)]).T
+    assert np.abs(want).max() > 0.01
+    assert np.abs(got - want).max() < tol * np.abs(want).max()
 
 
 def test_float32_plant_within_the_cards_own_rounding():
@@ -336,36 +172,6 @@ def test_float32_plant_within_the_cards_own_rounding():
                 plan.n_in, plan.n_out, n, drive).astype(np.float64)
     err = np.abs(a - b).max() / np.abs(b).max()
     assert 0 < err < 1e-6, err
-
-
-def test_jitted_card_block_equals_the_python_path():
-    """The one-call card block (no faults) against the Python path (used with faults)."""
-    cfg, geo, plan = _setup(2, "loopback: {latency_blocks: 2, snr_db: 30}")
-    plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
-    assert np.max(plant.noise_rms) > 0
-
-    class NoFaults:                       # the hooks of a fault plan that does nothing
-        any = True
-
-        def stall_s(self, k):
-            return 0.0
-
-        def before_plant(self, k, x):
-            pass
-
-        def after_plant(self, k, indata):
-            pass
-
-    rng = np.random.default_rng(4)
-    n = plan.block * 40
-    drive = (0.3 * rng.standard_normal((n, plan.n_out))).astype(np.float32)
-    fast = LoopbackBackend(plant, fs=plan.fs, block=plan.block, latency_blocks=2)
-    slow = LoopbackBackend(plant, fs=plan.fs, block=plan.block, latency_blocks=2,
-                           faults=NoFaults())
-    assert fast.faults is None and slow.faults is not None
-    a = _record(fast, plan.n_in, plan.n_out, n, drive)
-    b = _record(slow, plan.n_in, plan.n_out, n, drive)
-    assert np.array_equal(a, b)
 
 
 def test_paced_card_whose_callback_raises_stops_and_says_so():

@@ -70,9 +70,7 @@ FULL = "full"   # one group over every mic and source (see make_cfg)
 SCENARIOS = {
     "full": {"geometry": {"groups": FULL}},
     "grouped": {},
-    "full-serial": {"geometry": {"groups": FULL}, "loopback": {"plant_thread": "off"}},
-    "full-f64-serial": {"geometry": {"groups": FULL},
-                        "loopback": {"plant_dtype": "float64", "plant_thread": "off"}},
+    "full-f64": {"geometry": {"groups": FULL}, "loopback": {"plant_dtype": "float64"}},
 }
 
 
@@ -140,9 +138,7 @@ def run_one(name: str, seconds: float) -> dict:
             "kernel_s_per_s": k / stream,
             "kernel_median_s_per_s": k_med / (rep["block_period_ms"] * 1e-3),
             "callback_s_per_s": rep["callback_ms"]["median"] / rep["block_period_ms"],
-            "loop/kernel": rep["wall_s"] / k,
-            # blocks whose plant the card's thread ran itself, its worker late (descheduled)
-            "plant_takeovers": rep["backend"].get("plant_takeovers", 0)}
+            "loop/kernel": rep["wall_s"] / k}
 
 
 def run_aspsim(examples: Path, seconds: float) -> float:
@@ -235,9 +231,6 @@ def main(argv=None) -> int:
               f"{med['kernel_s_per_s']:10.4f} "
               f"{med['kernel_median_s_per_s']:9.4f} "
               f"{med['callback_s_per_s']:12.4f} {med['loop/kernel']:11.2f}", flush=True)
-    print("blocks whose plant worker was late and lost them to the card's thread, per run: "
-          + ", ".join(f"{name} {[r['plant_takeovers'] for r in runs[name]]}"
-                      for name in SCENARIOS if "serial" not in name))
     loop = res["full"]["median"]["loop_s_per_s"]
     if asps:
         asp = float(np.median(asps))

@@ -9,7 +9,7 @@
 
 What it does, all for real: starts ``jackd -d dummy`` (a unique server name,
 period = the block, 34 capture / 31 playback ports), starts
-``tools/jack_plant.py`` playing the config's simulated plant between the
+``bpc-rt jack-plant`` playing the config's simulated plant between the
 controller's ports, identifies the secondary paths through that stream
 (``bpc-rt identify``), then runs ``bpc-rt control`` for ``--seconds`` and
 prints, from the control report: the xruns the controller's stream saw, the
@@ -27,7 +27,7 @@ responses get ``acoustics.ir_taps`` for the flight plus the converters (the
 longest source-to-mic distance of the built geometry).
 
 The loop through PortAudio and JACK with an explicit block size is 2 blocks
-(tools/jack_plant.py), plus the converters and the flight: at 48 kHz and
+(bpc-rt jack-plant), plus the converters and the flight: at 48 kHz and
 blocks of 256, 570-655 samples (measured). A model of ``I`` taps shorter than
 that cannot hold the paths (``bpc-rt control`` refuses it). For such an ``I``
 the tool identifies with the shortest power of two that holds the loop, cuts
@@ -100,9 +100,9 @@ from bpc_rt.geometry import build_geometry  # noqa: E402
 from bpc_rt.hoststeal import steal_text  # noqa: E402
 from bpc_rt.modes.engine import xrun_causes_text  # noqa: E402
 from bpc_rt.modes.plan import make_plan  # noqa: E402
-from jack_plant import stats_from_log  # noqa: E402  (tools/, beside this file)
+from bpc_rt.audio.jack_plant import stats_from_log  # noqa: E402
 
-PLANT = ROOT / "tools" / "jack_plant.py"
+PLANT = [sys.executable, "-m", "bpc_rt", "jack-plant"]   # the plant as a JACK client
 BASE = ROOT / "configs" / "jack-loopback.yaml"
 
 
@@ -215,7 +215,7 @@ def main(argv=None) -> int:
                     n_capture=plan.n_in, n_playback=plan.n_out) as srv:
         env = dict(srv.env(), PYTHONUNBUFFERED="1")
         plant_log = open(out / "plant.log", "w")
-        plant = subprocess.Popen([sys.executable, str(PLANT), "--server", srv.name,
+        plant = subprocess.Popen([*PLANT, "--server", srv.name,
                                   "--config", str(cfg_id), "--ready-file", str(ready)],
                                  env=env, stdout=plant_log, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL)

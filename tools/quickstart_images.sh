@@ -44,7 +44,7 @@ if command -v jackd >/dev/null && "$BIN/python" -c "import jack" 2>/dev/null; th
   PLANT=""
   trap '[ -n "$PLANT" ] && kill "$PLANT" 2>/dev/null; kill "$JACKD" 2>/dev/null; true' EXIT
   sleep 2
-  JACK_DEFAULT_SERVER=$NAME "$BIN/python" tools/jack_plant.py --server "$NAME" \
+  JACK_DEFAULT_SERVER=$NAME "$BIN/bpc-rt" jack-plant --server "$NAME" \
       --config configs/jack-loopback.yaml --ready-file "$OUT/plant.ready" \
       >"$OUT/jack_plant.log" 2>&1 &
   PLANT=$!

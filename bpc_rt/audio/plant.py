@@ -8,7 +8,7 @@ source's command looped back electrically to the reference input. Every path
 also carries the card's converter delay (``loopback.converter_delay``
 samples), computed inside the IFFT so that the precursor of each fractional
 delay survives the truncation (see ``impulse_responses``). The same
-plant runs in-process (the loopback backend) and in ``tools/jack_plant.py``.
+plant runs in-process (the loopback backend) and in ``bpc-rt jack-plant``.
 """
 
 from __future__ import annotations

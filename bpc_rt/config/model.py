@@ -314,10 +314,6 @@ class LoopbackConfig:
     plant_dtype: Literal["float32", "float64"] = spec(
         "float32", doc="the simulated plant's arithmetic: float32, as the card's samples "
                        "(rounding below 1e-6 of the signal, 1.3x faster), or float64")
-    plant_thread: Literal["auto", "on", "off"] = spec(
-        "auto", doc="run the plant's run-ahead part in a thread beside the callback (the "
-                    "card's inputs are the same bits); auto: when the process has 2 CPUs "
-                    "and the card is unpaced, in control and reproduce (not identify)")
     faults: FaultsConfig = spec(FaultsConfig())
     room: RoomConfig | None = spec(None, doc="a shoebox room; null: free field")
 

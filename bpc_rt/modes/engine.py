@@ -181,7 +181,6 @@ class Engine:
         self.cpu_timing = np.zeros(n_t)      # the audio thread's CPU seconds in it, likewise
         self._tmask = n_t - 1
         self.tmax = np.zeros(2)              # all-time longest callback, s: wall, CPU
-        self._times = (self.timing, self.cpu_timing, self.tmax)
         # the blocks whose callback was told of an xrun (the first XRUN_LOG of them)
         self.xrun_at = np.full(XRUN_LOG, -1, np.int64)
         self.xrun_causes = np.zeros(len(XRUN_CAUSES), np.int64)   # every xrun's, counted
@@ -230,8 +229,7 @@ class Engine:
 
     def _bind(self) -> None:
         """``_cargs``: the arguments of the fused block kernel after ``indata, outdata``,
-        one tuple for :meth:`callback` and :meth:`jit_block` (its scalars are fixed but
-        the output limit, whose setter binds again)."""
+        (its scalars are fixed but the output limit, whose setter binds again)."""
         p = self.plan
         self._cargs = (self.cmd, self.x, self.e, self._e0, self.y, self.rec, self.blockstat,
                        self.counters, self.gain, self.ref_in, p.mic_in, p.int_in, p.src_out,
@@ -370,20 +368,6 @@ class Engine:
                 dt = max(dt, self.timing[prev])
                 du = max(du, self.cpu_timing[prev])
             self.xrun_causes[xrun_cause(dt, du, self._budget)] += 1
-
-    def jit_block(self):
-        """The callback as one jitted call, for a card that runs its blocks in a jitted loop
-        of its own (the unpaced loopback card, ``audio.loopback.run_blocks``): ``(args,
-        times)``, ``args`` those of :func:`~bpc_rt.kernels.engine_io.control_block`
-        after ``indata, outdata``, and ``times`` the wall and CPU timing rings and their
-        all-time maxima, which the loop writes each block's times into (as
-        :meth:`callback` does); None where the callback is not that one call (a
-        parallel or fd-block controller, or a subclass's own callback). Taken afresh
-        before each run of blocks: the output limit is in it."""
-        if (self._kargs is None or self._cblock is not control_block
-                or type(self).callback is not Engine.callback):
-            return None
-        return self._cargs, self._times
 
     # --- main-thread controls -------------------------------------------------
     def blocks_done(self) -> int:

@@ -133,8 +133,7 @@ def _record(cfg, geo, plan, exc, svc, backend=None):
     and the host's stolen share. Raises Stopped when a signal stopped it."""
     from ..service.supervisor import Supervisor
     run = IdentifyRun(plan, exc)
-    be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs),
-                                 light_callback=True)
+    be = backend or make_backend(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
     with audio_thread_first(realtime=cfg.audio.backend == "device"):
         try:
             info = Supervisor(be, run, svc, log=lambda s: None, tick_s=0.25).run_loop()

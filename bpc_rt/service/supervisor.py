@@ -38,7 +38,6 @@ import time
 
 from ..errors import BpcError
 from ..hoststeal import StealMeter
-from ..progress import SlowNotice
 from .lifecycle import Signals
 from .notify import Notifier
 from .state import StateDir
@@ -135,11 +134,6 @@ class Supervisor:
         sig = svc.signals
         sig.emergency = eng.mute
         sig.mute_wait_s = 2.0 * self.B / self.fs + 0.01
-        prepare = getattr(be, "prepare", None)      # the loopback card's kernels
-        if prepare is not None:
-            with SlowNotice("compiling the loopback card's kernels (first run after an "
-                            "install or an edit)", after_s=2.0):
-                prepare(eng.callback)
         t0 = time.monotonic()
         steal = StealMeter()
         next_status = t0

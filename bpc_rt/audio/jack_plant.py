@@ -1,7 +1,6 @@
-#!/usr/bin/env python3
 """A simulated acoustic plant as a JACK client, between a controller's ports.
 
-    python tools/jack_plant.py --server NAME (--plant FILE.npz | --config FILE.yaml)
+    bpc-rt jack-plant --server NAME (--plant FILE.npz | --config FILE.yaml)
         [--client-name plant]
         [--connect-to REGEX] [--noise-rms X] [--latency-blocks N] [--seed S]
         [--ready-file PATH]
@@ -10,7 +9,7 @@
 server's rate), optionally ``noise_rms`` (scalar or (n_out,), used unless
 ``--noise-rms`` is given).  The client registers ``in_1..in_{n_in}``
 (loudspeaker signals) and ``out_1..out_{n_out}`` (microphone signals) and, each
-JACK period, computes ``out = BlockFir(h) * in + noise``, delayed by
+JACK period, computes ``out = h * in + noise`` (:class:`~bpc_rt.audio.fir.PartitionedFir`), delayed by
 ``--latency-blocks`` more periods, with preallocated arrays (sensor noise: a
 precomputed white table of ``2**15`` samples per channel, played in a loop).
 
@@ -69,47 +68,14 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
-from numba import njit
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bpc_rt.audio.block_fir import BlockFir
+from ..kernels.jack_post import post as _post
+from .fir import PartitionedFir
 
 NOISE_TABLE_LEN = 1 << 15
 _NUM_RE = re.compile(r"(\d+)$")
-
-
-@njit(cache=True, nogil=True)
-def _post(y, noise, ring, state):
-    """Add looping table noise to ``y`` and delay it through ``ring`` (in place).
-
-    ``state`` = [noise position, ring position]; ``ring`` (n_out, D), D >= 0.
-    """
-    n_out, nb = y.shape
-    tab = noise.shape[1]
-    pos = state[0]
-    for n in range(nb):
-        for o in range(n_out):
-            y[o, n] += noise[o, pos]
-        pos += 1
-        if pos == tab:
-            pos = 0
-    state[0] = pos
-    dl = ring.shape[1]
-    if dl > 0:
-        rp = state[1]
-        for n in range(nb):
-            for o in range(n_out):
-                v = ring[o, rp]
-                ring[o, rp] = y[o, n]
-                y[o, n] = v
-            rp += 1
-            if rp == dl:
-                rp = 0
-        state[1] = rp
 
 
 def load_plant(path):
@@ -128,12 +94,12 @@ def load_plant(path):
 
 def plant_from_config(path):
     """h, fs and noise_rms of the loopback plant that a bpc-rt config describes."""
-    from bpc_rt.audio.plant import build_plant
-    from bpc_rt.config import load_config
-    from bpc_rt.errors import BpcError
-    from bpc_rt.geometry import build_geometry
-    from bpc_rt.modes.plan import make_plan
-    from bpc_rt.signals import make_primary
+    from ..config import load_config
+    from ..errors import BpcError
+    from ..geometry import build_geometry
+    from ..modes.plan import make_plan
+    from ..signals import make_primary
+    from .plant import build_plant
     try:
         cfg = load_config(path)
         geo = build_geometry(cfg.geometry)
@@ -166,7 +132,8 @@ class Plant:
         self.block = self.client.blocksize
         self.n_out, self.n_in, _ = h.shape
         self.connect_to = re.compile(connect_to)
-        self.fir = BlockFir(h, max_block=self.block)
+        self.fir = PartitionedFir(h, self.block)
+        self.n_paths = int(np.count_nonzero(np.any(h != 0.0, axis=2)))
         self.xin = np.zeros((self.n_in, self.block))
         self.y = np.zeros((self.n_out, self.block))
         rng = np.random.default_rng(seed)
@@ -319,7 +286,7 @@ class Plant:
             "outputs": [p.name for p in self.outports]}
         self._update_ready()
         log(f"running as {self.name!r}: {self.n_in} inputs, {self.n_out} outputs, "
-            f"{self.fir.n_taps} taps, {self.fir.n_pairs} nonzero paths, "
+            f"{self.fir.n_taps} taps, {self.n_paths} nonzero paths, "
             f"period {self.block} at {self.client.samplerate} Hz")
         gc.freeze()
         warned_period = False
@@ -385,7 +352,8 @@ def write_ready(path, info):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="bpc-rt jack-plant",
+                                 description=__doc__.split("\n\n")[0])
     ap.add_argument("--server", required=True, help="JACK server name")
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--plant", help="npz with h (n_out, n_in, N) and fs")
@@ -423,7 +391,7 @@ def main(argv=None):
         raise SystemExit("jack_plant: noise_rms must be finite and >= 0")
     import jack
 
-    from bpc_rt.modes.engine import audio_thread_first
+    from ..modes.engine import audio_thread_first
 
     plant = Plant(jack, h, fs, args.server, args.client_name, args.connect_to,
                   noise_rms, args.latency_blocks, args.seed)
