@@ -368,10 +368,6 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
     fig["criterion_met"], fig["own_work_met"] = ok, own
     print(f"on the controller's own work (no xrun caused by work, CPU p99.9 < half the "
           f"period): {'met' if own else 'NOT met'}")
-    if not own:
-        print(f"how often this machine slows a fixed loop of the callback's median CPU time "
-              f"past the budget, with no bpc-rt code: python tools/host_jitter.py --fs "
-              f"{args.fs} --block {args.block} --cpu-ms {cpu['median']:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(fig, indent=1))
     return 0

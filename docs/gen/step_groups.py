@@ -7,7 +7,7 @@ group, while the curvature a source's filter sees grows only as the group's mics
 per-source rate goes as ``step / J_g``. This prints the attenuation reached at the
 error mics for each, side by side.
 
-    .venv/bin/python tools/step_groups.py [--config F] [--duration 20]
+    .venv/bin/python docs/gen/step_groups.py [--config F] [--duration 20]
 """
 
 from __future__ import annotations

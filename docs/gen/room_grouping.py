@@ -3,7 +3,7 @@ grouping (default: the embedded loopback's 2 x 16) against wall absorption, from
 anechoic to a live room, with the filter lengths the room needs. Writes the figures
 as JSON and the plot of docs/grouping.md.
 
-    .venv/bin/python tools/room_grouping.py [--config F] [--out docs/grouping.png]
+    .venv/bin/python docs/gen/room_grouping.py [--config F] --out FILE.png
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ def main(argv=None) -> int:
                    default=[1.0, 0.7, 0.5, 0.35, 0.2, 0.1])
     p.add_argument("--max-order", type=int, default=3)
     p.add_argument("--duration", type=float, default=20.0)
-    p.add_argument("--out", default="docs/grouping.png")
+    p.add_argument("--out", required=True,
+                   help="the picture (docs/grouping.png: regenerate the repository's)")
     a = p.parse_args(argv)
     base = load_config(a.config or _default_config())
     f0 = base.signal.frequency_hz

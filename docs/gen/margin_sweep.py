@@ -2,7 +2,7 @@
 that appear in no config or test (counts, radii, group sizes, tones) and print, for
 each, the margin at the tone, the predicted e-fold time and what control did.
 
-    .venv/bin/python tools/margin_sweep.py [--json out/margin_sweep.json]
+    .venv/bin/python docs/gen/margin_sweep.py [--json out/margin_sweep.json]
 """
 
 from __future__ import annotations

@@ -2,13 +2,13 @@
 # Regenerate the pictures of docs/quickstart.md (docs/img/*.png) by running its commands:
 # the loopback identify and control runs (tone, broadband, a tripped one), the same loop
 # on JACK's dummy driver, and the live status page in headless chromium.
-#   bash tools/quickstart_images.sh [STEP...]   (after `make run`; about 5-10 minutes)
+#   bash docs/gen/quickstart_images.sh [STEP...]   (after `make run`; about 5-10 minutes)
 # STEP: 1 (loopback), 2 (JACK dummy), 3 (live page); default all.
 # The JACK step needs jackd2 (tools/install-system-deps.sh) and JACK-Client (the jack or
 # test extra); the live-page step needs chromium (apt-get install -y chromium). A step
 # whose tool is missing is skipped with a message, and its old picture is kept.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 BIN=${BIN:-.venv/bin}
 OUT=${OUT:-out/quickstart}
 IMG=docs/img
