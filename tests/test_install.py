@@ -98,6 +98,7 @@ def test_service_identifies_once_per_setup_and_never_replays(tmp_path, capsys):
     assert json.loads((sd / "identify.json").read_text())["outcome"] == "written"
 
 
+@pytest.mark.realtime
 def test_identification_that_loses_blocks_writes_no_paths(tmp_path, monkeypatch):
     """A main thread that falls behind the paced card (here: asleep 0.4 s a tick, beside
     a ring of 8 blocks of 16 ms) loses recorded blocks: the run fails in one line and no
@@ -125,6 +126,7 @@ def _small_ring(init):
     return small
 
 
+@pytest.mark.realtime
 def test_identify_compiles_before_the_stream_on_a_cold_cache(tmp_path):
     """With a cold numba cache, nothing compiles once the paced card streams: every block
     recorded, every gate passed (the card's kernels compiled in ``prepare``)."""
@@ -139,6 +141,7 @@ def test_identify_compiles_before_the_stream_on_a_cold_cache(tmp_path):
     assert "compiling the loopback card's kernels" in r.stderr
 
 
+@pytest.mark.realtime
 def test_watchdog_fed_through_the_solve_and_a_signal_stops_cleanly(tmp_path):
     """WatchdogSec=2 s: identification's pings never leave a gap of 2 s, the solve after
     the stream included (a 30 x 30 solve of several seconds); SIGTERM while it measures

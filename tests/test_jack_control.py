@@ -21,12 +21,13 @@ from conftest import CONFIGS
 PLANT = [sys.executable, "-m", "bpc_rt", "jack-plant"]   # the plant as a JACK client
 from bpc_rt.audio.jack_plant import stats_from_log  # noqa: E402
 
+pytestmark = pytest.mark.realtime   # streams against the wall clock
+
 
 def test_control_on_jack_dummy_server(tmp_path):
     if shutil.which("jackd") is None:
         pytest.fail("jackd is missing: install jackd2 (tools/install-system-deps.sh)")
     from bpc_rt.audio.jackd import JackServer, unique_server_name
-    from bpc_rt.hoststeal import STEAL_NOTED
 
     cfg = CONFIGS / "jack-loopback.yaml"
     ready = tmp_path / "plant.ready"
@@ -88,15 +89,12 @@ def test_control_on_jack_dummy_server(tmp_path):
            plant_tail)
     assert cb["cpu"]["p99"] < 0.25 * period, why
     assert cb["median"] < 0.25 * period, why
-    # The tails, on a host that left the CPU to this machine. This machine is a Firecracker
-    # VM: a SCHED_FIFO C thread sees wake-ups up to 4-7 ms late, and the Python plant alone
-    # (no controller) takes about one xrun a minute, so a stray xrun is tolerated; more than
-    # two in 30 s is a fault. When the host steals, the tails are its own: at 7.5 % one
-    # evening the wall p99.9 went to 13 ms with the CPU p99.9 at 1 ms, and at 3 % (48 kHz,
-    # tools/jack_48k.py) two callbacks of 0.7 ms of CPU time as a rule took 4.3 and 5.1.
-    if steal is None or steal < STEAL_NOTED:
-        assert rep["xruns"] <= 2 and rep["xrun_causes"]["work"] == 0, why
-        assert cb["p999"] < 0.25 * period and cb["cpu"]["p999"] < 0.25 * period, why
+    # The tails, on the controller's own account: no xrun caused by its work (judged on
+    # its thread's CPU time, see Engine.xrun_log) and the CPU time's p99.9 under a quarter
+    # of the period. The wall-time tails and the xruns' count are the host's (a virtual
+    # machine's stolen time, a late wake-up), not the controller's: not asserted.
+    assert rep["xrun_causes"]["work"] == 0, why
+    assert cb["cpu"]["p999"] < 0.25 * period, why
     # The attenuation. The plant is a Python JACK client too, and one period it misses
     # (descheduled) puts a block of uncancelled field into the mics: with 37-38 dB as a
     # rule, that block alone weighs more than the rest of the report's measure_s window

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.realtime   # streams against the wall clock
+
 ROOT = Path(__file__).resolve().parents[1]
 PLANT = [sys.executable, "-m", "bpc_rt", "jack-plant"]   # the plant as a JACK client
 FS, PERIOD, N_OUT, N_IN, N_TAPS = 2048, 32, 34, 31, 8

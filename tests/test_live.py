@@ -20,6 +20,8 @@ from conftest import ROOT
 
 from bpc_rt.live import make_server, parse_listen
 
+pytestmark = pytest.mark.realtime   # streams against the wall clock
+
 BPC = [sys.executable, "-m", "bpc_rt"]
 KEYS = ("mode", "attenuation_mics_db", "mean_attenuation_mics_db", "attenuation_interior_db",
         "output_peak", "output_peak_per_source", "step", "trips", "xruns", "callback_ms",
@@ -30,7 +32,7 @@ KEYS = ("mode", "attenuation_mics_db", "mean_attenuation_mics_db", "attenuation_
 def running(tmp_path_factory):
     """A real ``bpc-rt control --duration 0 --state-dir D`` on the paced loopback card: in
     real time, as on a lab PC, so that it leaves the CPUs to the status commands under
-    test (unpaced, its engine and plant worker would take both of this machine's)."""
+    test (unpaced, it would take a whole CPU of this machine's two)."""
     import yaml
     d = tmp_path_factory.mktemp("state")
     data = yaml.safe_load((ROOT / "configs" / "loopback.yaml").read_text())

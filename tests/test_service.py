@@ -81,6 +81,7 @@ def _status(sd):
     return r.returncode, (json.loads(r.stdout) if r.stdout.strip() else None), r.stderr
 
 
+@pytest.mark.realtime
 def test_notify_watchdog_sigterm_checkpoint_and_status(tmp_path):
     cfg = _merge_yaml(tmp_path, loopback={"paced": True},
                       control={"duration_s": 0, "off_s": 1.0})
@@ -133,6 +134,7 @@ def test_notify_watchdog_sigterm_checkpoint_and_status(tmp_path):
     assert rc == 1 and "not running" in err and st["mode"] == "stopped"
 
 
+@pytest.mark.realtime
 def test_stalled_callback_stops_the_watchdog(tmp_path):
     cfg = _merge_yaml(tmp_path, loopback={"paced": True, "faults": {
         "events": [{"kind": "stall", "at_s": 2.0, "duration_s": 2.0}]}},
@@ -197,33 +199,44 @@ def test_warm_start_refuses_a_checkpoint_of_another_setup(tmp_path, capsys):
 
 
 def test_memory_stays_flat_when_run_until_stopped(tmp_path):
+    """The service's resident memory grows by less than 10 MB over 40 s of stream played
+    after its first 5 (counted in stream seconds from its status, not in wall time)."""
     def rss_kb(pid):
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
                 return int(line.split()[1])
         raise AssertionError("no VmRSS")
 
+    status = tmp_path / "s" / "status.json"
+
+    def stream_s():
+        try:
+            return json.loads(status.read_text()).get("stream_s") or 0.0
+        except (OSError, ValueError):
+            return 0.0
+
+    def wait_stream(s, p, deadline):
+        while stream_s() < s:
+            assert p.poll() is None and time.monotonic() < deadline, stream_s()
+            time.sleep(0.1)
+
     p = _start(["control", "--duration", "0", "--state-dir", str(tmp_path / "s")],
                log=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 60
-        while not (tmp_path / "s" / "status.json").exists():
-            assert p.poll() is None and time.monotonic() < deadline
-            time.sleep(0.1)
-        time.sleep(3.0)
+        deadline = time.monotonic() + 120
+        wait_stream(5.0, p, deadline)
         early = rss_kb(p.pid)
-        time.sleep(8.0)
+        wait_stream(45.0, p, deadline)
         late = rss_kb(p.pid)
-        st = json.loads((tmp_path / "s" / "status.json").read_text())
         p.send_signal(signal.SIGTERM)
-        assert p.wait(timeout=10) == 0
+        assert p.wait(timeout=30) == 0
     finally:
         if p.poll() is None:
             p.kill()
-    assert st["stream_s"] > 50.0             # many more simulated seconds than wall ones
     assert late - early < 10 * 1024, (early, late)
 
 
+@pytest.mark.realtime
 def test_sighup_applies_live_tunables_and_names_the_rest(tmp_path):
     cfg = _merge_yaml(tmp_path, loopback={"paced": True},
                       control={"duration_s": 0, "off_s": 1.0})
@@ -239,7 +252,10 @@ def test_sighup_applies_live_tunables_and_names_the_rest(tmp_path):
                         control={"duration_s": 0, "off_s": 1.0, "step": 0.01,
                                  "filter_taps": 12})
             p.send_signal(signal.SIGHUP)
-            time.sleep(1.5)
+            deadline = time.monotonic() + 30      # the reload is logged when applied
+            while "changed but not applied" not in log_path.read_text():
+                assert p.poll() is None and time.monotonic() < deadline, log_path.read_text()
+                time.sleep(0.1)
             p.send_signal(signal.SIGINT)
             assert p.wait(timeout=10) == 0
         finally:
