@@ -9,8 +9,8 @@ the share of CPU time stolen while they ran beside their figures; every
 supervised stream (``Supervisor.run_loop``) measures it, and the reports of
 ``bpc-rt control`` and ``bpc-rt identify`` carry it (``host_steal_share``)
 beside their xruns and callback times: a slow run on a stealing host is the
-host's, not the code's. A thread's CPU time leaves the stolen time out (see
-``kernels/_clock.py``), its wall time does not. ``None`` where the system has
+host's, not the code's. A thread's CPU time leaves the stolen time out, its
+wall time does not. ``None`` where the system has
 no ``/proc/stat`` (not Linux).
 """
 
@@ -20,10 +20,8 @@ from pathlib import Path
 
 __all__ = ["STEAL_NOTED", "StealMeter", "steal_note", "steal_text"]
 
-# A run's stolen share from which its wall times are the host's as much as the code's: on
-# this project's 2-vCPU KVM guest, `bpc-rt control` on JACK (2048 Hz, blocks of 32) kept its
-# callback's wall p99.9 at 1.0-3.7 ms in six runs that lost up to 1.7 % to the host, and had
-# it at 12.7-13.7 ms (CPU p99.9 0.8-1.1 ms) in three that lost 7.5 %
+# the stolen share from which a run's wall times are the host's as much as the code's
+# (the figures behind it: docs/perf.md)
 STEAL_NOTED = 0.01
 
 _STAT = Path("/proc/stat")

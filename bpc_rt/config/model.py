@@ -313,7 +313,7 @@ class LoopbackConfig:
     seed: int = spec(1, range=(0, None))
     plant_dtype: Literal["float32", "float64"] = spec(
         "float32", doc="the simulated plant's arithmetic: float32, as the card's samples "
-                       "(rounding below 1e-6 of the signal, 1.3x faster), or float64")
+                       "(rounding below 1e-6 of the signal), or float64")
     faults: FaultsConfig = spec(FaultsConfig())
     room: RoomConfig | None = spec(None, doc="a shoebox room; null: free field")
 
