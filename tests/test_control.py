@@ -122,7 +122,7 @@ def test_bad_duration(capsys):
 
 def test_rolling_window_keeps_the_last_samples_in_order():
     """The measuring windows are rings: after any pushes, the last N samples, oldest first."""
-    from bpc_rt.modes.control import _Window
+    from bpc_rt.modes.control_run import _Window
 
     rng = np.random.default_rng(1)
     for size in (1, 7, 16):

@@ -86,7 +86,7 @@ def test_ring_layout_is_kept_in_the_user_cache(tmp_path, monkeypatch):
 
 def test_dirichlet_warning_frequencies_kept_in_the_user_cache(tmp_path, monkeypatch):
     from bpc_rt.acoustics import sphere_eigenfrequencies
-    from bpc_rt.modes.control import _eigenfrequencies
+    from bpc_rt.modes.control_run import _eigenfrequencies
     monkeypatch.setenv("BPC_RT_CACHE_DIR", str(tmp_path))
     calls = []
 

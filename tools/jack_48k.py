@@ -284,7 +284,7 @@ def _unnormalised_step(data, paths, n_taps):
 
     from bpc_rt.config import validate_data
     from bpc_rt.geometry import build_geometry
-    from bpc_rt.modes.control import nominal_power
+    from bpc_rt.modes.control_run import nominal_power
     from bpc_rt.modes.plan import make_plan
     from bpc_rt.signals import make_primary
     c = validate_data(data)

@@ -53,7 +53,7 @@ def main(argv=None) -> int:
           f"{run(cfg, scaled, None, a.duration)}")
     from bpc_rt.audio.plant import model_paths
     from bpc_rt.geometry import build_geometry
-    from bpc_rt.modes.control import nominal_power
+    from bpc_rt.modes.control_run import nominal_power
     from bpc_rt.modes.plan import make_plan
     geo = build_geometry(cfg.geometry)
     plan = make_plan(cfg, geo)
