@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from bpc_rt.audio.fir import PartitionedFir
+from bpc_rt.audio.fir import PartitionedFir, tail_length
 
 
 def _reference(h, x):
@@ -23,21 +23,34 @@ def _stream(fir, x):
     return y
 
 
-@pytest.mark.parametrize("n_out, n_in, taps, block", [
-    (3, 2, 50, 7), (2, 3, 10, 1), (2, 2, 5, 16), (4, 5, 256, 32), (1, 1, 300, 36),
-    (2, 1, 64, 64)])
+@pytest.mark.parametrize("n_out, n_in, taps, block, head", [
+    (3, 2, 50, 7, None), (2, 3, 10, 1, None), (2, 2, 5, 16, None), (4, 5, 256, 32, 0),
+    (4, 5, 256, 32, 64), (1, 1, 300, 36, 72), (2, 1, 64, 64, None), (3, 2, 1000, 12, 48),
+    (2, 3, 700, 16, None)])
 @pytest.mark.parametrize("dtype, tol", [(np.float64, 1e-12), (np.float32, 2e-6)])
-def test_streamed_blocks_equal_lfilter(n_out, n_in, taps, block, dtype, tol):
+def test_streamed_blocks_equal_lfilter(n_out, n_in, taps, block, head, dtype, tol):
+    """Whatever the block, the taps and the split between head and tail (forced, none,
+    or chosen)."""
     rng = np.random.default_rng(taps + block)
     h = rng.standard_normal((n_out, n_in, taps))
     h[0, 0, : taps // 2] = 0.0                     # a delay: a partition of zeros
     x = rng.standard_normal((n_in, 12 * block + 3 * taps // block * block))
-    fir = PartitionedFir(h, block, dtype=dtype)
+    fir = PartitionedFir(h, block, dtype=dtype, head=head)
+    if head is not None:
+        assert fir.head_taps == (head or taps)
     want = _reference(h, x)
     got = _stream(fir, x)
     assert np.abs(got - want).max() < tol * np.abs(want).max()
     fir.reset()                                     # reset: as new
     assert np.abs(_stream(fir, x) - want).max() < tol * np.abs(want).max()
+
+
+def test_long_paths_get_a_tail_and_short_ones_none():
+    """The split counts the arithmetic: a tail where the paths are many blocks long."""
+    assert tail_length(31, 33, 256, 256) == 0                 # one partition: nothing to gain
+    t = tail_length(31, 33, 4096, 256)
+    assert t % 256 == 0 and 512 <= t < 4096
+    assert PartitionedFir(np.ones((2, 2, 4096)), 256).head_taps == t
 
 
 def test_bad_filters_and_blocks_refused():
@@ -49,6 +62,8 @@ def test_bad_filters_and_blocks_refused():
         PartitionedFir(np.full((1, 1, 2), np.nan), 4)
     with pytest.raises(ValueError, match="dtype"):
         PartitionedFir(np.ones((2, 3, 4)), 8, dtype=np.float16)
+    with pytest.raises(ValueError, match="multiple of the block"):
+        PartitionedFir(np.ones((2, 3, 400)), 8, head=20)
     fir = PartitionedFir(np.ones((2, 3, 4)), 8)
     with pytest.raises(ValueError, match=r"\(3, 8\)"):
         fir.process(np.zeros((3, 7)), np.zeros((2, 7)))
@@ -66,11 +81,10 @@ from numba import njit
 from numba.core.runtime import rtsys
 from bpc_rt.audio.fir import PartitionedFir
 from bpc_rt.kernels.fir import fir_block
-fir = PartitionedFir(np.random.default_rng(0).standard_normal((5, 4, 200)), 32)
+fir = PartitionedFir(np.random.default_rng(0).standard_normal((5, 4, 600)), 32, head=128)
 x = np.ones((4, 32), np.float32)
 out = np.zeros((5, 32), np.float32)
-args = (fir._win, fir._xr, fir._xi, fir._hr, fir._hi, fir._head, fir._yr, fir._yi,
-        fir._spec, fir._frame, fir._work, *fir._tables)
+args = (fir._head.arrays, fir._tail.arrays, fir._ahead, fir._step)
 
 @njit
 def blocks(n, x, out, args):
