@@ -10,8 +10,8 @@ import numpy as np
 from bpc_rt.config import loads_config
 from bpc_rt.geometry import build_geometry
 from bpc_rt.kernels.engine_io import C_CLIPPED, C_NAN, C_TRIP
-from bpc_rt.modes.engine import Engine
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.engine import Engine
+from bpc_rt.plan import make_plan
 from bpc_rt.signals import make_primary
 
 
@@ -243,7 +243,7 @@ def test_fused_block_equals_controller_process():
 
 
 def test_ring_reader_returns_the_blocks_in_order_across_the_wrap():
-    from bpc_rt.modes.engine import RingReader
+    from bpc_rt.engine import RingReader
     rng = np.random.default_rng(3)
     S, C, B = 8, 5, 4
     rec = np.zeros((S, C, B), np.float32)

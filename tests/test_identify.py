@@ -16,7 +16,7 @@ from bpc_rt.geometry import build_geometry
 from bpc_rt.identification import misalignment_db
 from bpc_rt.modes.control import run_control
 from bpc_rt.modes.identify import run_identify
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 
 
 def _cfg(name="loopback.yaml", **sections):

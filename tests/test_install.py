@@ -273,7 +273,7 @@ def test_light_commands_import_no_kernel_and_need_no_cache(tmp_path, args):
 
 
 def test_kernels_with_an_unwritable_cache_compile_and_say_so_once(tmp_path):
-    script = ("import numpy as np\nfrom bpc_rt.modes.engine import RingReader\n"
+    script = ("import numpy as np\nfrom bpc_rt.engine import RingReader\n"
               "r = RingReader(np.zeros((8, 2, 4), np.float32), lambda: 3)\n"
               "print('read', r.read()[1].shape)\n"
               "from bpc_rt.kernels import engine_io\n")
@@ -322,7 +322,7 @@ def test_groups_check_uses_the_embedded_default_like_every_command(tmp_path, cap
     from bpc_rt.audio.plant import model_paths
     from bpc_rt.config import load_config
     from bpc_rt.geometry import build_geometry
-    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.plan import make_plan
     from bpc_rt.store import save_paths
     cfg = load_config(CONFIGS / "loopback.yaml")
     geo = build_geometry(cfg.geometry)

@@ -7,7 +7,7 @@ from bpc_rt.audio.loopback import LoopbackBackend
 from bpc_rt.audio.plant import build_plant, model_paths
 from bpc_rt.config import loads_config, validate_data
 from bpc_rt.geometry import build_geometry
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 from bpc_rt.signals import band_noise, make_primary, render
 
 CFG = """

@@ -16,7 +16,7 @@ from bpc_rt.errors import GroupingError, SafetyTrip
 from bpc_rt.geometry import build_geometry
 from bpc_rt.modes.control import run_control
 from bpc_rt.modes.groups import suggest_groups
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 from bpc_rt.store import save_paths
 
 

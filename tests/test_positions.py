@@ -7,7 +7,7 @@ from bpc_rt.cli import main
 from bpc_rt.config import loads_config
 from bpc_rt.errors import ConfigError
 from bpc_rt.geometry import build_geometry, fibonacci_sphere, homothetic
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 
 A = 0.27  # a radius in no config
 

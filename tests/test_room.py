@@ -12,7 +12,7 @@ from bpc_rt.config import validate_data
 from bpc_rt.config.model import RoomConfig
 from bpc_rt.errors import ConfigError
 from bpc_rt.geometry import build_geometry
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 
 
 def _cfg(room):

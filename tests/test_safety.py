@@ -14,7 +14,7 @@ from bpc_rt.errors import ConfigError, SafetyTrip
 from bpc_rt.geometry import build_geometry
 from bpc_rt.kernels.engine_io import TRIP_BAD_INPUT, TRIP_OUT
 from bpc_rt.modes.control import run_control
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 from bpc_rt.store import save_paths
 
 

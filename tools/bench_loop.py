@@ -95,7 +95,7 @@ def kernel_only(cfg, n_blocks: int) -> float:
     """Seconds for ``n_blocks`` of the configured controller alone."""
     from bpc_rt.geometry import build_geometry
     from bpc_rt.modes.control import build_controller, load_model
-    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.plan import make_plan
     from bpc_rt.signals import make_primary
     geo = build_geometry(cfg.geometry)
     plan = make_plan(cfg, geo)
@@ -154,7 +154,7 @@ def run_aspsim(examples: Path, seconds: float) -> float:
 
     from bpc_rt.audio.plant import build_plant, model_paths
     from bpc_rt.geometry import build_geometry
-    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.plan import make_plan
     cfg = make_cfg("full", 8.0)                  # the set-up (its duration unused here)
     geo = build_geometry(cfg.geometry)
     plan = make_plan(cfg, geo)

@@ -35,7 +35,7 @@ def plant_of(config: str, updates: dict):
     from bpc_rt.audio.plant import build_plant
     from bpc_rt.config import validate_data
     from bpc_rt.geometry import build_geometry
-    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.plan import make_plan
     data = yaml.safe_load((ROOT / "configs" / config).read_text())
     for section, upd in updates.items():
         data.setdefault(section, {}).update(upd)

@@ -46,9 +46,9 @@ stamp = lambda k: t.__setitem__(k, time.perf_counter())
 import bpc_rt.cli  # noqa
 from bpc_rt.config import load_config
 from bpc_rt.geometry import build_geometry
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 from bpc_rt.modes.control import build_controller, load_model
-from bpc_rt.modes.engine import Engine
+from bpc_rt.engine import Engine
 from bpc_rt.audio.factory import make_backend
 from bpc_rt.signals import make_primary
 stamp("import")

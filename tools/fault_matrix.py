@@ -345,7 +345,7 @@ def sigkill_on_jack(work) -> dict:
     from bpc_rt.audio.plant import model_paths
     from bpc_rt.config import load_config
     from bpc_rt.geometry import build_geometry
-    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.plan import make_plan
     from bpc_rt.store import save_paths
     cfg_path = ROOT / "configs" / "jack-loopback.yaml"
     cfg = load_config(cfg_path)

@@ -82,7 +82,7 @@ def _paths_writer(mutate=None, *, meta_mutate=None, raw=None):
         from bpc_rt.audio.plant import model_paths
         from bpc_rt.config import loads_config
         from bpc_rt.geometry import build_geometry
-        from bpc_rt.modes.plan import make_plan
+        from bpc_rt.plan import make_plan
         cfg = loads_config(SMALL)
         geo = build_geometry(cfg.geometry)
         plan = make_plan(cfg, geo)

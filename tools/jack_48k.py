@@ -98,8 +98,8 @@ from bpc_rt.config.load import validate_data  # noqa: E402
 from bpc_rt.errors import ConfigError  # noqa: E402
 from bpc_rt.geometry import build_geometry  # noqa: E402
 from bpc_rt.hoststeal import steal_text  # noqa: E402
-from bpc_rt.modes.engine import xrun_causes_text  # noqa: E402
-from bpc_rt.modes.plan import make_plan  # noqa: E402
+from bpc_rt.engine import xrun_causes_text  # noqa: E402
+from bpc_rt.plan import make_plan  # noqa: E402
 from bpc_rt.audio.jack_plant import stats_from_log  # noqa: E402
 
 PLANT = [sys.executable, "-m", "bpc_rt", "jack-plant"]   # the plant as a JACK client
@@ -285,7 +285,7 @@ def _unnormalised_step(data, paths, n_taps):
     from bpc_rt.config import validate_data
     from bpc_rt.geometry import build_geometry
     from bpc_rt.modes.control import nominal_power
-    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.plan import make_plan
     from bpc_rt.signals import make_primary
     c = validate_data(data)
     plan = make_plan(c, build_geometry(c.geometry))

@@ -18,7 +18,7 @@ from bpc_rt.config import validate_data
 from bpc_rt.errors import SafetyTrip
 from bpc_rt.geometry import build_geometry
 from bpc_rt.modes.control import run_control
-from bpc_rt.modes.plan import make_plan
+from bpc_rt.plan import make_plan
 from bpc_rt.store import to_jsonable
 
 

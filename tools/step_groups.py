@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     from bpc_rt.audio.plant import model_paths
     from bpc_rt.geometry import build_geometry
     from bpc_rt.modes.control import nominal_power
-    from bpc_rt.modes.plan import make_plan
+    from bpc_rt.plan import make_plan
     geo = build_geometry(cfg.geometry)
     plan = make_plan(cfg, geo)
     g = model_paths(cfg, geo, plan)

@@ -97,7 +97,7 @@ def plant_from_config(path):
     from ..config import load_config
     from ..errors import BpcError
     from ..geometry import build_geometry
-    from ..modes.plan import make_plan
+    from ..plan import make_plan
     from ..signals import make_primary
     from .plant import build_plant
     try:
@@ -391,7 +391,7 @@ def main(argv=None):
         raise SystemExit("jack_plant: noise_rms must be finite and >= 0")
     import jack
 
-    from ..modes.engine import audio_thread_first
+    from ..engine import audio_thread_first
 
     plant = Plant(jack, h, fs, args.server, args.client_name, args.connect_to,
                   noise_rms, args.latency_blocks, args.seed)

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..acoustics import impulse_responses
 from ..geometry import Geometry
-from ..modes.plan import Plan
+from ..plan import Plan
 from ..signals import PrimarySignal, render
 
 __all__ = ["PlantModel", "build_plant", "model_paths"]

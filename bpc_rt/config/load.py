@@ -188,7 +188,7 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
 
 
 def _standard_layout_checks(cfg: Config, errors: list[str]) -> None:
-    """An empty map takes the standard layout (see modes.plan): it must fit the card too."""
+    """An empty map takes the standard layout (see bpc_rt.plan): it must fit the card too."""
     g, a = cfg.geometry, cfg.audio
     M = 30 if g.mic_layout == "paper" else g.n_mics
     Q = len(g.interior_mics)

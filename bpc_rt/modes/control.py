@@ -30,8 +30,8 @@ from ..signals import make_primary
 from ..service.state import BAD_OUTCOMES, array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
 from ..store import atomic_write_json
-from .engine import C_XRUN, Engine, RingReader, audio_thread_first, xrun_causes_text
-from .plan import Plan, make_plan
+from ..engine import C_XRUN, Engine, RingReader, audio_thread_first, xrun_causes_text
+from ..plan import Plan, make_plan
 from .report import (History, Trend, build_report, outcome, reproduction_fields,
                      save_weights)
 from .safety import Safety, output_ratio_db

@@ -26,8 +26,8 @@ from ..progress import Progress
 from ..service.state import identify_digest, write_identify_record
 from ..signals import make_primary
 from ..store import atomic_write_json, save_figure, save_paths
-from .engine import RingReader, audio_thread_first
-from .plan import make_plan
+from ..engine import RingReader, audio_thread_first
+from ..plan import make_plan
 
 __all__ = ["IdentifyEngine", "IdentifyRun", "previous_identification", "run_identify"]
 
@@ -35,7 +35,7 @@ __all__ = ["IdentifyEngine", "IdentifyRun", "previous_identification", "run_iden
 class IdentifyEngine:
     """Plays the excitation table on the sources and records the error mics.
 
-    The callback's contract is the control engine's (see ``modes.engine``):
+    The callback's contract is the control engine's (see ``bpc_rt.engine``):
     preallocated arrays, one jitted call, every output sample written.
     """
 

@@ -17,7 +17,7 @@ import numpy as np
 from .. import __version__
 from ..kernels.engine_io import C_CLIPPED, C_NAN, C_OVER
 from ..metrics import db_ratio, rms, tone_amplitude, welch_attenuation
-from .engine import C_BADFRAMES, C_FIRST_XRUN, C_XRUN, XRUN_CAUSES
+from ..engine import C_BADFRAMES, C_FIRST_XRUN, C_XRUN, XRUN_CAUSES
 
 __all__ = ["History", "Trend", "build_report", "outcome", "reproduction_fields", "save_weights"]
 

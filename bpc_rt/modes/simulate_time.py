@@ -2,10 +2,10 @@
 
 Every run here is a real run of ``control``'s pieces: the Plan, the
 PrimarySignal, the controller of :func:`modes.control.build_controller`, the
-:class:`modes.engine.Engine` and its callback, and the loopback card of
+:class:`bpc_rt.engine.Engine` and its callback, and the loopback card of
 :func:`audio.factory.make_backend`, driven headless block by block
 (``backend.advance``) with the engine's ring read by a
-:class:`modes.engine.RingReader`.
+:class:`bpc_rt.engine.RingReader`.
 
 The interior observation mesh is not wired to the card (it has no
 microphones in a lab either): the card's outputs are recorded as the engine
@@ -44,8 +44,8 @@ from ..metrics import tone_amplitude, welch_attenuation
 from ..signals import make_primary
 from ..store import atomic_write_json
 from .control import build_controller, load_model
-from .engine import Engine, RingReader
-from .plan import make_plan
+from ..engine import Engine, RingReader
+from ..plan import make_plan
 
 __all__ = ["tone_point", "noise_run", "run_time_study", "write_time_outputs", "mesh_paths",
            "render_points", "tone_config", "noise_config", "first_eigenfrequency",

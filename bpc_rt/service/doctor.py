@@ -311,7 +311,7 @@ def _card(cfg):
     from ..audio.device import find_device, list_devices
     from ..errors import DeviceError
     from ..geometry import build_geometry
-    from ..modes.plan import make_plan
+    from ..plan import make_plan
     try:
         plan = make_plan(cfg, build_geometry(cfg.geometry))
         idx = find_device(cfg.audio.device, cfg.audio.host_api, plan.n_in, plan.n_out)

@@ -2,7 +2,7 @@
 
 A real card's callback runs in the audio server's or PortAudio's thread; what
 bpc-rt asks for itself is SCHED_FIFO for its main thread while a stream runs
-(``modes.engine.audio_thread_first``) and, on a device, its memory locked
+(``bpc_rt.engine.audio_thread_first``) and, on a device, its memory locked
 (``mlockall``), so that no page fault delays a callback. Both need rights the
 systemd unit grants (``LimitRTPRIO=``, ``LimitMEMLOCK=``) or, outside systemd,
 ``/etc/security/limits.d`` for the audio group. :func:`probe` says what this

@@ -29,13 +29,13 @@ import time
 
 import numpy as np
 
-from ..kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_HOLD, C_LOAD_DONE,
+from .kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_HOLD, C_LOAD_DONE,
                                  C_LOAD_REQ, C_TRIP, C_TRIP_ACK, C_TRIPS, C_XRUN, N_COUNTERS,
                                  N_DET, N_DETP, P_A_LONG, P_A_SHORT, P_CEILING, P_CLIP_BLOCKS,
                                  P_FAST, P_MIC, P_OFF_RATIO, P_SLOW, P_SLOW_BLOCKS,
                                  P_TRIP_STEP, control_block, control_block_fd, detect_block,
                                  io_in, io_out, load_staged, ring_read, shape_errors)
-from ..signals import PrimarySignal
+from .signals import PrimarySignal
 from .plan import Plan
 
 __all__ = ["C_BADFRAMES", "C_FIRST_XRUN", "C_XRUN", "Engine", "RingReader", "XRUN_CAUSES",

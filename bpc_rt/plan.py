@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import Geometry
+from .geometry import Geometry
 
 __all__ = ["Plan", "make_plan"]
 
@@ -85,7 +85,7 @@ def make_plan(cfg, geo: Geometry) -> Plan:
     Standard layout: inputs 1 = reference, 2..M+1 = error mics, then the
     interior mics; outputs 1..J = sources, J+1 = primary.
     """
-    from ..positions import check_counts
+    from .positions import check_counts
     check_counts(cfg, geo)
     a = cfg.audio
     J, Q = geo.n_sources, len(geo.interior)
