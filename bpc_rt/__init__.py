@@ -12,13 +12,15 @@ __version__ = "0.1.0"
 _LAZY = {
     "Config": "config", "load_config": "config", "loads_config": "config",
     "BlockError": "controller", "FxlmsController": "controller", "warm_up": "controller",
-    "working_set_bytes": "sizing",
+    "FdBlockController": "controller", "make_controller": "controller",
+    "working_set_bytes": "controller",
     "Geometry": "geometry", "build_geometry": "geometry",
 }
 
-__all__ = ["BlockError", "BpcError", "Config", "ConfigError", "DeviceError", "FxlmsController",
-           "Geometry", "PathModelError", "SafetyTrip", "__version__", "build_geometry",
-           "load_config", "loads_config", "warm_up", "working_set_bytes"]
+__all__ = ["BlockError", "BpcError", "Config", "ConfigError", "DeviceError", "FdBlockController",
+           "FxlmsController", "Geometry", "PathModelError", "SafetyTrip", "__version__",
+           "build_geometry", "load_config", "loads_config", "make_controller", "warm_up",
+           "working_set_bytes"]
 
 
 def __getattr__(name):

@@ -179,7 +179,7 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
             items.append(Item("the from-plant model's impulse responses",
                               _ir_bytes(M, J, max(ac.ir_taps, I)),
                               ("geometry.n_mics", "control.path_taps"), True))
-        from .sizing import working_set_bytes
+        from .controller.sizing import working_set_bytes
         ws = working_set_bytes(M, J, I, L, groups=_groups(cfg, M), dtype=c.dtype,
                                max_block=B)
         items.append(Item("the controller's working set", float(ws) + 8.0 * M * J * I,
@@ -194,7 +194,7 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
                           ("control.off_s", "control.measure_s", "geometry.n_mics")))
         per_sample = sum(len(m) * len(s) * (I + 2 * L) for m, s in _groups(cfg, M))
         if c.variant == "fd-block":
-            from .sizing import fd_macs_per_block
+            from .controller.sizing import fd_macs_per_block
             per_sample = fd_macs_per_block(_groups(cfg, M), J, I, L, B,
                                            normalized=c.normalized) / B
         realtime = fs * per_sample / OPTIMISTIC_MAC_RATE

@@ -178,7 +178,7 @@ def test_state_bytes_reported_and_float32_halves_it():
 
 
 def test_dtype_auto_picks_float32_only_when_float64_spills_l2(monkeypatch):
-    import bpc_rt.controller as mod
+    import bpc_rt.controller.time_domain as mod
 
     monkeypatch.setattr(mod, "_l2_bytes", lambda: 2 << 20)
     small = ctl(dtype="auto")

@@ -16,9 +16,8 @@ from hypothesis import strategies as st
 from reference import fxlms_block_reference
 from test_kernels import data, make, problems, rel, run
 
-from bpc_rt.controller import FxlmsController
+from bpc_rt.controller import FdBlockController, FxlmsController, fd_sizes, make_controller
 from bpc_rt.errors import ConfigError
-from bpc_rt.fd_controller import FdBlockController, fd_sizes
 
 SETTINGS = dict(deadline=None, max_examples=25,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -51,8 +50,8 @@ def test_fd_block_equals_the_time_domain_kernel(shape, normalized):
     e = rng.standard_normal((M, N))
     kw = dict(n_taps=L, step=0.02, leakage=0.01, groups=groups, n_refs=K,
               normalized=normalized, max_block=max(blocks))
-    td = FxlmsController(g, variant="block", **kw)
-    fd = FxlmsController(g, variant="fd-block", **kw)
+    td = make_controller(g, variant="block", **kw)
+    fd = make_controller(g, variant="fd-block", **kw)
     y_td, y_fd = run(td, x, e, blocks), run(fd, x, e, blocks)
     assert rel(y_fd, y_td) < 1e-9
     assert rel(fd.weights, td.weights) < 1e-9
@@ -67,7 +66,7 @@ def test_fft_sizes_are_the_shortest_without_wrap():
 
 def test_weights_round_trip_and_refusals():
     g = np.random.default_rng(0).standard_normal((3, 2, 5))
-    ctl = FxlmsController(g, n_taps=4, step=0.1, leakage=0.0, variant="fd-block", max_block=8)
+    ctl = make_controller(g, n_taps=4, step=0.1, leakage=0.0, variant="fd-block", max_block=8)
     w = np.arange(8.0).reshape(2, 1, 4)
     ctl.set_weights(w)
     np.testing.assert_array_equal(ctl.weights, w)
@@ -75,16 +74,18 @@ def test_weights_round_trip_and_refusals():
         ctl.set_weights(np.zeros((2, 1, 5)))
     # sources permuted by the groups, two references: the kernel's lanes map back
     g = np.random.default_rng(1).standard_normal((3, 5, 4))
-    ctl = FxlmsController(g, n_taps=6, step=0.1, leakage=0.0, variant="fd-block", n_refs=2,
+    ctl = make_controller(g, n_taps=6, step=0.1, leakage=0.0, variant="fd-block", n_refs=2,
                           groups=[([2], [3, 0]), ([0, 1], [4, 1, 2])], max_block=8)
     w = np.arange(60.0).reshape(5, 2, 6)
     ctl.set_weights(w)
     np.testing.assert_array_equal(ctl.weights, w)
     assert ctl.weight_state[:, 0, :10].tolist() != w.reshape(10, 6).T.tolist()
     with pytest.raises(ConfigError, match="fd-block variant runs on one thread"):
-        FxlmsController(g, n_taps=4, step=0.1, leakage=0.0, variant="fd-block", parallel=True)
+        make_controller(g, n_taps=4, step=0.1, leakage=0.0, variant="fd-block", parallel=True)
     with pytest.raises(ConfigError, match="variant: expected"):
-        FxlmsController(g, n_taps=4, step=0.1, leakage=0.0, variant="fd")
+        make_controller(g, n_taps=4, step=0.1, leakage=0.0, variant="fd")
+    with pytest.raises(ConfigError, match="make_controller"):
+        FxlmsController(g, n_taps=4, step=0.1, leakage=0.0, variant="fd-block")
 
 
 def test_config_refuses_fd_block_in_parallel(write_yaml):
@@ -99,13 +100,13 @@ _ALLOC_SCRIPT = textwrap.dedent("""
     import json, os
     assert os.environ["NUMBA_NRT_STATS"] == "1"
     import numpy as np
-    from bpc_rt.controller import FxlmsController
+    from bpc_rt.controller import make_controller
     from numba.core.runtime import rtsys
     rng = np.random.default_rng(0)
     out = []
     for dtype in ("float64", "float32"):
         for normalized in (False, True):
-            ctl = FxlmsController(rng.standard_normal((5, 4, 9)), n_taps=11, step=1e-3,
+            ctl = make_controller(rng.standard_normal((5, 4, 9)), n_taps=11, step=1e-3,
                                   leakage=1e-2, groups=[([0, 1], [0, 3]), ([3, 4], [1, 2])],
                                   dtype=dtype, variant="fd-block", normalized=normalized,
                                   max_block=16)

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from reference import fxlms_block_reference, fxlms_reference
 
-from bpc_rt.controller import FxlmsController
+from bpc_rt.controller import FxlmsController, make_controller
 
 SETTINGS = dict(deadline=None, max_examples=25,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -81,7 +81,7 @@ def run(ctl, x, e, blocks):
 
 def make(p, g, **kw):
     kw.setdefault("max_block", max(p["blocks"]))
-    return FxlmsController(g, n_taps=p["L"], step=p["step"], leakage=p["leak"],
+    return make_controller(g, n_taps=p["L"], step=p["step"], leakage=p["leak"],
                            groups=p["groups"], n_refs=p["K"], **kw)
 
 
@@ -189,7 +189,7 @@ def test_block_variant_is_a_different_algorithm():
     x, e = rng.standard_normal((1, 64)), rng.standard_normal((3, 64))
     kw = dict(n_taps=8, step=0.05, leakage=0.1, max_block=16)
     a = FxlmsController(g, **kw)
-    b = FxlmsController(g, variant="block", **kw)
+    b = make_controller(g, variant="block", **kw)
     ya, yb = run(a, x, e, [16] * 4), run(b, x, e, [16] * 4)
     assert not yb[:, :16].any()          # weights frozen at zero over the first block
     assert ya[:, 1:16].any()             # ... while the sample variant adapts at once
@@ -219,7 +219,7 @@ _ALLOC_SCRIPT = textwrap.dedent("""
     import json, os
     assert os.environ["NUMBA_NRT_STATS"] == "1"
     import numpy as np
-    from bpc_rt.controller import FxlmsController
+    from bpc_rt.controller import make_controller
     from numba.core.runtime import rtsys
     rng = np.random.default_rng(0)
     out = []
@@ -227,7 +227,7 @@ _ALLOC_SCRIPT = textwrap.dedent("""
         for parallel in (False, True):
             for variant in ("sample", "block"):
                 for normalized in (False, True):
-                    ctl = FxlmsController(rng.standard_normal((5, 4, 9)), n_taps=11, step=1e-3,
+                    ctl = make_controller(rng.standard_normal((5, 4, 9)), n_taps=11, step=1e-3,
                                           leakage=1e-2, groups=[([0, 1], [0, 3]), ([3, 4], [1, 2])],
                                           dtype=dtype, parallel=parallel, variant=variant,
                                           normalized=normalized, max_block=16, n_threads=2)
@@ -268,7 +268,7 @@ def test_larger_odd_problem_equals_reference(variant, parallel):
     g = rng.standard_normal((M, J, n_path)) * 0.3
     N = sum(blocks)
     x, e = rng.standard_normal((K, N)), rng.standard_normal((M, N))
-    c = FxlmsController(g, n_taps=L, step=0.003, leakage=0.3, groups=groups, n_refs=K,
+    c = make_controller(g, n_taps=L, step=0.003, leakage=0.3, groups=groups, n_refs=K,
                         variant=variant, parallel=parallel, n_threads=2, max_block=40)
     y = run(c, x, e, blocks)
     if variant == "sample":

@@ -53,7 +53,7 @@ from contextlib import nullcontext  # noqa: E402
 
 import bpc_rt.kernels  # noqa: E402,F401  (first: numba vector width, see kernels._simd)
 import numpy as np  # noqa: E402
-from bpc_rt.controller import FxlmsController  # noqa: E402
+from bpc_rt.controller import FxlmsController, make_controller  # noqa: E402
 from bpc_rt.kernels import simd_status  # noqa: E402
 
 try:
@@ -178,7 +178,7 @@ def bench(sc, n_blocks, n_paced, serial_median=None):
     pool = 16
     g, x, e = _data(sc, pool)
     dt = np.dtype(sc["dtype"])
-    ctl = FxlmsController(g, n_taps=sc["L"], step=1e-4, leakage=1e-3, groups=sc["groups"],
+    ctl = make_controller(g, n_taps=sc["L"], step=1e-4, leakage=1e-3, groups=sc["groups"],
                           n_refs=sc["K"], normalized=sc.get("normalized", False),
                           dtype=sc["dtype"], variant=sc["variant"], parallel=sc["parallel"],
                           max_block=B)

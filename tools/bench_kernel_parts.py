@@ -46,7 +46,7 @@ from pathlib import Path  # noqa: E402
 
 import bpc_rt.kernels  # noqa: E402,F401  (first: numba vector width)
 import numpy as np  # noqa: E402
-from bpc_rt.controller import FxlmsController  # noqa: E402
+from bpc_rt.controller import make_controller  # noqa: E402
 from bpc_rt.kernels import fxlms as F  # noqa: E402
 from numba import njit  # noqa: E402
 
@@ -113,7 +113,7 @@ def parts(sc, reps: int, rounds: int, peak: float) -> list[tuple]:
     """Time the stages of one scenario; rows ``(stage, us_per_block, macs_per_block)``."""
     B, dt = sc["block"], np.dtype(sc["dtype"])
     g, x, e = _data(sc, 4)
-    ctl = FxlmsController(g, n_taps=sc["L"], step=1e-4, leakage=1e-3, groups=sc["groups"],
+    ctl = make_controller(g, n_taps=sc["L"], step=1e-4, leakage=1e-3, groups=sc["groups"],
                           n_refs=sc["K"], normalized=sc.get("normalized", False),
                           dtype=sc["dtype"], variant=sc["variant"], parallel=False,
                           max_block=B)

@@ -57,7 +57,7 @@ Only :data:`fd_block` calls the FFTs: it is a closure over the source stamp of
 ``fxlms._source_stamp``), and the helpers it calls here never call another
 file's jitted code. Compiled without numba's runtime: nothing can allocate.
 
-State (set up by :class:`bpc_rt.fd_controller.FdBlockController`; ``nbg =
+State (set up by :class:`bpc_rt.controller.FdBlockController`; ``nbg =
 N_g/2 + 1``, ``nbo = N_o/2 + 1``, ``P`` the number of (mic, source) pairs in
 groups, ``Mg`` the number of mics in groups, ``C``, ``Jc``, ``Mc`` the lanes
 of ``K J``, ``J``, ``Mg`` rounded up to 8; ``ft`` the controller's dtype)

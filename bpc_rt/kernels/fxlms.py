@@ -42,7 +42,7 @@ file could leave its callers' cached machine code stale after an edit.
 Parallel path: :func:`par_block` runs the caller's share of the tasks and
 :func:`worker_loop` the others on worker threads, synchronised by a bounded
 spin on a sequence number (release/acquire atomics); between blocks the
-workers nap or sleep in Python (see :class:`bpc_rt.controller._Pool`).
+workers nap or sleep in Python (see :class:`bpc_rt.controller.pool._Pool`).
 
 Internal layouts (set up by :class:`bpc_rt.controller.FxlmsController`)
 -----------------------------------------------------------------------
@@ -953,7 +953,7 @@ def _make_pool_kernels():
         ``spins_next`` for each next one, so that blocks that come back to back
         never leave this loop (nor need the GIL). Returns -1 when told to stop
         (sequence number -1), else the number of blocks run before a wait ran
-        out (0: none came); the caller then naps or sleeps (``controller._Pool``).
+        out (0: none came); the caller then naps or sleeps (``controller.pool._Pool``).
         """
         if stamp < 0:  # never: keeps _atomics.py in the cache key
             return -1

@@ -119,11 +119,11 @@ def build_controller(cfg, g_hat, plan: Plan, ref_power: float):
     start, a quiet reference) the step stays bounded instead of dividing a
     model's noise floor by almost nothing.
     """
-    from ..controller import FxlmsController
+    from ..controller import make_controller
     c = cfg.control
     groups = [(list(m), list(s)) for m, s in plan.groups]
     eps = max(c.eps_rel * nominal_power(g_hat, plan, ref_power, c.filter_taps), 1e-12)
-    return FxlmsController(g_hat, n_taps=c.filter_taps, step=c.step, leakage=c.leakage,
+    return make_controller(g_hat, n_taps=c.filter_taps, step=c.step, leakage=c.leakage,
                            groups=groups, n_refs=1, normalized=c.normalized, dtype=c.dtype,
                            variant=c.variant, parallel=c.parallel, max_block=plan.block,
                            eps=eps)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 __all__ = ["PARALLEL_MIN_MACS", "RING_BLOCKS", "fd_macs_per_block", "fd_sizes", "work_per_block",
            "working_set_bytes"]

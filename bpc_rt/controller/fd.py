@@ -1,11 +1,13 @@
 """The frequency-domain block FXLMS controller (``variant="fd-block"``).
 
-``FxlmsController(..., variant="fd-block")`` returns one of these: the same
+``make_controller(..., variant="fd-block")`` returns one of these: the same
 algorithm as ``variant="block"`` (weights frozen over the block, one summed
 update per block, the same normalisation and leakage), computed to float
 rounding with FFTs by :mod:`bpc_rt.kernels.fdblock`. Its cost per block grows
 with ``log`` of the block and filter lengths instead of their product, which
-is what a 48 kHz set-up with blocks of hundreds of samples needs.
+is what a 48 kHz set-up with blocks of hundreds of samples needs. A sibling of
+:class:`~bpc_rt.controller.time_domain.FxlmsController` over
+:class:`~bpc_rt.controller.base.ControllerBase`: the same checks and API.
 
 Supported: any sizes, groups, ``n_refs``, and block lengths up to
 ``max_block`` (each call may have its own length, as for the other variants).
@@ -19,10 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .controller import FxlmsController
-from .errors import ConfigError
-from .kernels.fdblock import fd_block
-from .kernels.fft import lane_plan, rfft_plan
+from ..errors import ConfigError
+from ..kernels.fdblock import fd_block
+from ..kernels.fft import lane_plan, rfft_plan
+from .base import ControllerBase
 from .sizing import _check_groups, _pow2, fd_macs_per_block, fd_sizes
 
 __all__ = ["FdBlockController", "fd_macs_per_block", "fd_sizes"]
@@ -58,10 +60,11 @@ def pack_power_weights(dg):
                            for i in range(n_path)])
 
 
-class FdBlockController(FxlmsController):
+class FdBlockController(ControllerBase):
     """Leaky multichannel FXLMS, block variant, by FFTs (see the module docstring).
 
-    Parameters and attributes are those of :class:`FxlmsController`, with
+    Parameters and attributes are those of
+    :class:`~bpc_rt.controller.time_domain.FxlmsController`, with
     ``variant="fd-block"``; ``parallel`` must be False.
     """
 
@@ -200,14 +203,9 @@ class FdBlockController(FxlmsController):
 
     def pack_weights(self, weights, out=None):
         """(J, K, L) weights into the kernel's layout (``out``, or a new array)."""
-        w = np.asarray(weights, dtype=np.float64)
-        want = (self.n_sources, self.n_refs, self.n_taps)
-        if w.shape != want:
-            raise ConfigError(f"set_weights: expected shape (J, K, L) = {want}, got {w.shape}")
-        if not np.all(np.isfinite(w)):
-            raise ConfigError("set_weights: weights contain NaN or infinity")
+        w = self._check_weights(weights)
         out = np.zeros_like(self._a["w"]) if out is None else out
-        J, K, L = want
+        J, K, L = w.shape
         out[...] = 0
         out[:L, 0, :K * J] = w.transpose(2, 1, 0)[:, :, np.argsort(self._qpos)] \
             .reshape(L, K * J)
@@ -221,33 +219,12 @@ class FdBlockController(FxlmsController):
 
     def warm_up(self):
         """Compile (or load) the kernel for this controller's dtype; no effect on its state."""
-        from .progress import SlowNotice
+        from ..progress import SlowNotice
+        from .factory import warm_up
         with SlowNotice("compiling the fd-block FXLMS kernel (first run after an install or "
                         "an edit; cached for the next runs)", after_s=2.0):
-            from .controller import warm_up
             warm_up(dtypes=(self.dtype.name,), variants=("fd-block",), parallel=(False,))
 
-    def process(self, x, e, out=None):
-        """Run one block: output with the current weights, then adapt.
-
-        Parameters
-        ----------
-        x : (K, B) ndarray
-            Reference block, in the controller's dtype, ``B <= max_block``.
-        e : (M, B) ndarray
-            Error-mic block, measured during the same samples.
-        out : (J, B) ndarray, optional
-            Caller-owned output; with it nothing is allocated.
-
-        Returns
-        -------
-        y : (J, B) ndarray
-        """
-        x, e, y, target = self._block_args(x, e, out)
+    def _run_block(self, x, e, target):
+        """The one jitted call of a block."""
         fd_block(x, e, target, *self._args)
-        if target is not y:
-            y[...] = target
-        return y
-
-    def close(self):
-        """Nothing to stop (no threads)."""
