@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CONFIGS, ROOT
+from conftest import CONFIGS
 
 PLANT = [sys.executable, "-m", "bpc_rt", "jack-plant"]   # the plant as a JACK client
 from bpc_rt.audio.jack_plant import stats_from_log  # noqa: E402

@@ -80,7 +80,8 @@ class PartitionedFir:
             raise ValueError(f"out must have shape ({self.n_out}, {self.block}), "
                              f"got {out.shape}")
         fir_block(x, out, self._win, self._xr, self._xi, self._hr, self._hi,
-                  self._head, self._yr, self._yi, self._spec, self._frame, self._work, *self._tables)
+                  self._head, self._yr, self._yi, self._spec, self._frame, self._work,
+                  *self._tables)
         return out
 
     def reset(self) -> None:

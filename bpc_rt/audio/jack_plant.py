@@ -9,7 +9,8 @@
 server's rate), optionally ``noise_rms`` (scalar or (n_out,), used unless
 ``--noise-rms`` is given).  The client registers ``in_1..in_{n_in}``
 (loudspeaker signals) and ``out_1..out_{n_out}`` (microphone signals) and, each
-JACK period, computes ``out = h * in + noise`` (:class:`~bpc_rt.audio.fir.PartitionedFir`), delayed by
+JACK period, computes ``out = h * in + noise``
+(:class:`~bpc_rt.audio.fir.PartitionedFir`), delayed by
 ``--latency-blocks`` more periods, with preallocated arrays (sensor noise: a
 precomputed white table of ``2**15`` samples per channel, played in a loop).
 
