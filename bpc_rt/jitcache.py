@@ -11,19 +11,47 @@ read-only install). :func:`ensure` runs first, once per process:
   ``~/.cache/bpc-rt/numba``) when it is writable;
 * otherwise a temporary folder, removed at exit (:func:`cleanup`): the kernels
   compile at every start, and one line on stderr says so and why.
+
+numba writes into a subfolder of that folder named by :func:`source_hash`, a
+short hash of the bytes of every file of :mod:`bpc_rt.kernels` (every source
+that defines jitted code or is inlined into it: helpers, intrinsics). numba's
+own cache index checks only the file a function is defined in; keyed on all of
+them, an edit of any kernel file compiles afresh, and nothing else needs to
+track which file inlines which.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["choose", "ensure", "cleanup", "cache_state"]
+__all__ = ["choose", "ensure", "cleanup", "cache_state", "source_hash"]
 
 _STATE: dict = {}
+_HASH: list = []
+_KERNELS = Path(__file__).with_name("kernels")
+
+
+def source_hash() -> str:
+    """12 hex digits of a SHA-256 over the names and bytes of ``bpc_rt/kernels/*.py``
+    (computed once per process)."""
+    if not _HASH:
+        h = hashlib.sha256()
+        for f in sorted(_KERNELS.glob("*.py")):
+            h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+        _HASH.append(h.hexdigest()[:12])
+    return _HASH[0]
+
+
+def _keyed(folder: Path) -> Path:
+    """``folder``'s subfolder for these kernel sources (itself if it already is one: a
+    child process inherits the parent's ``NUMBA_CACHE_DIR``)."""
+    name = f"src-{source_hash()}"
+    return folder if folder.name == name else folder / name
 
 
 def _writable(folder: Path) -> bool:
@@ -52,21 +80,30 @@ def choose() -> tuple[Path | None, bool, str | None]:
 
 
 def ensure(stream=None) -> dict:
-    """Point numba at a writable cache folder (before numba decorates anything); return
-    ``{"dir", "persistent", "why"}``."""
+    """Point numba at a writable cache folder's subfolder for these kernel sources (before
+    numba decorates anything); return ``{"dir", "base", "persistent", "why",
+    "source_hash"}``."""
     if _STATE:
         return _STATE
     folder, persistent, why = choose()
+    base = folder
     if not persistent:
-        folder = Path(tempfile.mkdtemp(prefix="bpc-rt-numba-"))
+        base = Path(tempfile.mkdtemp(prefix="bpc-rt-numba-"))
         print(f"numba cache: {why}; compiling into a temporary folder this time (tens of "
               f"seconds at every start; set NUMBA_CACHE_DIR to a writable folder to keep "
               f"the compiled kernels)", file=stream or sys.stderr, flush=True)
+    folder = _keyed(base)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:                  # numba says so itself when it cannot write there
+        pass
+    # the variable itself: numba re-reads it when the environment changes
     os.environ["NUMBA_CACHE_DIR"] = str(folder)
     if "numba" in sys.modules:       # imported before us: its config has read the variable
         import numba
         numba.config.CACHE_DIR = str(folder)
-    _STATE.update(dir=str(folder), persistent=persistent, why=why)
+    _STATE.update(dir=str(folder), base=str(base), persistent=persistent, why=why,
+                  source_hash=source_hash())
     return _STATE
 
 
@@ -78,4 +115,4 @@ def cache_state() -> dict:
 def cleanup() -> None:
     """Remove the temporary cache folder, if :func:`ensure` made one."""
     if _STATE and not _STATE["persistent"]:
-        shutil.rmtree(_STATE["dir"], ignore_errors=True)
+        shutil.rmtree(_STATE["base"], ignore_errors=True)
