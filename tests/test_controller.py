@@ -259,10 +259,12 @@ def test_nothing_compiles_after_warm_up():
     import time
 
     import bpc_rt.kernels.fxlms as kf
+    import bpc_rt.kernels.pool as kp
 
-    names = ("fxlms_block", "par_block", "par_wait", "par_end", "worker_loop")
+    kernels = {"fxlms_block": kf.fxlms_block, "par_block": kp.par_block,
+               "par_wait": kp.par_wait, "par_end": kp.par_end, "worker_loop": kp.worker_loop}
     warm_up()
-    before = {n: len(getattr(kf, n).signatures) for n in names}
+    before = {n: len(k.signatures) for n, k in kernels.items()}
     rng = np.random.default_rng(7)
     for dtype in ("float64", "float32"):
         for parallel in (False, True):
@@ -275,7 +277,7 @@ def test_nothing_compiles_after_warm_up():
                     c.process(rng.standard_normal((1, 16)).astype(dtype),
                               rng.standard_normal((5, 16)).astype(dtype),
                               out=np.empty((4, 16), dtype))
-    assert {n: len(getattr(kf, n).signatures) for n in names} == before
+    assert {n: len(k.signatures) for n, k in kernels.items()} == before
 
 
 def _thread_cpu_s(th):

@@ -336,7 +336,7 @@ def test_history_ring_wraps_and_moves_exactly(parallel, dtype):
 
 def test_gradient_tile_fits_the_target_registers():
     """3 chunks a pass on AVX-512 (32 x 512 bit), 1 on AVX2 (16 x 256) and below."""
-    from bpc_rt.kernels.fxlms import tile_columns
+    from bpc_rt.kernels._llvm import tile_columns
 
     assert tile_columns("+sse2,+avx,+avx2,+fma,+avx512f,+avx512bw") == 3
     assert tile_columns("+sse2,+avx,+avx2,+fma,-avx512f") == 1

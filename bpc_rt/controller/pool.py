@@ -2,7 +2,7 @@
 
 :class:`_Pool` owns the threads that run the other shares of a parallel
 :class:`~bpc_rt.controller.FxlmsController`'s block in
-:func:`bpc_rt.kernels.fxlms.worker_loop` (nogil), and the control array
+:func:`bpc_rt.kernels.pool.worker_loop` (nogil), and the control array
 they share with the caller. It holds no reference to the controller, so
 that the controller can be collected (its finaliser closes the pool). The
 promise: a worker spins at most ``spin_s`` per block, naps between blocks
@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from ..errors import BpcError
-from ..kernels.fxlms import par_wait, pause_loop, worker_loop
+from ..kernels.pool import par_wait, pause_loop, worker_loop
 
 __all__ = ["_Pool"]
 
@@ -40,7 +40,7 @@ def _pause_ns():
 class _Pool:
     """Worker threads of a parallel controller (no reference to the controller).
 
-    Each worker waits for a block in :func:`bpc_rt.kernels.fxlms.worker_loop` (nogil),
+    Each worker waits for a block in :func:`bpc_rt.kernels.pool.worker_loop` (nogil),
     spinning at most ``spin_s`` each time, and runs its share; it stays there
     while the next block comes within 0.5 ms (back to back). Between blocks
     it yields the CPU: it learns the interval between blocks (the median of the

@@ -32,7 +32,8 @@ import weakref
 import numpy as np
 
 from ..errors import ConfigError
-from ..kernels.fxlms import I_ORG, fxlms_block, par_block, par_end, par_wait
+from ..kernels.fxlms import I_ORG, fxlms_block
+from ..kernels.pool import par_block, par_end, par_wait
 from .base import ControllerBase
 from .pool import _Pool
 from .sizing import (_DTYPES, PARALLEL_MIN_MACS, _aligned_zeros, _ceil, _check_groups,

@@ -7,6 +7,14 @@ numba before any jitted function exists: a writable cache folder
 function therefore imports from this package before its first ``@njit``;
 nothing else in bpc-rt imports numba, so ``import bpc_rt`` and the light
 commands (status, devices, config validate) load no kernel.
+
+Import-order rule: :mod:`bpc_rt.jitcache` and :mod:`._simd` are the only
+code that writes numba's configuration (the cache folder, the CPU feature
+string), and both must run before the first ``@njit`` decoration in the
+process; this ``__init__`` runs them first. The kernels import nothing of
+bpc-rt outside this package but :mod:`bpc_rt.jitcache` (here). The
+hand-written LLVM IR is all in :mod:`._llvm`, which checks the numba and
+llvmlite versions it supports.
 """
 
 from ..jitcache import ensure as _ensure_cache

@@ -38,6 +38,9 @@ import math
 
 from numba import njit
 
+from .fdblock import fd_block
+from .fxlms import fxlms_block
+
 C_BLOCKS, C_NAN, C_CLIPPED, C_ADAPT, C_TRIP, C_XRUN, C_BADFRAMES = 0, 1, 2, 3, 4, 5, 6
 # 7: the engine's first-xrun block
 C_TRIPS, C_TRIP_ACK, C_TRIP_BLOCK, C_FIRST_CLIP, C_CLIP_RUN, C_SLOW_RUN = 8, 9, 10, 11, 12, 13
@@ -356,9 +359,9 @@ def load_staged(counters, wstage, w):
 def ring_read(rec, first, n, out):
     """The main thread's read of the ring: blocks ``first .. first + n - 1`` of ``rec``
     (slot = block % n_slots) into ``out`` (C, n * B) float64, in time order. One pass
-    over the blocks; as numpy (a fancy index, a transpose copy, a float64 copy) it cost
-    110-130 us a read of 6 blocks of 34 x 32 inside a control run (30-45 us here): the
-    ring's lines are cold after the callback's kernel work, and each copy met them."""
+    over the blocks, not numpy's three copies (a fancy index, a transpose, a float64
+    cast): the ring's lines are cold after the callback's kernel work, and each copy
+    met them."""
     n_slots, n_ch, nb = rec.shape
     for i in range(n):
         s = (first + i) % n_slots
@@ -425,77 +428,45 @@ def block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_o
                  ysrc, esq, ysq, e)
 
 
-_fxlms_block = None  # the FXLMS kernel, set by _make_control_block
-_fd_block = None     # the fd-block kernel, set by _make_control_block_fd
+@njit(cache=True, nogil=True)
+def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
+                  ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig, freq_norm,
+                  level, limit, kargs, sargs, targs):
+    """One whole block of the control loop in one call: inputs, controller, outputs,
+    and the safety detector.
+
+    ``kargs`` is the serial FXLMS kernel's state tuple (its weights are
+    ``kargs[4]``); ``sargs`` the detector's arrays (see the module docstring);
+    ``targs`` = (target (M + Q, N), error gains (M,)) for :func:`shape_errors`.
+    While control is off, or tripped, the controller runs on the zero error
+    ``e0`` (its histories stay full; its weights only leak).
+    """
+    bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
+                             kind, table, sig, freq_norm, level, sargs, targs, kargs[4])
+    if adapt:
+        fxlms_block(x, e, y, *kargs)
+    else:
+        fxlms_block(x, e0, y, *kargs)
+    block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
+              x, e, bad_in, sargs)
 
 
-def _make_control_block():
-    global _fxlms_block
-    # imported here: the kernels package's set-up runs before this module is imported
-    from .fxlms import SOURCE_STAMP, fxlms_block
-    # a global, not a closure cell: numba hashes the cells into the cache key, and a
-    # dispatcher pickles differently in every process (the cache never hit); the
-    # stamp recompiles control_block when fxlms.py changes (issue 14)
-    _fxlms_block = fxlms_block
-    stamp = SOURCE_STAMP
+@njit(cache=True, nogil=False)
+def control_block_fd(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
+                     ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig,
+                     freq_norm, level, limit, kargs, sargs, targs):
+    """:func:`control_block` with the fd-block kernel (``kargs`` its state tuple,
+    weights ``kargs[1]``; see :mod:`bpc_rt.kernels.fdblock`).
 
-    @njit(cache=True, nogil=True)
-    def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
-                      ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig, freq_norm,
-                      level, limit, kargs, sargs, targs):
-        """One whole block of the control loop in one call: inputs, controller, outputs,
-        and the safety detector.
-
-        ``kargs`` is the serial FXLMS kernel's state tuple (its weights are
-        ``kargs[4]``); ``sargs`` the detector's arrays (see the module docstring);
-        ``targs`` = (target (M + Q, N), error gains (M,)) for :func:`shape_errors`.
-        While control is off, or tripped, the controller runs on the zero error
-        ``e0`` (its histories stay full; its weights only leak).
-        """
-        bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
-                                 kind, table, sig, freq_norm, level, sargs, targs, kargs[4])
-        if stamp < 0:  # never: keeps the stamp in the cache key
-            return
-        if adapt:
-            _fxlms_block(x, e, y, *kargs)
-        else:
-            _fxlms_block(x, e0, y, *kargs)
-        block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
-                  x, e, bad_in, sargs)
-
-    return control_block
-
-
-def _make_control_block_fd():
-    global _fd_block
-    from .fdblock import SOURCE_STAMP, fd_block
-    _fd_block = fd_block
-    stamp = SOURCE_STAMP
-
-    @njit(cache=True, nogil=False)
-    def control_block_fd(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
-                         ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig,
-                         freq_norm, level, limit, kargs, sargs, targs):
-        """:func:`control_block` with the fd-block kernel (``kargs`` its state tuple,
-        weights ``kargs[1]``; see :mod:`bpc_rt.kernels.fdblock`).
-
-        Compiled to keep the GIL: its block takes a millisecond or more, and a
-        released GIL lets the main thread in, which the callback then waits for
-        on its way out (up to the switch interval, or a whole numpy call).
-        """
-        bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
-                                 kind, table, sig, freq_norm, level, sargs, targs, kargs[1])
-        if stamp < 0:  # never: keeps the stamp in the cache key
-            return
-        if adapt:
-            _fd_block(x, e, y, *kargs)
-        else:
-            _fd_block(x, e0, y, *kargs)
-        block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
-                  x, e, bad_in, sargs)
-
-    return control_block_fd
-
-
-control_block = _make_control_block()
-control_block_fd = _make_control_block_fd()
+    Compiled to keep the GIL: its block takes a millisecond or more, and a
+    released GIL lets the main thread in, which the callback then waits for
+    on its way out (up to the switch interval, or a whole numpy call).
+    """
+    bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
+                             kind, table, sig, freq_norm, level, sargs, targs, kargs[1])
+    if adapt:
+        fd_block(x, e, y, *kargs)
+    else:
+        fd_block(x, e0, y, *kargs)
+    block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
+              x, e, bad_in, sargs)

@@ -52,10 +52,10 @@ multiply-adds (the filtered errors). The model spectra at ``N_f`` rather than
 arithmetic is in the controller's dtype (float64 or float32), but for the
 reference's history and spectra and the normalisation, which are float64.
 
-Only :data:`fd_block` calls the FFTs: it is a closure over the source stamp of
-``fft.py`` (numba's cache checks only a function's own file; see
-``fxlms._source_stamp``), and the helpers it calls here never call another
-file's jitted code. Compiled without numba's runtime: nothing can allocate.
+Only :func:`fd_block` calls the FFTs; the helpers it calls here never call
+another file's jitted code (numba's cache, keyed on every kernel file by
+:mod:`bpc_rt.jitcache`, recompiles it when ``fft.py`` changes). Compiled
+without numba's runtime: nothing can allocate.
 
 State (set up by :class:`bpc_rt.controller.FdBlockController`; ``nbg =
 N_g/2 + 1``, ``nbo = N_o/2 + 1``, ``P`` the number of (mic, source) pairs in
@@ -81,11 +81,8 @@ N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int6
 beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
 """
 
-from pathlib import Path
-
 from numba import njit, uint64
 
-from ._stamp import files_stamp
 from .fft import irfft_lanes, rfft, rfft_lanes
 
 FASTMATH = {"reassoc", "contract", "nsz"}
@@ -125,9 +122,7 @@ def _power_sums(xh, xr, dg, zq, nb, ll, ii, psum):
     Flat arrays and unsigned offsets: the three sums as rows of one flat array, the
     history as another, indexed by unsigned offsets (signed index sums make numba
     wrap negative indices, which LLVM turns into gathers). The loops before, on rows
-    and slices of 2-D arrays, compiled to scalar multiply-adds (seen in the assembly):
-    100 us a call at I = L = B = 256 and two groups, against 60 now (a jitted loop
-    of 200 calls, fastest of five).
+    and slices of 2-D arrays, compiled to scalar multiply-adds (seen in the assembly).
     """
     kk, n = xh.shape
     n_groups = psum.shape[0]
@@ -288,106 +283,84 @@ def _update(w, gb, lamv, muv, ll):
             wr[c] = lamv[c] * wr[c] - muv[c] * gr[c]
 
 
-def _make_fd_block():
-    stamp = _fft_stamp()
+@njit(**JIT)
+def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
+             zi, ere, eim, etr, eti, tsr, tsi, et, ftr, fti, xor, xoi, xgr, xgi, spec, work,
+             xr, gre, gim, lamv, muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g,
+             split_g, lp_o, lp_f, lp_g, pad, grp, mics, qpos, qgrp, par, ipar):
+    """One block of the frequency-domain block FXLMS (output, then update).
 
-    @njit(**JIT)
-    def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
-                 zi, ere, eim, etr, eti, tsr, tsi, et, ftr, fti, xor, xoi, xgr, xgi, spec, work,
-                 xr, gre, gim, lamv, muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g,
-                 split_g, lp_o, lp_f, lp_g, pad, grp, mics, qpos, qgrp, par, ipar):
-        """One block of the frequency-domain block FXLMS (output, then update).
-
-        Parameters
-        ----------
-        x : (K, B) ndarray
-            Reference block (float64 or float32).
-        e : (M, B) ndarray
-            Measured error block.
-        y : (J, B) ndarray
-            Output, overwritten.
-        xh, w3, ... ipar
-            State, model, scratch and tables (see the module docstring).
-        """
-        if stamp < 0:  # never: keeps fft.py's stamp in the cache key
-            return
-        nb = x.shape[1]
-        nc = ob.shape[1]
-        no = 2 * (wsr.shape[0] - 1)
-        ng = 2 * (gsr.shape[0] - 1)
-        nj = qpos.shape[0]
-        nw = w.shape[1]
-        ll = ipar[I_L]
-        _shift_append(xh, x, nb)
-        _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
-                     split_o, True)
-        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, True)
-        # output with the weights of the block's start
-        mo = no // 2
-        rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
-                   pad[:1])
-        _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
-        irfft_lanes(osr, osi, ob[:nb], zr[:mo], zi[:mo], nc, lp_o[0], lp_o[1], lp_o[2],
-                    lp_o[3], no - nb, pad[1:])
-        for j in range(nj):
-            q = qpos[j]
-            for b in range(nb):
-                y[j, b] = ob[b, q]
-        # the update
-        if ipar[I_NORM] != 0:
-            _power_sums(xh, xr, pe, zq, nb, ll, ipar[I_I], psum)
-        alpha = par[P_ALPHA]
-        for c in range(nw):
-            lamv[c] = 1.0
-            muv[c] = 0.0
-        for k in range(xh.shape[0]):
-            for q in range(nj):
-                g = qgrp[q]
-                mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
-                lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
-                muv[k * nj + q] = mu
-        _load_errors(eb, e, mics, nb)
-        # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
-        ne = eb.shape[1]
-        nf = 2 * (esr.shape[0] - 1)
-        mf = nf // 2
-        ni = ipar[I_I]
-        rfft_lanes(eb[:nb], esr, esi, zr[:mf], zi[:mf], ne, lp_f[0], lp_f[1], lp_f[2],
-                   lp_f[3], nf - nb, pad[:1])
-        nm = mics.shape[0]
-        _transpose(ere, esr, nm)
-        _transpose(eim, esi, nm)
-        for g in range(grp.shape[0]):
-            s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
-            m0, nmg = grp[g, G_MIC0], grp[g, G_NMIC]
-            for jl in range(ns):
-                _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
-                                grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
-        _to_lanes(tsr, etr, nj)
-        _to_lanes(tsi, eti, nj)
-        # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
-        nt = nb + ni - 1
-        irfft_lanes(tsr, tsi, et[:nt], zr[:mf], zi[:mf], nc, lp_f[0], lp_f[1], lp_f[2],
-                    lp_f[3], nf - nt, pad[1:])
-        rfft_lanes(et[:nt], ftr, fti, zr, zi, nc, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nt,
-                   pad[:1])
-        _gradient_spectra(gsr, gsi, ftr, fti, xgr, xgi, nj)
-        irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
-        _update(w, gb, lamv, muv, ll)
-
-    return fd_block
-
-
-def _fft_stamp() -> int:
-    """A 62-bit hash of ``fft.py``'s source (the only other file :data:`fd_block` uses)."""
-    return files_stamp(Path(__file__).with_name("fft.py"))
-
-
-def _source_stamp() -> int:
-    """A 62-bit hash of this module's and ``fft.py``'s source, for jitted callers in
-    other modules (``engine_io.control_block_fd``), as ``fxlms.SOURCE_STAMP``."""
-    return files_stamp(Path(__file__), Path(__file__).with_name("fft.py"))
-
-
-fd_block = _make_fd_block()
-SOURCE_STAMP = _source_stamp()
+    Parameters
+    ----------
+    x : (K, B) ndarray
+        Reference block (float64 or float32).
+    e : (M, B) ndarray
+        Measured error block.
+    y : (J, B) ndarray
+        Output, overwritten.
+    xh, w3, ... ipar
+        State, model, scratch and tables (see the module docstring).
+    """
+    nb = x.shape[1]
+    nc = ob.shape[1]
+    no = 2 * (wsr.shape[0] - 1)
+    ng = 2 * (gsr.shape[0] - 1)
+    nj = qpos.shape[0]
+    nw = w.shape[1]
+    ll = ipar[I_L]
+    _shift_append(xh, x, nb)
+    _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
+                 split_o, True)
+    _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, True)
+    # output with the weights of the block's start
+    mo = no // 2
+    rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
+               pad[:1])
+    _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
+    irfft_lanes(osr, osi, ob[:nb], zr[:mo], zi[:mo], nc, lp_o[0], lp_o[1], lp_o[2],
+                lp_o[3], no - nb, pad[1:])
+    for j in range(nj):
+        q = qpos[j]
+        for b in range(nb):
+            y[j, b] = ob[b, q]
+    # the update
+    if ipar[I_NORM] != 0:
+        _power_sums(xh, xr, pe, zq, nb, ll, ipar[I_I], psum)
+    alpha = par[P_ALPHA]
+    for c in range(nw):
+        lamv[c] = 1.0
+        muv[c] = 0.0
+    for k in range(xh.shape[0]):
+        for q in range(nj):
+            g = qgrp[q]
+            mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
+            lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
+            muv[k * nj + q] = mu
+    _load_errors(eb, e, mics, nb)
+    # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
+    ne = eb.shape[1]
+    nf = 2 * (esr.shape[0] - 1)
+    mf = nf // 2
+    ni = ipar[I_I]
+    rfft_lanes(eb[:nb], esr, esi, zr[:mf], zi[:mf], ne, lp_f[0], lp_f[1], lp_f[2],
+               lp_f[3], nf - nb, pad[:1])
+    nm = mics.shape[0]
+    _transpose(ere, esr, nm)
+    _transpose(eim, esi, nm)
+    for g in range(grp.shape[0]):
+        s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
+        m0, nmg = grp[g, G_MIC0], grp[g, G_NMIC]
+        for jl in range(ns):
+            _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
+                            grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
+    _to_lanes(tsr, etr, nj)
+    _to_lanes(tsi, eti, nj)
+    # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
+    nt = nb + ni - 1
+    irfft_lanes(tsr, tsi, et[:nt], zr[:mf], zi[:mf], nc, lp_f[0], lp_f[1], lp_f[2],
+                lp_f[3], nf - nt, pad[1:])
+    rfft_lanes(et[:nt], ftr, fti, zr, zi, nc, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nt,
+               pad[:1])
+    _gradient_spectra(gsr, gsi, ftr, fti, xgr, xgi, nj)
+    irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
+    _update(w, gb, lamv, muv, ll)

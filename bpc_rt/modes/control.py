@@ -45,8 +45,8 @@ class _Window:
     """A fixed-length window of recorded channels (C, N), filled once or rolling.
 
     Rolling, it is a ring (``pos`` the next column written), so that a push
-    costs its own block and not the window: shifting a 10 s window of 33
-    channels at 2048 Hz took 729 us a push, about 7 ms per second of run.
+    costs its own block and not the window (shifting the whole window at each
+    push cost milliseconds per second of run).
     ``get`` returns the window in time order (a copy once it has wrapped).
     """
     data: np.ndarray
