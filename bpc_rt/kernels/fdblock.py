@@ -52,7 +52,7 @@ multiply-adds (the filtered errors). The model spectra at ``N_f`` rather than
 arithmetic is in the controller's dtype (float64 or float32), but for the
 reference's history and spectra and the normalisation, which are float64.
 
-Only :func:`fd_block` calls the FFTs; the helpers it calls here never call
+Only :data:`fd_block` calls the FFTs; the helpers it calls here never call
 another file's jitted code (numba's cache, keyed on every kernel file by
 :mod:`bpc_rt.jitcache`, recompiles it when ``fft.py`` changes). Compiled
 without numba's runtime: nothing can allocate.
@@ -283,84 +283,96 @@ def _update(w, gb, lamv, muv, ll):
             wr[c] = lamv[c] * wr[c] - muv[c] * gr[c]
 
 
-@njit(**JIT)
-def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
-             zi, ere, eim, etr, eti, tsr, tsi, et, ftr, fti, xor, xoi, xgr, xgi, spec, work,
-             xr, gre, gim, lamv, muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g,
-             split_g, lp_o, lp_f, lp_g, pad, grp, mics, qpos, qgrp, par, ipar):
-    """One block of the frequency-domain block FXLMS (output, then update).
+def _make_fd_block():
+    """``fd_block``, defined in a function: its compiled code depends on where it is
+    defined (numba names the LLVM function by its qualified name, and LLVM's fast-math
+    re-association then takes other paths: defined at module level, float64 results
+    moved by about 1e-17). Kept so, the results are bit-for-bit those the tests and
+    the recorded runs were made with."""
 
-    Parameters
-    ----------
-    x : (K, B) ndarray
-        Reference block (float64 or float32).
-    e : (M, B) ndarray
-        Measured error block.
-    y : (J, B) ndarray
-        Output, overwritten.
-    xh, w3, ... ipar
-        State, model, scratch and tables (see the module docstring).
-    """
-    nb = x.shape[1]
-    nc = ob.shape[1]
-    no = 2 * (wsr.shape[0] - 1)
-    ng = 2 * (gsr.shape[0] - 1)
-    nj = qpos.shape[0]
-    nw = w.shape[1]
-    ll = ipar[I_L]
-    _shift_append(xh, x, nb)
-    _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
-                 split_o, True)
-    _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, True)
-    # output with the weights of the block's start
-    mo = no // 2
-    rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
-               pad[:1])
-    _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
-    irfft_lanes(osr, osi, ob[:nb], zr[:mo], zi[:mo], nc, lp_o[0], lp_o[1], lp_o[2],
-                lp_o[3], no - nb, pad[1:])
-    for j in range(nj):
-        q = qpos[j]
-        for b in range(nb):
-            y[j, b] = ob[b, q]
-    # the update
-    if ipar[I_NORM] != 0:
-        _power_sums(xh, xr, pe, zq, nb, ll, ipar[I_I], psum)
-    alpha = par[P_ALPHA]
-    for c in range(nw):
-        lamv[c] = 1.0
-        muv[c] = 0.0
-    for k in range(xh.shape[0]):
-        for q in range(nj):
-            g = qgrp[q]
-            mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
-            lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
-            muv[k * nj + q] = mu
-    _load_errors(eb, e, mics, nb)
-    # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
-    ne = eb.shape[1]
-    nf = 2 * (esr.shape[0] - 1)
-    mf = nf // 2
-    ni = ipar[I_I]
-    rfft_lanes(eb[:nb], esr, esi, zr[:mf], zi[:mf], ne, lp_f[0], lp_f[1], lp_f[2],
-               lp_f[3], nf - nb, pad[:1])
-    nm = mics.shape[0]
-    _transpose(ere, esr, nm)
-    _transpose(eim, esi, nm)
-    for g in range(grp.shape[0]):
-        s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
-        m0, nmg = grp[g, G_MIC0], grp[g, G_NMIC]
-        for jl in range(ns):
-            _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
-                            grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
-    _to_lanes(tsr, etr, nj)
-    _to_lanes(tsi, eti, nj)
-    # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
-    nt = nb + ni - 1
-    irfft_lanes(tsr, tsi, et[:nt], zr[:mf], zi[:mf], nc, lp_f[0], lp_f[1], lp_f[2],
-                lp_f[3], nf - nt, pad[1:])
-    rfft_lanes(et[:nt], ftr, fti, zr, zi, nc, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nt,
-               pad[:1])
-    _gradient_spectra(gsr, gsi, ftr, fti, xgr, xgi, nj)
-    irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
-    _update(w, gb, lamv, muv, ll)
+    @njit(**JIT)
+    def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
+                 zi, ere, eim, etr, eti, tsr, tsi, et, ftr, fti, xor, xoi, xgr, xgi, spec, work,
+                 xr, gre, gim, lamv, muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g,
+                 split_g, lp_o, lp_f, lp_g, pad, grp, mics, qpos, qgrp, par, ipar):
+        """One block of the frequency-domain block FXLMS (output, then update).
+
+        Parameters
+        ----------
+        x : (K, B) ndarray
+            Reference block (float64 or float32).
+        e : (M, B) ndarray
+            Measured error block.
+        y : (J, B) ndarray
+            Output, overwritten.
+        xh, w3, ... ipar
+            State, model, scratch and tables (see the module docstring).
+        """
+        nb = x.shape[1]
+        nc = ob.shape[1]
+        no = 2 * (wsr.shape[0] - 1)
+        ng = 2 * (gsr.shape[0] - 1)
+        nj = qpos.shape[0]
+        nw = w.shape[1]
+        ll = ipar[I_L]
+        _shift_append(xh, x, nb)
+        _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
+                     split_o, True)
+        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, True)
+        # output with the weights of the block's start
+        mo = no // 2
+        rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
+                   pad[:1])
+        _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
+        irfft_lanes(osr, osi, ob[:nb], zr[:mo], zi[:mo], nc, lp_o[0], lp_o[1], lp_o[2],
+                    lp_o[3], no - nb, pad[1:])
+        for j in range(nj):
+            q = qpos[j]
+            for b in range(nb):
+                y[j, b] = ob[b, q]
+        # the update
+        if ipar[I_NORM] != 0:
+            _power_sums(xh, xr, pe, zq, nb, ll, ipar[I_I], psum)
+        alpha = par[P_ALPHA]
+        for c in range(nw):
+            lamv[c] = 1.0
+            muv[c] = 0.0
+        for k in range(xh.shape[0]):
+            for q in range(nj):
+                g = qgrp[q]
+                mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
+                lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
+                muv[k * nj + q] = mu
+        _load_errors(eb, e, mics, nb)
+        # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
+        ne = eb.shape[1]
+        nf = 2 * (esr.shape[0] - 1)
+        mf = nf // 2
+        ni = ipar[I_I]
+        rfft_lanes(eb[:nb], esr, esi, zr[:mf], zi[:mf], ne, lp_f[0], lp_f[1], lp_f[2],
+                   lp_f[3], nf - nb, pad[:1])
+        nm = mics.shape[0]
+        _transpose(ere, esr, nm)
+        _transpose(eim, esi, nm)
+        for g in range(grp.shape[0]):
+            s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
+            m0, nmg = grp[g, G_MIC0], grp[g, G_NMIC]
+            for jl in range(ns):
+                _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
+                                grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
+        _to_lanes(tsr, etr, nj)
+        _to_lanes(tsi, eti, nj)
+        # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
+        nt = nb + ni - 1
+        irfft_lanes(tsr, tsi, et[:nt], zr[:mf], zi[:mf], nc, lp_f[0], lp_f[1], lp_f[2],
+                    lp_f[3], nf - nt, pad[1:])
+        rfft_lanes(et[:nt], ftr, fti, zr, zi, nc, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nt,
+                   pad[:1])
+        _gradient_spectra(gsr, gsi, ftr, fti, xgr, xgi, nj)
+        irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
+        _update(w, gb, lamv, muv, ll)
+
+    return fd_block
+
+
+fd_block = _make_fd_block()
