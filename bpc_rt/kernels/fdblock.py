@@ -52,12 +52,12 @@ multiply-adds (the filtered errors). The model spectra at ``N_f`` rather than
 arithmetic is in the controller's dtype (float64 or float32), but for the
 reference's history and spectra and the normalisation, which are float64.
 
-Only :data:`fd_block` calls the FFTs: it is a closure over the source stamp of
-``fft.py`` (numba's cache checks only a function's own file; see
-``fxlms._source_stamp``), and the helpers it calls here never call another
-file's jitted code. Compiled without numba's runtime: nothing can allocate.
+Only :data:`fd_block` calls the FFTs; the helpers it calls here never call
+another file's jitted code (numba's cache, keyed on every kernel file by
+:mod:`bpc_rt.jitcache`, recompiles it when ``fft.py`` changes). Compiled
+without numba's runtime: nothing can allocate.
 
-State (set up by :class:`bpc_rt.fd_controller.FdBlockController`; ``nbg =
+State (set up by :class:`bpc_rt.controller.FdBlockController`; ``nbg =
 N_g/2 + 1``, ``nbo = N_o/2 + 1``, ``P`` the number of (mic, source) pairs in
 groups, ``Mg`` the number of mics in groups, ``C``, ``Jc``, ``Mc`` the lanes
 of ``K J``, ``J``, ``Mg`` rounded up to 8; ``ft`` the controller's dtype)
@@ -81,11 +81,8 @@ N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int6
 beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
 """
 
-from pathlib import Path
-
 from numba import njit, uint64
 
-from ._stamp import files_stamp
 from .fft import irfft_lanes, rfft, rfft_lanes
 
 FASTMATH = {"reassoc", "contract", "nsz"}
@@ -125,9 +122,7 @@ def _power_sums(xh, xr, dg, zq, nb, ll, ii, psum):
     Flat arrays and unsigned offsets: the three sums as rows of one flat array, the
     history as another, indexed by unsigned offsets (signed index sums make numba
     wrap negative indices, which LLVM turns into gathers). The loops before, on rows
-    and slices of 2-D arrays, compiled to scalar multiply-adds (seen in the assembly):
-    100 us a call at I = L = B = 256 and two groups, against 60 now (a jitted loop
-    of 200 calls, fastest of five).
+    and slices of 2-D arrays, compiled to scalar multiply-adds (seen in the assembly).
     """
     kk, n = xh.shape
     n_groups = psum.shape[0]
@@ -289,7 +284,11 @@ def _update(w, gb, lamv, muv, ll):
 
 
 def _make_fd_block():
-    stamp = _fft_stamp()
+    """``fd_block``, defined in a function: its compiled code depends on where it is
+    defined (numba names the LLVM function by its qualified name, and LLVM's fast-math
+    re-association then takes other paths: defined at module level, float64 results
+    moved by about 1e-17). Kept so, the results are bit-for-bit those the tests and
+    the recorded runs were made with."""
 
     @njit(**JIT)
     def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
@@ -309,8 +308,6 @@ def _make_fd_block():
         xh, w3, ... ipar
             State, model, scratch and tables (see the module docstring).
         """
-        if stamp < 0:  # never: keeps fft.py's stamp in the cache key
-            return
         nb = x.shape[1]
         nc = ob.shape[1]
         no = 2 * (wsr.shape[0] - 1)
@@ -378,16 +375,4 @@ def _make_fd_block():
     return fd_block
 
 
-def _fft_stamp() -> int:
-    """A 62-bit hash of ``fft.py``'s source (the only other file :data:`fd_block` uses)."""
-    return files_stamp(Path(__file__).with_name("fft.py"))
-
-
-def _source_stamp() -> int:
-    """A 62-bit hash of this module's and ``fft.py``'s source, for jitted callers in
-    other modules (``engine_io.control_block_fd``), as ``fxlms.SOURCE_STAMP``."""
-    return files_stamp(Path(__file__), Path(__file__).with_name("fft.py"))
-
-
 fd_block = _make_fd_block()
-SOURCE_STAMP = _source_stamp()

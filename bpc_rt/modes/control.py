@@ -22,8 +22,8 @@ from ..plots import write_control_plot
 from ..service.state import BAD_OUTCOMES, array_sha256, config_digest, file_sha256
 from ..service.supervisor import Service, Supervisor
 from ..store import atomic_write_json
-from .engine import audio_thread_first, xrun_causes_text
-from .plan import make_plan
+from ..engine import audio_thread_first, xrun_causes_text
+from ..plan import make_plan
 from .control_run import ControlResult, ControlRun, build_controller, load_model
 from .report import build_report, outcome, reproduction_fields, save_weights
 
