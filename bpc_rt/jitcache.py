@@ -48,10 +48,11 @@ def source_hash() -> str:
 
 
 def _keyed(folder: Path) -> Path:
-    """``folder``'s subfolder for these kernel sources (itself if it already is one: a
-    child process inherits the parent's ``NUMBA_CACHE_DIR``)."""
-    name = f"src-{source_hash()}"
-    return folder if folder.name == name else folder / name
+    """``folder``'s subfolder for these kernel sources; a folder that already is one
+    (a child process inherits its parent's ``NUMBA_CACHE_DIR``) stands for its parent."""
+    if folder.name.startswith("src-"):
+        folder = folder.parent
+    return folder / f"src-{source_hash()}"
 
 
 def _writable(folder: Path) -> bool:

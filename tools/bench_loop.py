@@ -2,35 +2,29 @@
 """Benchmark the closed loop on the loopback card: controller + plant + bookkeeping.
 
 Usage: ``python tools/bench_loop.py [--runs N] [--config FILE] [--seconds S] [--json FILE]
-[--aspsim-examples DIR [--aspsim-seconds S]]``
+[--aspsim-examples DIR [--aspsim-seconds S]] [--against DIR [--pairs 7]]``
 
-Scenarios from configs/loopback-broadband.yaml (or ``--config``; 30 x 30, I = L = 90, fs 2048,
-block 32, broadband primary), the card as configured by default (plant in
-float32, its run-ahead part in a thread beside the callback when the process
-has 2 CPUs): ``full`` (one group, full coupling), ``grouped`` (the paper's
-two groups); and ``full-serial`` (``full`` with ``loopback.plant_thread:
-off``: one thread, as aspsim) and ``full-f64-serial`` (that with the plant in
-float64 too: the card as it was before both). The controller is float64 in
-all. The scenarios run interleaved, round by round
-(the host's speed drifts), and aspsim's run (with ``--aspsim-examples``) is one
-more scenario of every round, so that each round gives a ratio of two runs
-side by side. For each run, in one process:
-``loop_s_per_s`` the wall time of ``run_control`` on the unpaced loopback
-card per simulated second (the loop only: warm-up and the report excluded,
-from the report's ``wall_s`` over its ``stream_s``, the stream time played in
-it, the end's fade-out included: until 2026-12 it was over ``duration_s``,
-which leaves the fade-out's blocks out, 0.22 s here, and so overstated the
-loop's cost by about 3 % at 8 s), ``kernel_s_per_s`` the same controller's
-``process`` alone on the same number of blocks of random data (the loop's
-floor; ``(median)`` from its median block, less sensitive to a loaded
-machine), ``callback_s_per_s`` the engine callback's own time (the report's
-median callback time per block period), and ``loop/kernel`` the ratio: the
-rest (plant, Python per block) is ``loop/kernel - 1`` of the kernel;
-``card_s_per_s`` the loopback card's own share (loop minus the callback's total
-time, its mean times the blocks: the plant and the per-block Python around the
-callback); ``plant_takeovers`` the blocks whose plant worker had not taken them by
-the end of the card's head (descheduled: on a virtual machine, stolen time) and lost
-them to the card's thread.
+``--against DIR`` runs another checkout's bench (its own tools/bench_loop.py and
+package) and this one's side by side, round by round in fresh processes, and
+prints the median over the pairs of this ``full`` over each of its scenarios.
+
+Scenarios from configs/loopback-broadband.yaml (or ``--config``; 30 x 30, I = L = 90, fs
+2048, block 32, broadband primary), the card as configured by default (plant in
+float32): ``full`` (one group, full coupling), ``grouped`` (the paper's two groups) and
+``full-f64`` (``full`` with the plant in float64). The controller is float64 in all.
+The scenarios run interleaved, round by round (the host's speed drifts), and aspsim's
+run (with ``--aspsim-examples``) is one more scenario of every round, so that each
+round gives a ratio of two runs side by side. For each run, in one process:
+``loop_s_per_s`` the wall time of ``run_control`` on the unpaced loopback card per
+simulated second (the loop only: warm-up and the report excluded; from the report's
+``wall_s`` over its ``stream_s``, the fade-out included), ``kernel_s_per_s`` the same
+controller's ``process`` alone on the same number of blocks of random data (the
+loop's floor; ``(median)`` from its median block, less sensitive to a loaded machine),
+``callback_s_per_s`` the engine callback's own time (the report's median callback
+time per block period), and ``loop/kernel`` the ratio: the rest (plant, Python per
+block) is ``loop/kernel - 1`` of the kernel; ``card_s_per_s`` the loopback card's own
+share (loop minus the callback's total time, its mean times the blocks: the plant and
+the per-block Python around the callback).
 
 The peer: aspsim's FxLMS. No installable aspsim (0.0.1, 0.0.2) or aspcore
 (0.0.1-0.0.5) contains an FxLMS processor: it is ``examples/anc_processors.py``
@@ -199,6 +193,42 @@ def run_aspsim(examples: Path, seconds: float) -> float:
     return wall / seconds
 
 
+def run_pairs(other: Path, pairs: int, seconds: float) -> dict:
+    """Pairs of whole runs side by side: this checkout's ``--runs 1`` then ``other``'s (its
+    own tools/bench_loop.py, its own package), each in a fresh process, ``pairs`` times;
+    prints every scenario's median loop s/s and the median over the pairs of the ratio of
+    this checkout's ``full`` to each of the other's scenarios."""
+    import os
+    import subprocess
+    import tempfile
+    trees = {"this": ROOT, "other": Path(other).resolve()}
+    got = {t: [] for t in trees}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(pairs):
+            for t, tree in trees.items():
+                out = Path(tmp) / f"{t}{k}.json"
+                env = dict(os.environ, PYTHONPATH=str(tree))
+                subprocess.run([sys.executable, str(tree / "tools" / "bench_loop.py"), "--runs",
+                                "1", "--seconds", str(seconds), "--json", str(out)],
+                               cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL)
+                res = json.loads(out.read_text())
+                got[t].append({n: v["median"]["loop_s_per_s"] for n, v in res.items()
+                               if isinstance(v, dict) and "median" in v})
+            print(f"pair {k + 1}: this full {got['this'][-1]['full']:.4f} s/s; other "
+                  + ", ".join(f"{n} {v:.4f}" for n, v in got["other"][-1].items()), flush=True)
+    summary = {}
+    for t in trees:
+        for n in got[t][0]:
+            summary[f"{t} {n}"] = float(np.median([g[n] for g in got[t]]))
+    for n in got["other"][0]:
+        summary[f"this full / other {n}"] = float(np.median(
+            [a["full"] / b[n] for a, b in zip(got["this"], got["other"], strict=True)]))
+    print(f"median of {pairs} interleaved pairs ({trees['other']} as other):")
+    for key, v in summary.items():
+        print(f"  {key:34s} {v:.4f}")
+    return {"pairs": got, "median": summary}
+
+
 def main(argv=None) -> int:
     global CONFIG
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
@@ -210,8 +240,17 @@ def main(argv=None) -> int:
     ap.add_argument("--aspsim-examples", type=Path,
                     help="aspsim's examples/ folder (anc_processors.py), to run its FxLMS")
     ap.add_argument("--aspsim-seconds", type=float, default=2.0)
+    ap.add_argument("--against", type=Path,
+                    help="another checkout (e.g. a git worktree of main): run its bench and "
+                         "this one side by side, --pairs times, each round in fresh processes")
+    ap.add_argument("--pairs", type=int, default=7)
     a = ap.parse_args(argv)
     CONFIG = a.config
+    if a.against is not None:
+        res = run_pairs(a.against, a.pairs, a.seconds)
+        if a.json:
+            Path(a.json).write_text(json.dumps(res, indent=1))
+        return 0
     from bpc_rt.hoststeal import StealMeter, steal_text
     steal = StealMeter()
     res = {}

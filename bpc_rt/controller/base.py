@@ -187,6 +187,22 @@ class ControllerBase:
             y[...] = target
         return y
 
+    @classmethod
+    def warm(cls, *, dtype, variant, parallel, normalized) -> None:
+        """Compile (or load from numba's cache) the kernels of one combination: one block
+        through a tiny controller of this class (the compiled code depends on the dtype
+        and ``parallel`` only, not on the sizes)."""
+        g = np.full((2, 2, 3), 0.1)
+        threads = dict(n_threads=2, min_parallel_macs=0.0) if parallel else {}
+        ctl = cls(g, n_taps=3, step=1e-3, leakage=1e-3, groups=[([0], [0]), ([1], [1])],
+                  dtype=dtype, normalized=normalized, variant=variant, parallel=parallel,
+                  max_block=4, **threads)
+        try:
+            ctl.process(np.ones((1, 4), ctl.dtype), np.ones((2, 4), ctl.dtype),
+                        out=np.empty((2, 4), ctl.dtype))
+        finally:
+            ctl.close()
+
     def close(self):
         """Release what the controller holds (threads); nothing for a serial one."""
 

@@ -9,8 +9,6 @@ with the time-domain controller's :class:`~bpc_rt.errors.ConfigError`.
 
 from __future__ import annotations
 
-import numpy as np
-
 from .fd import FdBlockController
 from .time_domain import FxlmsController
 
@@ -54,21 +52,13 @@ def warm_up(dtypes=("float64", "float32"), variants=("sample", "block"),
         Number of combinations run.
     """
     n = 0
-    g = np.full((2, 2, 3), 0.1)
     for dt in dtypes:
         for par in parallel:
             for var in variants:
                 if var == "fd-block" and par:
                     continue                      # serial only
                 for norm in normalized:
-                    threads = dict(n_threads=2, min_parallel_macs=0.0) if par else {}
-                    ctl = make_controller(g, n_taps=3, step=1e-3, leakage=1e-3,
-                                          groups=[([0], [0]), ([1], [1])], dtype=dt,
-                                          normalized=norm, variant=var, parallel=bool(par),
-                                          max_block=4, **threads)
-                    x = np.ones((1, 4), ctl.dtype)
-                    e = np.ones((2, 4), ctl.dtype)
-                    ctl.process(x, e, out=np.empty((2, 4), ctl.dtype))
-                    ctl.close()
+                    VARIANTS[var].warm(dtype=dt, variant=var, parallel=bool(par),
+                                       normalized=norm)
                     n += 1
     return n

@@ -220,10 +220,11 @@ class FdBlockController(ControllerBase):
     def warm_up(self):
         """Compile (or load) the kernel for this controller's dtype; no effect on its state."""
         from ..progress import SlowNotice
-        from .factory import warm_up
         with SlowNotice("compiling the fd-block FXLMS kernel (first run after an install or "
                         "an edit; cached for the next runs)", after_s=2.0):
-            warm_up(dtypes=(self.dtype.name,), variants=("fd-block",), parallel=(False,))
+            for norm in (False, True):
+                self.warm(dtype=self.dtype.name, variant="fd-block", parallel=False,
+                          normalized=norm)
 
     def _run_block(self, x, e, target):
         """The one jitted call of a block."""

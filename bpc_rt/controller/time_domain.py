@@ -287,11 +287,11 @@ class FxlmsController(ControllerBase):
         stderr once it has taken a second.
         """
         from ..progress import SlowNotice
-        from .factory import warm_up
         with SlowNotice("compiling the FXLMS kernels (first run after an install or an edit; "
                         "cached for the next runs)", after_s=2.0):
-            warm_up(dtypes=(self.dtype.name,), variants=(self.variant,),
-                    parallel=(self.parallel,))
+            for norm in (False, True):
+                self.warm(dtype=self.dtype.name, variant=self.variant,
+                          parallel=self.parallel, normalized=norm)
 
     def _run_block(self, x, e, target):
         """The serial kernel, or the parallel hand-off (the slow path wakes the workers)."""

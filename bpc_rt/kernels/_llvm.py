@@ -49,9 +49,9 @@ from numba import types  # noqa: E402
 from numba.core import cgutils  # noqa: E402
 from numba.extending import intrinsic  # noqa: E402
 
-__all__ = ["SUPPORTED", "cas_seqcst", "dif4_op", "dit4_op", "gradient_tile", "lane_op",
-           "load_acquire", "load_seqcst", "pass_row", "pause", "radix2_op", "split_op",
-           "store_release", "store_seqcst", "tile_columns", "unsplit_op"]
+__all__ = ["SUPPORTED", "dif4_op", "dit4_op", "gradient_tile", "lane_op",
+           "load_acquire", "pass_row", "pause", "radix2_op", "split_op",
+           "store_release", "tile_columns", "unsplit_op"]
 
 # ---------------------------------------------------------------- atomics
 
@@ -86,24 +86,8 @@ def _store(ordering: str):
     return store
 
 
-@intrinsic
-def cas_seqcst(typingctx, arr, idx, expected, new):
-    """``arr[idx] = new`` if it holds ``expected`` (int64), atomically, sequentially
-    consistent: True if it did (a compare-and-swap: of two threads that race for one
-    element, exactly one wins)."""
-    def codegen(context, builder, sig, args):
-        ptr = _item_ptr(context, builder, sig, args)
-        old = context.cast(builder, args[2], sig.args[2], types.int64)
-        val = context.cast(builder, args[3], sig.args[3], types.int64)
-        res = builder.cmpxchg(ptr, old, val, "seq_cst", "seq_cst")
-        return builder.extract_value(res, 1)
-    return types.boolean(arr, types.intp, expected, new), codegen
-
-
 load_acquire = _load("acquire")
 store_release = _store("release")
-load_seqcst = _load("seq_cst")
-store_seqcst = _store("seq_cst")
 
 
 @intrinsic
