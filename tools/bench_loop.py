@@ -116,9 +116,18 @@ def kernel_only(cfg, n_blocks: int) -> float:
 
 
 def run_one(name: str, seconds: float) -> dict:
+    import tempfile
+
+    from bpc_rt.errors import Degrading, SafetyTrip
     from bpc_rt.modes.control import run_control
     cfg = make_cfg(name, seconds)
-    rep = run_control(cfg, out=lambda s: None).report
+    with tempfile.TemporaryDirectory() as tmp:   # the speed, whatever the run's outcome
+        path = Path(tmp) / "report.json"
+        try:
+            run_control(cfg, report=str(path), out=lambda s: None)
+        except (SafetyTrip, Degrading):
+            pass
+        rep = json.loads(path.read_text())
     stream = rep["stream_s"]          # what the card played in wall_s: the fade-out too
     n_blocks = int(round(stream * cfg.fs / cfg.audio.block))
     k, k_med = kernel_only(cfg, n_blocks)
@@ -209,7 +218,8 @@ def run_pairs(other: Path, pairs: int, seconds: float) -> dict:
                 out = Path(tmp) / f"{t}{k}.json"
                 env = dict(os.environ, PYTHONPATH=str(tree))
                 subprocess.run([sys.executable, str(tree / "tools" / "bench_loop.py"), "--runs",
-                                "1", "--seconds", str(seconds), "--json", str(out)],
+                                "1", "--seconds", str(seconds), "--json", str(out),
+                                "--config", str(Path(CONFIG).resolve())],
                                cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL)
                 res = json.loads(out.read_text())
                 got[t].append({n: v["median"]["loop_s_per_s"] for n, v in res.items()
