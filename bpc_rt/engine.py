@@ -33,8 +33,9 @@ from .kernels.engine_io import (C_ADAPT, C_ARMED, C_BADFRAMES, C_BLOCKS, C_HOLD,
                                  C_LOAD_REQ, C_TRIP, C_TRIP_ACK, C_TRIPS, C_XRUN, N_COUNTERS,
                                  N_DET, N_DETP, P_A_LONG, P_A_SHORT, P_CEILING, P_CLIP_BLOCKS,
                                  P_FAST, P_MIC, P_OFF_RATIO, P_SLOW, P_SLOW_BLOCKS,
-                                 P_TRIP_STEP, control_block, control_block_fd, detect_block,
-                                 io_in, io_out, load_staged, ring_read, shape_errors)
+                                 P_TRIP_STEP, BlockIO, control_block, control_block_fd,
+                                 detect_block, io_in, io_out, load_staged, ring_read,
+                                 shape_errors)
 from .signals import PrimarySignal
 from .plan import Plan
 
@@ -231,10 +232,12 @@ class Engine:
         """``_cargs``: the arguments of the fused block kernel after ``indata, outdata``,
         (its scalars are fixed but the output limit, whose setter binds again)."""
         p = self.plan
-        self._cargs = (self.cmd, self.x, self.e, self._e0, self.y, self.rec, self.blockstat,
-                       self.counters, self.gain, self.ref_in, p.mic_in, p.int_in, p.src_out,
-                       self._pri_out, self._kind, self._table, self.sig, self._fn, self._lvl,
-                       self._limit, self._kargs, self._sargs, self._targs)
+        io = BlockIO(cmd=self.cmd, x=self.x, e=self.e, e0=self._e0, y=self.y, rec=self.rec,
+                     blockstat=self.blockstat, counters=self.counters, gain=self.gain,
+                     ref_in=self.ref_in, mic_in=p.mic_in, int_in=p.int_in, src_out=p.src_out,
+                     pri_out=self._pri_out, kind=self._kind, table=self._table, sig=self.sig,
+                     freq_norm=self._fn, level=self._lvl, limit=self._limit)
+        self._cargs = (io, self._kargs, self._sargs, self._targs)
 
     # --- safety settings (main thread) -----------------------------------------
     @property

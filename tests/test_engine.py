@@ -148,7 +148,7 @@ def test_io_kernels_allocate_nothing_per_block():
         os.environ["NUMBA_NRT_STATS"] = "1"
         import numpy as np
         from numba.core.runtime import rtsys
-        from bpc_rt.kernels.engine_io import (N_COUNTERS, N_DET, N_DETP, control_block,
+        from bpc_rt.kernels.engine_io import (N_COUNTERS, N_DET, N_DETP, BlockIO, control_block,
                                               detect_block, io_in, io_out)
         from bpc_rt.controller import FxlmsController
         B, nin, nout, M, Q = 32, 34, 31, 30, 2
@@ -187,15 +187,15 @@ def test_io_kernels_allocate_nothing_per_block():
         c[3] = 1
 
         @njit
-        def fused(n, ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
-                  kargs, sargs, targs):
+        def fused(n, ind, outd, io, kargs, sargs, targs):
             for _ in range(n):
-                control_block(ind, outd, cmd, x, e, e0, y, rec, bs, c, g, -1, mic, inner, src,
-                              30, 0, table, sig, 0.1, 0.5, 1.0, kargs, sargs, targs)
+                control_block(ind, outd, io, kargs, sargs, targs)
         sargs = (det, detp, emic, offm, ysrc, sclip, esq, ysq, np.zeros_like(ctl.weight_state))
         targs = (np.ones((M + Q, 100)), np.full(M, 0.5))      # reproduction, weighted errors
-        fargs = (ind, outd, cmd, x, e, e0, y, rec, bs, c, g, mic, inner, src, table, sig,
-                 ctl._args, sargs, targs)
+        io = BlockIO(cmd=cmd, x=x, e=e, e0=e0, y=y, rec=rec, blockstat=bs, counters=c, gain=g,
+                     ref_in=-1, mic_in=mic, int_in=inner, src_out=src, pri_out=30, kind=0,
+                     table=table, sig=sig, freq_norm=0.1, level=0.5, limit=1.0)
+        fargs = (ind, outd, io, ctl._args, sargs, targs)
         fused(1, *fargs)
         f0 = rtsys.get_allocation_stats()
         fused(1, *fargs)

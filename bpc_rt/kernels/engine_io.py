@@ -35,7 +35,9 @@ copies it in and sets ``C_LOAD_DONE``.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import numpy as np
 from numba import njit
 
 from .fdblock import fd_block
@@ -428,33 +430,56 @@ def block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_o
                  ysrc, esq, ysq, e)
 
 
+class BlockIO(NamedTuple):
+    """What one fused block (:func:`control_block`) reads and writes besides the card's
+    buffers and the controller's state: the engine's arrays, its channel plan and the
+    reference's settings, all fixed for a stream but ``limit`` (rebound when it moves)."""
+    cmd: np.ndarray            # (B,) the primary's command this block
+    x: np.ndarray              # (1, B) the reference block
+    e: np.ndarray              # (M, B) the error block
+    e0: np.ndarray             # (M, B) zeros: the error while control is off or tripped
+    y: np.ndarray              # (J, B) the controller's output
+    rec: np.ndarray            # the ring of recorded blocks
+    blockstat: np.ndarray      # the ring of per-block output peaks
+    counters: np.ndarray       # the callback's counters (C_*)
+    gain: np.ndarray           # the output gain ramp
+    ref_in: int                # the reference's input channel, or -1 (internal)
+    mic_in: np.ndarray         # the error mics' input channels
+    int_in: np.ndarray         # the interior mics' input channels
+    src_out: np.ndarray        # the sources' output channels
+    pri_out: int               # the primary's output channel, or -1
+    kind: int                  # the internal reference's kind (signals.KIND_*)
+    table: np.ndarray          # its table of samples
+    sig: np.ndarray            # its phase state
+    freq_norm: float           # a tone's frequency over fs
+    level: float               # its level
+    limit: float               # the output ceiling, full scale
+
+
 @njit(cache=True, nogil=True)
-def control_block(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
-                  ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig, freq_norm,
-                  level, limit, kargs, sargs, targs):
+def control_block(indata, outdata, io, kargs, sargs, targs):
     """One whole block of the control loop in one call: inputs, controller, outputs,
     and the safety detector.
 
-    ``kargs`` is the serial FXLMS kernel's state tuple (its weights are
-    ``kargs[4]``); ``sargs`` the detector's arrays (see the module docstring);
-    ``targs`` = (target (M + Q, N), error gains (M,)) for :func:`shape_errors`.
-    While control is off, or tripped, the controller runs on the zero error
-    ``e0`` (its histories stay full; its weights only leak).
+    ``io`` a :class:`BlockIO`; ``kargs`` is the serial FXLMS kernel's state tuple (its
+    weights are ``kargs[4]``); ``sargs`` the detector's arrays (see the module
+    docstring); ``targs`` = (target (M + Q, N), error gains (M,)) for
+    :func:`shape_errors`. While control is off, or tripped, the controller runs on the
+    zero error ``io.e0`` (its histories stay full; its weights only leak).
     """
-    bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
-                             kind, table, sig, freq_norm, level, sargs, targs, kargs[4])
+    bad_in, adapt = block_in(indata, io.cmd, io.x, io.e, io.rec, io.counters, io.ref_in,
+                             io.mic_in, io.int_in, io.kind, io.table, io.sig, io.freq_norm,
+                             io.level, sargs, targs, kargs[4])
     if adapt:
-        fxlms_block(x, e, y, *kargs)
+        fxlms_block(io.x, io.e, io.y, *kargs)
     else:
-        fxlms_block(x, e0, y, *kargs)
-    block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
-              x, e, bad_in, sargs)
+        fxlms_block(io.x, io.e0, io.y, *kargs)
+    block_out(indata, outdata, io.y, io.cmd, io.blockstat, io.counters, io.gain, io.src_out,
+              io.pri_out, io.limit, io.x, io.e, bad_in, sargs)
 
 
 @njit(cache=True, nogil=False)
-def control_block_fd(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters, gain,
-                     ref_in, mic_in, int_in, src_out, pri_out, kind, table, sig,
-                     freq_norm, level, limit, kargs, sargs, targs):
+def control_block_fd(indata, outdata, io, kargs, sargs, targs):
     """:func:`control_block` with the fd-block kernel (``kargs`` its state tuple,
     weights ``kargs[1]``; see :mod:`bpc_rt.kernels.fdblock`).
 
@@ -462,11 +487,12 @@ def control_block_fd(indata, outdata, cmd, x, e, e0, y, rec, blockstat, counters
     released GIL lets the main thread in, which the callback then waits for
     on its way out (up to the switch interval, or a whole numpy call).
     """
-    bad_in, adapt = block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
-                             kind, table, sig, freq_norm, level, sargs, targs, kargs[1])
+    bad_in, adapt = block_in(indata, io.cmd, io.x, io.e, io.rec, io.counters, io.ref_in,
+                             io.mic_in, io.int_in, io.kind, io.table, io.sig, io.freq_norm,
+                             io.level, sargs, targs, kargs[1])
     if adapt:
-        fd_block(x, e, y, *kargs)
+        fd_block(io.x, io.e, io.y, *kargs)
     else:
-        fd_block(x, e0, y, *kargs)
-    block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit,
-              x, e, bad_in, sargs)
+        fd_block(io.x, io.e0, io.y, *kargs)
+    block_out(indata, outdata, io.y, io.cmd, io.blockstat, io.counters, io.gain, io.src_out,
+              io.pri_out, io.limit, io.x, io.e, bad_in, sargs)
