@@ -7,7 +7,7 @@ read-only install). :func:`ensure` runs first, once per process:
 
 * ``$NUMBA_CACHE_DIR`` set and writable: numba uses it (the unit's
   ``CacheDirectory=``);
-* unset: bpc-rt's cache folder (:func:`bpc_rt.store.cache_dir`, e.g.
+* unset: bpc-rt's cache folder (:func:`cache_dir`, e.g.
   ``~/.cache/bpc-rt/numba``) when it is writable;
 * otherwise a temporary folder, removed at exit (:func:`cleanup`): the kernels
   compile at every start, and one line on stderr says so and why.
@@ -29,11 +29,24 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["choose", "ensure", "cleanup", "cache_state", "source_hash"]
+__all__ = ["cache_dir", "choose", "ensure", "cleanup", "cache_state", "source_hash"]
 
 _STATE: dict = {}
 _HASH: list = []
 _KERNELS = Path(__file__).with_name("kernels")
+
+
+def cache_dir() -> Path | None:
+    """bpc-rt's per-user cache folder: ``$BPC_RT_CACHE_DIR``, systemd's
+    ``$CACHE_DIRECTORY``, ``$XDG_CACHE_HOME/bpc-rt`` or ``~/.cache/bpc-rt``
+    (None when there is no home to put it in)."""
+    for var, sub in (("BPC_RT_CACHE_DIR", ""), ("CACHE_DIRECTORY", ""),
+                     ("XDG_CACHE_HOME", "bpc-rt")):
+        v = os.environ.get(var)
+        if v:
+            return Path(v.split(":")[0]) / sub
+    home = Path.home() if "HOME" in os.environ else None
+    return None if home is None else home / ".cache" / "bpc-rt"
 
 
 def source_hash() -> str:
@@ -70,7 +83,6 @@ def choose() -> tuple[Path | None, bool, str | None]:
     if given:
         folder, why = Path(given), f"NUMBA_CACHE_DIR={given} is not writable"
     else:
-        from .store import cache_dir
         base = cache_dir()
         folder = None if base is None else base / "numba"
         why = ("no cache folder (no $HOME, $XDG_CACHE_HOME or $BPC_RT_CACHE_DIR)"

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .jitcache import cache_dir
+
 __all__ = ["atomic_savez", "atomic_write_bytes", "atomic_write_json", "atomic_writer",
            "load_paths", "read_paths", "remove_stale_temporaries", "save_figure", "save_paths",
            "to_jsonable"]
@@ -116,19 +118,6 @@ def atomic_savez(path, **arrays) -> None:
 def atomic_write_bytes(path, data: bytes) -> None:
     with atomic_writer(path, "wb") as f:
         f.write(data)
-
-
-def cache_dir() -> Path | None:
-    """bpc-rt's per-user cache folder: ``$BPC_RT_CACHE_DIR``, systemd's
-    ``$CACHE_DIRECTORY``, ``$XDG_CACHE_HOME/bpc-rt`` or ``~/.cache/bpc-rt``
-    (None when there is no home to put it in)."""
-    for var, sub in (("BPC_RT_CACHE_DIR", ""), ("CACHE_DIRECTORY", ""),
-                     ("XDG_CACHE_HOME", "bpc-rt")):
-        v = os.environ.get(var)
-        if v:
-            return Path(v.split(":")[0]) / sub
-    home = Path.home() if "HOME" in os.environ else None
-    return None if home is None else home / ".cache" / "bpc-rt"
 
 
 def cached_array(name: str, key: bytes, compute, *, valid) -> np.ndarray:
