@@ -75,6 +75,12 @@ def _cli_status(d):
     return json.loads(r.stdout)
 
 
+def _ctrl_c_able():
+    """SIGINT at its default in the child: a test run started in the background (a
+    non-interactive shell's ``&``) ignores SIGINT, and its children would inherit that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _listening_addresses(port):
     """Local addresses (hex, as in /proc/net/tcp*) of sockets listening on ``port``."""
     out = []
@@ -161,7 +167,8 @@ def test_serve_listens_on_localhost_by_default(running):
     assert parse_listen(None) == ("127.0.0.1", 8765)
     assert parse_listen("9000") == ("127.0.0.1", 9000)
     p = subprocess.Popen(BPC + ["status", "--state-dir", str(running), "--serve", "0"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=_ctrl_c_able)
     try:
         line = p.stdout.readline()
         assert line.startswith("serving http://127.0.0.1:"), line + p.stderr.read()
@@ -180,7 +187,8 @@ def test_watch_redraws_and_ctrl_c_exits_0(running):
     p = subprocess.Popen(BPC + ["status", "--state-dir", str(running), "--watch"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=dict(os.environ, COLUMNS="120", TERM="xterm",
-                                  FORCE_COLOR="1", TTY_INTERACTIVE="1"))
+                                  FORCE_COLOR="1", TTY_INTERACTIVE="1"),
+                         preexec_fn=_ctrl_c_able)
     try:
         time.sleep(4.0)
         p.send_signal(signal.SIGINT)
