@@ -139,6 +139,7 @@ def _record(cfg, geo, plan, exc, svc, backend=None):
             info = Supervisor(be, run, svc, log=lambda s: None, tick_s=0.25).run_loop()
         finally:
             run.bar.close()
+            svc.notify.keepalive()
     if info.signal is not None:
         raise Stopped(f"identification stopped by {info.signal} after "
                       f"{info.blocks * plan.block / plan.fs:.1f} s of "

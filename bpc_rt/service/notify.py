@@ -47,6 +47,7 @@ class Notifier:
                 self.watchdog_s = v / 1e6
         self.sent: list[str] = []   # the last few messages, for the status file and tests
         self._last_ping = None
+        self._stopping = False          # STOPPING=1 sent: keepalive() sends nothing
 
     @property
     def enabled(self) -> bool:
@@ -88,8 +89,9 @@ class Notifier:
 
         For the work outside the stream that can outlast ``WatchdogSec`` (a solve, a
         plot, large files): call it whenever that work makes progress, so that the
-        pings stop when it stalls. False when nothing was sent."""
-        if self.watchdog_s is None:
+        pings stop when it stalls. Nothing after :meth:`stopping`. False when nothing was
+        sent."""
+        if self.watchdog_s is None or self._stopping:
             return False
         now = time.monotonic()
         if self._last_ping is not None and now - self._last_ping < self.watchdog_s / 4.0:
@@ -102,6 +104,7 @@ class Notifier:
         return self.send("RELOADING=1", f"MONOTONIC_USEC={usec}")
 
     def stopping(self, status: str | None = None) -> bool:
+        self._stopping = True
         return self.send("STOPPING=1", *([f"STATUS={status}"] if status else []))
 
     def close(self) -> None:

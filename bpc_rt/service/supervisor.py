@@ -206,6 +206,7 @@ class Supervisor:
                 run.tick(self.info.blocks)       # the last of the run, before the fade
             except Exception:  # noqa: BLE001 - the stop goes on
                 pass
+            svc.notify.keepalive()               # the stream's end is progress too
             try:
                 if sig.stop is not None:
                     svc.notify.stopping(f"stopping on {sig.stop}")
@@ -213,6 +214,7 @@ class Supervisor:
                 self._fade_out()
             finally:
                 be.stop()
+                svc.notify.keepalive()
             self.info.wall_s = time.monotonic() - t0
             self.info.host_steal_share = steal.share()
             self.info.stream_blocks = eng.blocks_done()
