@@ -31,7 +31,7 @@ freq: $(BIN)/.installed-run
 	$(BIN)/bpc-rt simulate freq --config configs/paper-sim.yaml --out $(OUT)/freq
 
 test: $(BIN)/.installed-test
-	$(BIN)/python -m pytest -q -n 2 --durations=15
+	$(BIN)/python -m pytest -q --durations=15
 
 bench: $(BIN)/.installed-test
 	$(BIN)/python tools/bench_kernel.py --json $(OUT)/bench_kernel.json
