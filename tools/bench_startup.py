@@ -17,9 +17,8 @@ install compiles (cold), so run it twice.
 clock at each: ``import``, ``config``, ``plan`` (geometry and channel
 plan), ``model`` (the from-plant paths), ``controller`` (build),
 ``ctl_warm`` (the FXLMS kernels from numba's cache, or compiled),
-``engine_warm`` (the callback's kernels), ``backend`` (the loopback plant),
-``card_loop`` (the loopback card's jitted block loop, ``LoopbackBackend.prepare``),
-``first_block``.
+``engine_warm`` (the callback's kernels), ``backend`` (the loopback plant, its
+kernel compiled or loaded as the card is built), ``first_block``.
 """
 
 from __future__ import annotations
@@ -68,8 +67,6 @@ eng.warm_up()
 stamp("engine_warm")
 be = make_backend(cfg, geo, plan, primary)
 stamp("backend")
-getattr(be, "prepare", lambda cb: None)(eng.callback)
-stamp("card_loop")
 be.start(eng.callback)
 be.advance(1)
 stamp("first_block")
