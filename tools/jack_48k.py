@@ -44,7 +44,8 @@ at the tone at the error mics in float32 and in float64 alike), the card's
 samples are float32 anyway, and it reads half the bytes per block.
 
 Measured (``python tools/jack_48k.py --seconds 60``, float32, this 2-core
-machine, one session, 60 s runs). Before the lane FFTs were vector code: five
+machine, one session, 60 s runs, with the lane FFTs in LLVM IR, plain numba loops
+since 2026-12-22: see docs/perf.md). Before the lane FFTs were vector code: five
 of eight met the criterion (0 xruns, p99.9 / half period 0.49-0.92, callback
 p50 0.55-0.86 ms); three did not, in a slow spell of the host (p50 0.80-0.88
 ms): p99.9 / half period 1.01, 1.02 and 1.06, one xrun in two of them. After

@@ -12,10 +12,7 @@ otherwise. What it gives, each inlined into its jitted callers' machine code:
   FXLMS worker pool, :mod:`bpc_rt.kernels.pool`); numba has no atomics;
 * :func:`pass_row` and :func:`gradient_tile`, the sample update's vector
   passes (:mod:`bpc_rt.kernels.fxlms`): numba's loops cannot give them one
-  base address for many history rows, nor keep a tile of sums in registers;
-* the lane-batched FFT butterflies (``dif4_op`` ... ``radix2_op``, made by
-  :func:`lane_op`) of :mod:`bpc_rt.kernels.fft`: numba's loops over the lanes
-  stayed scalar.
+  base address for many history rows, nor keep a tile of sums in registers.
 
 Results are bit-for-bit those of the scalar arithmetic they replace, in the
 order stated in each docstring.
@@ -49,9 +46,8 @@ from numba import types  # noqa: E402
 from numba.core import cgutils  # noqa: E402
 from numba.extending import intrinsic  # noqa: E402
 
-__all__ = ["SUPPORTED", "dif4_op", "dit4_op", "gradient_tile", "lane_op",
-           "load_acquire", "pass_row", "pause", "radix2_op", "split_op",
-           "store_release", "tile_columns", "unsplit_op"]
+__all__ = ["SUPPORTED", "gradient_tile", "load_acquire", "pass_row", "pause",
+           "store_release", "tile_columns"]
 
 # ---------------------------------------------------------------- atomics
 
@@ -278,185 +274,3 @@ def gradient_tile(typingctx, rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf,
         return context.get_dummy_value()
 
     return types.void(rf, p0, cstride, nch, cf, c0, cstep, nq, nrows, pf, q0), codegen
-
-
-# ---------------------------------------------------------------- FFT lanes
-
-def lane_op(n_in, n_out, n_par, math, name):
-    """A numba intrinsic ``op(in_0 .. in_{n_in-1}, out_0 .. out_{n_out-1}, p_0 ..
-    p_{n_par-1}, nl)``: for every lane ``c < nl``, ``out_j[c] = math(in_*[c], p_*)_j``,
-    on 1-D rows of one float dtype (parameters cast to it), in vectors.
-
-    Written in LLVM IR because numba's loops over the lanes vectorised badly: with the
-    rows written also read (in place), or many rows in one loop, the compiler's overlap
-    checks exceed its limit and it keeps the scalar loop. Every input of a lane
-    vector is loaded before any output is stored, so outputs may be input rows (in
-    place), and inputs may repeat (a zero row), as may outputs (a junk row). Full vectors
-    of 512 bits, then (float32) one of 256, then single lanes; rows whose inner stride is
-    not the item size take a scalar loop. ``math(builder, ins, pars)`` builds the
-    outputs from LLVM values, vectors or scalars alike.
-    """
-    n_rows = n_in + n_out
-
-    def typer(args):
-        rows, pars, nl = args[:n_rows], args[n_rows:-1], args[-1]
-        dt = rows[0].dtype
-        if not (all(isinstance(r, types.Array) and r.ndim == 1 and r.dtype == dt
-                    for r in rows) and all(isinstance(v, types.Number) for v in pars)
-                and isinstance(nl, types.Integer)):
-            return None
-
-        def codegen(context, builder, sig, vals):
-            i1, i32, i64 = ir.IntType(1), ir.IntType(32), ir.IntType(64)
-            elt = context.get_value_type(dt)
-            item = dt.bitwidth // 8
-            arys = [context.make_array(sig.args[k])(context, builder, vals[k])
-                    for k in range(n_rows)]
-            ps = [context.cast(builder, vals[n_rows + j], sig.args[n_rows + j], dt)
-                  for j in range(n_par)]
-            n = context.cast(builder, vals[-1], sig.args[-1], types.int64)
-            contig = ir.Constant(i1, 1)
-            for a in arys:
-                st = builder.extract_value(a.strides, 0)
-                contig = builder.and_(contig, builder.icmp_signed("==", st,
-                                                                  ir.Constant(i64, item)))
-
-            def run(ptrs, pars, load, store):
-                outs = math(builder, [load(p) for p in ptrs[:n_in]], pars)
-                for p, v in zip(ptrs[n_in:], outs, strict=True):
-                    store(v, p)
-
-            def step(width, off):
-                """Lanes ``off .. off + width`` (contiguous rows)."""
-                if width == 1:
-                    run([builder.gep(a.data, [off]) for a in arys], ps, builder.load,
-                        builder.store)
-                    return
-                vec = ir.VectorType(elt, width)
-                undef = ir.Constant(vec, ir.Undefined)
-                zeros = ir.Constant(ir.VectorType(i32, width), [0] * width)
-
-                def bcast(v):
-                    v = builder.insert_element(undef, v, ir.Constant(i32, 0))
-                    return builder.shuffle_vector(v, undef, zeros)
-
-                run([builder.bitcast(builder.gep(a.data, [off]), vec.as_pointer())
-                     for a in arys], [bcast(v) for v in ps],
-                    lambda p: builder.load(p, align=item),
-                    lambda v, p: builder.store(v, p, align=item))
-
-            width = 512 // dt.bitwidth
-            with builder.if_else(contig) as (vector_path, strided_path):
-                with vector_path:
-                    nvec = builder.sdiv(n, ir.Constant(i64, width))
-                    with cgutils.for_range(builder, nvec) as loop:
-                        step(width, builder.mul(loop.index, ir.Constant(i64, width)))
-                    done = builder.mul(nvec, ir.Constant(i64, width))
-                    if width > 8:                   # float32: one half vector of 8 lanes
-                        more = builder.icmp_signed(">=", builder.sub(n, done),
-                                                   ir.Constant(i64, 8))
-                        with builder.if_then(more):
-                            step(8, done)
-                        done = builder.select(more, builder.add(done, ir.Constant(i64, 8)),
-                                              done)
-                    with cgutils.for_range_slice(builder, done, n, ir.Constant(i64, 1),
-                                                 inc=True) as (idx, _):
-                        step(1, idx)
-                with strided_path:
-                    with cgutils.for_range(builder, n) as loop:
-                        run([cgutils.get_item_pointer2(
-                            context, builder, a.data, cgutils.unpack_tuple(builder, a.shape, 1),
-                            cgutils.unpack_tuple(builder, a.strides, 1), sig.args[k].layout,
-                            [loop.index]) for k, a in enumerate(arys)], ps, builder.load,
-                            builder.store)
-            return context.get_dummy_value()
-
-        return types.void(*args), codegen
-
-    # numba's intrinsics take named positional parameters only (no *args)
-    names = ", ".join(f"a{k}" for k in range(n_rows + n_par + 1))
-    scope = {"typer": typer}
-    exec(f"def {name}(typingctx, {names}):\n    return typer(({names},))\n", scope)
-    return intrinsic(scope[name])
-
-
-def _cmul(b, ur, ui, wr, wi):
-    """``(ur + 1j ui) (wr + 1j wi)``."""
-    return b.fsub(b.fmul(ur, wr), b.fmul(ui, wi)), b.fadd(b.fmul(ur, wi), b.fmul(ui, wr))
-
-
-def _dif4_math(b, a, p):
-    """Radix-2^2 decimation in frequency: ``t0 = a0 + a2``, ``t1 = a1 + a3``, ``t2 = a0 -
-    a2``, ``t3 = -1j (a1 - a3)``; ``b0 = t0 + t1``, ``b1 = (t0 - t1) w^2k``, ``b2 = (t2 +
-    t3) w^k``, ``b3 = (t2 - t3) w^3k`` (``p``: ``w^k, w^2k, w^3k`` as (re, im))."""
-    add, sub = b.fadd, b.fsub
-    r0, r1, r2, r3, i0, i1, i2, i3 = a
-    w1r, w1i, w2r, w2i, w3r, w3i = p
-    t0r, t0i, t1r, t1i = add(r0, r2), add(i0, i2), add(r1, r3), add(i1, i3)
-    t2r, t2i, t3r, t3i = sub(r0, r2), sub(i0, i2), sub(i1, i3), sub(r3, r1)
-    o1 = _cmul(b, sub(t0r, t1r), sub(t0i, t1i), w2r, w2i)
-    o2 = _cmul(b, add(t2r, t3r), add(t2i, t3i), w1r, w1i)
-    o3 = _cmul(b, sub(t2r, t3r), sub(t2i, t3i), w3r, w3i)
-    return add(t0r, t1r), o1[0], o2[0], o3[0], add(t0i, t1i), o1[1], o2[1], o3[1]
-
-
-def _dit4_math(b, a, p):
-    """The transpose of :func:`_dif4_math` (conjugate twiddles), outputs times ``p[6]``."""
-    add, sub = b.fadd, b.fsub
-    r0, r1, r2, r3, i0, i1, i2, i3 = a
-    w1r, w1i, w2r, w2i, w3r, w3i, s = p
-    u1r, u1i = _cmul(b, r1, i1, w2r, b.fneg(w2i))
-    u2r, u2i = _cmul(b, r2, i2, w1r, b.fneg(w1i))
-    u3r, u3i = _cmul(b, r3, i3, w3r, b.fneg(w3i))
-    t0r, t0i, t1r, t1i = add(r0, u1r), add(i0, u1i), sub(r0, u1r), sub(i0, u1i)
-    t2r, t2i, t3r, t3i = add(u2r, u3r), add(u2i, u3i), sub(u2r, u3r), sub(u2i, u3i)
-    out = (add(t0r, t2r), sub(t1r, t3i), sub(t0r, t2r), add(t1r, t3i),   # t1 +- 1j t3
-           add(t0i, t2i), add(t1i, t3r), sub(t0i, t2i), sub(t1i, t3r))
-    return [b.fmul(v, s) for v in out]
-
-
-def _const(v, x):
-    """The constant ``x`` of ``v``'s LLVM type (a vector's lanes all ``x``)."""
-    t = v.type
-    return ir.Constant(t, [x] * t.count if isinstance(t, ir.VectorType) else x)
-
-
-def _split_math(b, a, p):
-    """The forward real split of bin ``k``: ``a`` = ``z[k], z[m-k]`` (re, im), ``p`` =
-    ``split[k]`` (re, im): ``E + split[k] O`` with ``E = (z[k] + conj z[m-k]) / 2``,
-    ``O = -0.5j (z[k] - conj z[m-k])``."""
-    ar, ai, br, ib = a
-    sr, si = p
-    half = _const(ar, 0.5)
-    bi = b.fneg(ib)
-    er, ei = b.fmul(b.fadd(ar, br), half), b.fmul(b.fadd(ai, bi), half)
-    dr, di = b.fmul(b.fsub(ai, bi), half), b.fneg(b.fmul(b.fsub(ar, br), half))
-    pr, pi = _cmul(b, dr, di, sr, si)
-    return b.fadd(er, pr), b.fadd(ei, pi)
-
-
-def _unsplit_math(b, a, p):
-    """The inverse of :func:`_split_math` for bin ``k``: ``a`` = the spectrum's bins
-    ``k, m-k`` (re, im), ``p`` = ``conj(split[k])`` (re, im) and ``f`` (0 for bin 0,
-    whose imaginary parts are ignored, else 1); returns ``E + 1j O`` (re, im)."""
-    ra, ia, rb, ib = a
-    sr, si, f = p
-    half = _const(ra, 0.5)
-    ai, bi = b.fmul(ia, f), b.fneg(b.fmul(ib, f))
-    er, ei = b.fmul(b.fadd(ra, rb), half), b.fmul(b.fadd(ai, bi), half)
-    dr, di = b.fmul(b.fsub(ra, rb), half), b.fmul(b.fsub(ai, bi), half)
-    orr, oi = _cmul(b, dr, di, sr, si)
-    return b.fsub(er, oi), b.fadd(ei, orr)
-
-
-def _radix2_math(b, a, p):
-    """``(a0 + a1, a0 - a1)`` on (re, im) rows ``r0, r1, i0, i1``."""
-    r0, r1, i0, i1 = a
-    return b.fadd(r0, r1), b.fsub(r0, r1), b.fadd(i0, i1), b.fsub(i0, i1)
-
-
-dif4_op = lane_op(8, 8, 6, _dif4_math, "_dif4_op")
-dit4_op = lane_op(8, 8, 7, _dit4_math, "_dit4_op")
-split_op = lane_op(4, 2, 2, _split_math, "_split_op")
-unsplit_op = lane_op(4, 2, 3, _unsplit_math, "_unsplit_op")
-radix2_op = lane_op(4, 4, 0, _radix2_math, "_radix2_op")

@@ -32,11 +32,6 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from ._llvm import dif4_op as _dif4_op
-from ._llvm import dit4_op as _dit4_op
-from ._llvm import radix2_op as _radix2_op
-from ._llvm import split_op as _split_op
-from ._llvm import unsplit_op as _unsplit_op
 
 __all__ = ["RfftPlan", "rfft_plan", "rfft", "irfft", "cfft_inplace", "LanePlan", "lane_plan",
            "rfft_lanes", "irfft_lanes"]
@@ -201,9 +196,7 @@ def irfft(spec, out, work, rev, tw, split):
 # replaced ran 1.6x the one-channel FFT per transform, these 2.5x). No bit-reversal pass: the
 # forward transform is decimation-in-frequency (natural order in, bit-reversed out) and
 # the real split reads its bins through the permutation; the inverse is the transpose
-# (the unsplit writes bit-reversed, decimation-in-time brings natural order back). The
-# loops over the lanes are LLVM vector code (:func:`bpc_rt.kernels._llvm.lane_op`): numba's
-# own stayed scalar.
+# (the unsplit writes bit-reversed, decimation-in-time brings natural order back).
 
 
 class LanePlan(NamedTuple):
@@ -275,17 +268,53 @@ def _dif4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, 
           nl):
     """One radix-2^2 decimation-in-frequency butterfly on lanes ``< nl``: points ``a``
     (rows: real parts ``ar*``, imaginary ``ai*``) into ``b`` (may be the same rows);
-    ``t`` the pass's twiddle row ``w^k, w^2k, w^3k`` (see :func:`_dif4_math`)."""
-    _dif4_op(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3,
-             t[0], t[1], t[2], t[3], t[4], t[5], nl)
+    ``t`` the pass's twiddle row ``w^k, w^2k, w^3k`` as (re, im) pairs.
+
+    ``t0 = a0 + a2``, ``t1 = a1 + a3``, ``t2 = a0 - a2``, ``t3 = -1j (a1 - a3)``;
+    ``b0 = t0 + t1``, ``b1 = (t0 - t1) w^2k``, ``b2 = (t2 + t3) w^k``,
+    ``b3 = (t2 - t3) w^3k``. Each lane is read whole before it is written.
+    """
+    w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
+    for c in range(nl):
+        r0, r1, r2, r3 = ar0[c], ar1[c], ar2[c], ar3[c]
+        i0, i1, i2, i3 = ai0[c], ai1[c], ai2[c], ai3[c]
+        t0r, t0i, t1r, t1i = r0 + r2, i0 + i2, r1 + r3, i1 + i3
+        t2r, t2i, t3r, t3i = r0 - r2, i0 - i2, i1 - i3, r3 - r1
+        ur, ui = t0r - t1r, t0i - t1i
+        vr, vi = t2r + t3r, t2i + t3i
+        xr, xi = t2r - t3r, t2i - t3i
+        br0[c] = t0r + t1r
+        bi0[c] = t0i + t1i
+        br1[c] = ur * w2r - ui * w2i
+        bi1[c] = ur * w2i + ui * w2r
+        br2[c] = vr * w1r - vi * w1i
+        bi2[c] = vr * w1i + vi * w1r
+        br3[c] = xr * w3r - xi * w3i
+        bi3[c] = xr * w3i + xi * w3r
 
 
 @njit(**_JIT, inline="always")
 def _dit4(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3, t,
           scale, nl):
-    """The transpose of :func:`_dif4` (conjugate twiddles), outputs times ``scale``."""
-    _dit4_op(ar0, ar1, ar2, ar3, ai0, ai1, ai2, ai3, br0, br1, br2, br3, bi0, bi1, bi2, bi3,
-             t[0], t[1], t[2], t[3], t[4], t[5], scale, nl)
+    """The transpose of :func:`_dif4` (conjugate twiddles), outputs times ``scale`` (of
+    the rows' dtype)."""
+    w1r, w1i, w2r, w2i, w3r, w3i = t[0], t[1], t[2], t[3], t[4], t[5]
+    for c in range(nl):
+        r0, r1, r2, r3 = ar0[c], ar1[c], ar2[c], ar3[c]
+        i0, i1, i2, i3 = ai0[c], ai1[c], ai2[c], ai3[c]
+        u1r, u1i = r1 * w2r + i1 * w2i, i1 * w2r - r1 * w2i
+        u2r, u2i = r2 * w1r + i2 * w1i, i2 * w1r - r2 * w1i
+        u3r, u3i = r3 * w3r + i3 * w3i, i3 * w3r - r3 * w3i
+        t0r, t0i, t1r, t1i = r0 + u1r, i0 + u1i, r0 - u1r, i0 - u1i
+        t2r, t2i, t3r, t3i = u2r + u3r, u2i + u3i, u2r - u3r, u2i - u3i
+        br0[c] = (t0r + t2r) * scale
+        br1[c] = (t1r - t3i) * scale
+        br2[c] = (t0r - t2r) * scale
+        br3[c] = (t1r + t3i) * scale
+        bi0[c] = (t0i + t2i) * scale
+        bi1[c] = (t1i + t3r) * scale
+        bi2[c] = (t0i - t2i) * scale
+        bi3[c] = (t1i - t3r) * scale
 
 
 @njit(**_JIT, fastmath=True)
@@ -293,7 +322,12 @@ def _radix2_lanes(zr, zi, nl):
     """The last (first) radix-2 stage of span 1, no twiddles."""
     for s in range(0, zr.shape[0], 2):
         r0, r1, i0, i1 = zr[s], zr[s + 1], zi[s], zi[s + 1]
-        _radix2_op(r0, r1, i0, i1, r0, r1, i0, i1, nl)
+        for c in range(nl):
+            a, b, u, v = r0[c], r1[c], i0[c], i1[c]
+            r0[c] = a + b
+            r1[c] = a - b
+            i0[c] = u + v
+            i1[c] = u - v
 
 
 @njit(**_JIT, fastmath=True)
@@ -323,6 +357,7 @@ def _dit_lanes(zr, zi, nl, tw4, offs, p1):
     (passes ``< p1`` left to the caller), the transpose of :func:`_dif_lanes`:
     bit-reversed order in, natural out."""
     m = zr.shape[0]
+    one = zr.dtype.type(1.0)
     n_pass = 0
     h = m // 2
     while h >= 2:
@@ -339,7 +374,7 @@ def _dit_lanes(zr, zi, nl, tw4, offs, p1):
                 a, b, c, d = s + k, s + k + q, s + k + h, s + k + h + q
                 _dit4(zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d],
                       zr[a], zr[b], zr[c], zr[d], zi[a], zi[b], zi[c], zi[d], tw4[o + k],
-                      1.0, nl)
+                      one, nl)
 
 
 @njit(**_JIT, fastmath=True)
@@ -397,11 +432,16 @@ def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
         outi[0, c] = 0.0
         outr[m, c] = r0[c] - i0[c]
         outi[m, c] = 0.0
+    half = zr.dtype.type(0.5)
     for k in range(1, m):
-        sr = spl[k, 0]
-        si = spl[k, 1]
-        _split_op(zr[rev[k]], zi[rev[k]], zr[rev[m - k]], zi[rev[m - k]], outr[k], outi[k],
-                  sr, si, nl)
+        # E + split[k] O, E = (z[k] + conj z[m-k]) / 2, O = -0.5j (z[k] - conj z[m-k])
+        sr, si = spl[k, 0], spl[k, 1]
+        ar, ai, br, bi = zr[rev[k]], zi[rev[k]], zr[rev[m - k]], zi[rev[m - k]]
+        yr, yi = outr[k], outi[k]
+        for c in range(nl):
+            dr, di = (ai[c] + bi[c]) * half, (br[c] - ar[c]) * half
+            yr[c] = (ar[c] + br[c]) * half + dr * sr - di * si
+            yi[c] = (ai[c] - bi[c]) * half + dr * si + di * sr
 
 
 @njit(**_JIT, fastmath=True)
@@ -428,13 +468,20 @@ def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
     m = zr.shape[0]
     t1 = t0 + out.shape[0]
     junk = pad[0]
+    half = zr.dtype.type(0.5)
     for k in range(m):
-        sr = spl[k, 0]
-        si = -spl[k, 1]                     # conj(split[k])
-        f = 0.0 if k == 0 else 1.0
-        _unsplit_op(specr[k], speci[k], specr[m - k], speci[m - k], zr[rev[k]], zi[rev[k]],
-                    sr, si, f, nl)
-    scale = 1.0 / m
+        # the inverse of the forward split: E + 1j O, O = conj(split[k]) (X[k] - conj X[m-k]) / 2
+        sr, si = spl[k, 0], -spl[k, 1]
+        f = zr.dtype.type(0.0 if k == 0 else 1.0)  # bin 0: imaginary parts ignored
+        ra, ia, rb, ib = specr[k], speci[k], specr[m - k], speci[m - k]
+        yr, yi = zr[rev[k]], zi[rev[k]]
+        for c in range(nl):
+            ai, bi = ia[c] * f, -ib[c] * f
+            dr, di = (ra[c] - rb[c]) * half, (ai - bi) * half
+            er, ei = (ra[c] + rb[c]) * half, (ai + bi) * half
+            yr[c] = er - (dr * si + di * sr)
+            yi[c] = ei + (dr * sr - di * si)
+    scale = zr.dtype.type(1.0 / m)
     if m < 4:
         _dit_lanes(zr, zi, nl, tw4, offs, 0)
         for k in range(m):
