@@ -140,9 +140,9 @@ def test_callback_cpu_time_tells_work_from_not_running():
 
 
 def test_io_kernels_allocate_nothing_per_block():
-    # Driven from a jitted loop, so that the count is the kernels' own: a call from
-    # Python also wraps each array argument in a meminfo (a small struct, no data),
-    # once per call and the same for every call, which this test does not count.
+    # Driven from a jitted loop (the kernels' own allocations), then as the callback
+    # calls it, from Python (where numba with its runtime on would wrap each array
+    # argument in a meminfo: a malloc each).
     code = textwrap.dedent("""
         import os
         os.environ["NUMBA_NRT_STATS"] = "1"
@@ -204,6 +204,11 @@ def test_io_kernels_allocate_nothing_per_block():
         f2 = rtsys.get_allocation_stats()
         assert f2.alloc - f1.alloc <= f1.alloc - f0.alloc, (f1.alloc - f0.alloc,
                                                              f2.alloc - f1.alloc)
+        p0 = rtsys.get_allocation_stats()
+        for _ in range(100):
+            control_block(*fargs)
+        p1 = rtsys.get_allocation_stats()
+        assert p1.alloc == p0.alloc and p1.mi_alloc == p0.mi_alloc, (p0, p1)
         print(s1.alloc - s0.alloc, s2.alloc - s1.alloc)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

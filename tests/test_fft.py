@@ -83,7 +83,7 @@ def test_lane_transforms_match_numpy_and_invert(n, dtype):
         x = np.zeros((n, width), dtype)
         x[t0:t1] = rng.standard_normal((t1 - t0, width))
         outr, outi = np.full((2, n // 2 + 1, width), 7.0, dtype)
-        rfft_lanes(x[t0:t1].copy(), outr, outi, zr, zi, nl, *plan.tables, t0, pad)
+        rfft_lanes(x[t0:t1].copy(), outr, outi, zr, zi, nl, plan.tables, t0, pad)
         assert not pad.any()
         ref = np.fft.rfft(x.astype(np.float64), axis=0)[:, :nl]
         assert np.abs(outr[:, :nl] + 1j * outi[:, :nl] - ref).max() <= tol * np.abs(ref).max()
@@ -91,7 +91,7 @@ def test_lane_transforms_match_numpy_and_invert(n, dtype):
         outi[0] += 3.0                  # the imaginary parts of DC and Nyquist are ignored
         outi[-1] -= 2.0
         back = np.zeros((t1 - t0, width), dtype)
-        irfft_lanes(outr, outi, back, zr, zi, nl, *plan.tables, t0, pad)
+        irfft_lanes(outr, outi, back, zr, zi, nl, plan.tables, t0, pad)
         assert np.abs(back[:, :nl] - x[t0:t1, :nl]).max() <= tol * np.abs(x).max()
         assert not back[:, nl:].any()
         pad[...] = 0

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ConfigError
-from ..kernels.fdblock import fd_block
+from ..kernels.fdblock import FdState, fd_block
 from ..kernels.fft import lane_plan, rfft_plan
 from .base import ControllerBase
 from .sizing import _check_groups, _pow2, fd_macs_per_block, fd_sizes
@@ -148,13 +148,12 @@ class FdBlockController(ControllerBase):
         self._qgrp = qgrp.astype(np.int64)
         self._par = np.array([self.step, self.leakage, self.eps])
         self._ipar = np.array([L, int(self.normalized), I, B], np.int64)
-        names = ("xh", "w", "wl", "wsr", "wsi", "osr", "osi", "ob", "eb", "esr", "esi", "gsr",
-                 "gsi", "gb", "zr", "zi", "ere", "eim", "etr", "eti", "tsr", "tsi", "et", "ftr",
-                 "fti", "xor", "xoi", "xgr", "xgi", "spec", "work", "xr", "gre", "gim", "lamv",
-                 "muv", "pe", "zq", "psum")
-        self._args = tuple(a[k] for k in names) + (
-            po.rev, po.tw, po.split, pg.rev, pg.tw, pg.split, lo.tables, lf.tables, lg.tables,
-            a["pad"], self._grp, self._mics, qpos, self._qgrp, self._par, self._ipar)
+        arrays = {k: v for k, v in a.items() if k not in ("w", "wl")}
+        self._args = FdState(
+            w3=a["w"], w=a["wl"], **arrays, rev_o=po.rev, tw_o=po.tw, split_o=po.split,
+            rev_g=pg.rev, tw_g=pg.tw, split_g=pg.split, lp_o=lo.tables, lp_f=lf.tables,
+            lp_g=lg.tables, grp=self._grp, mics=self._mics, qpos=qpos, qgrp=self._qgrp,
+            par=self._par, ipar=self._ipar)
         dt = self.dtype
         self._stage_x = np.zeros(K * B, dt)
         self._stage_e = np.zeros(M * B, dt)
@@ -183,7 +182,7 @@ class FdBlockController(ControllerBase):
 
     @property
     def serial_kernel_args(self):
-        """The state tuple of ``fd_block(x, e, y, *args)`` (its weights are ``args[1]``),
+        """The :class:`~bpc_rt.kernels.fdblock.FdState` of ``fd_block(x, e, y, state)``,
         for the engine's one jitted call per block (``engine_io.control_block_fd``)."""
         return self._args
 
@@ -228,4 +227,4 @@ class FdBlockController(ControllerBase):
 
     def _run_block(self, x, e, target):
         """The one jitted call of a block."""
-        fd_block(x, e, target, *self._args)
+        fd_block(x, e, target, self._args)

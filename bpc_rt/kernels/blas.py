@@ -12,8 +12,8 @@ into their callers in :mod:`bpc_rt.kernels.fxlms`, so that a call per
 
 from numba import njit, uint64
 
-FASTMATH = {"reassoc", "contract", "nsz"}
-JIT = dict(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy", _nrt=False)
+from ._jit import FAST as JIT
+
 #: Small loops called per (source, sample): inlined at numba IR level, so that the
 #: call costs no argument marshalling and no reference counting.
 JIT_INLINE = dict(JIT, inline="always")

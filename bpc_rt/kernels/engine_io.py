@@ -1,6 +1,6 @@
 """The engine's per-block I/O kernels: card buffers in, controller arrays, card buffers out.
 
-Plain ``@njit(cache=True, nogil=True)`` functions over arrays that the
+Plain ``@njit(**KERNEL)`` functions over arrays that the
 caller owns; they allocate nothing. Indices come in as int64 arrays and
 every copy is an explicit loop (no fancy indexing, which would copy).
 
@@ -40,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from ._jit import KERNEL
 from .fdblock import fd_block
 from .fxlms import fxlms_block
 
@@ -65,7 +66,7 @@ N_DET = 8
 N_DETP = 12
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def gen_primary(cmd, sig, kind, table, freq_norm, level):
     """The next ``len(cmd)`` samples of the primary command (tone or looped table)."""
     nb = cmd.shape[0]
@@ -88,7 +89,7 @@ def gen_primary(cmd, sig, kind, table, freq_norm, level):
         sig[1] = pos
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
           kind, table, sig, freq_norm, level):
     """Card input block -> reference ``x`` (1, B) and errors ``e`` (M, B); record them.
@@ -133,7 +134,7 @@ def io_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in,
     return bad
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, active,
            ysq, srcclip, trip_step):
     """Controller output ``y`` (J, B) and the command -> every sample of the card's output.
@@ -211,7 +212,7 @@ def io_out(outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, 
     return clipped
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def _trip(counters, code, channel):
     """Trip (once: a trip in force is not counted again)."""
     if counters[C_TRIPS] == counters[C_TRIP_ACK]:
@@ -221,7 +222,7 @@ def _trip(counters, code, channel):
         counters[C_TRIP_CH] = channel
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def detect_block(counters, nb, bad_in, clipped, x, det, detp, emic, offmic, ysrc, esq, ysq, e):
     """The divergence detector, every block: what a person would hear, in counters.
 
@@ -304,7 +305,7 @@ def detect_block(counters, nb, bad_in, clipped, x, det, detp, emic, offmic, ysrc
         counters[C_SLOW_RUN] = 0
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def shape_errors(counters, e, rec, tgt, egain):
     """Reproduction and weighted errors, after :func:`io_in` (same block).
 
@@ -346,7 +347,7 @@ def shape_errors(counters, e, rec, tgt, egain):
                 e[m, n] *= gm
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def load_staged(counters, wstage, w):
     """Copy staged weights in, between two blocks, when the main thread asked."""
     if counters[C_LOAD_REQ] != counters[C_LOAD_DONE]:
@@ -357,7 +358,7 @@ def load_staged(counters, wstage, w):
         counters[C_LOAD_DONE] = counters[C_LOAD_REQ]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def ring_read(rec, first, n, out):
     """The main thread's read of the ring: blocks ``first .. first + n - 1`` of ``rec``
     (slot = block % n_slots) into ``out`` (C, n * B) float64, in time order. One pass
@@ -372,7 +373,7 @@ def ring_read(rec, first, n, out):
                 out[c, i * nb + b] = rec[s, c, b]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def io_play_record(indata, outdata, table, counters, src_out, rec_in, rec):
     """Identification: play the next block of ``table`` (J, N) on the sources, record.
 
@@ -399,7 +400,7 @@ def io_play_record(indata, outdata, table, counters, src_out, rec_in, rec):
     counters[C_BLOCKS] += 1
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, table, sig,
              freq_norm, level, sargs, targs, w):
     """The first half of :func:`control_block`: staged weights into ``w``, the card's
@@ -418,7 +419,7 @@ def block_in(indata, cmd, x, e, rec, counters, ref_in, mic_in, int_in, kind, tab
     return bad_in, adapt
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def block_out(indata, outdata, y, cmd, blockstat, counters, gain, src_out, pri_out, limit, x,
               e, bad_in, sargs):
     """The second half of :func:`control_block`: the controller's output to the card,
@@ -456,7 +457,7 @@ class BlockIO(NamedTuple):
     limit: float               # the output ceiling, full scale
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def control_block(indata, outdata, io, kargs, sargs, targs):
     """One whole block of the control loop in one call: inputs, controller, outputs,
     and the safety detector.
@@ -478,10 +479,10 @@ def control_block(indata, outdata, io, kargs, sargs, targs):
               io.pri_out, io.limit, io.x, io.e, bad_in, sargs)
 
 
-@njit(cache=True, nogil=False)
+@njit(**dict(KERNEL, nogil=False))
 def control_block_fd(indata, outdata, io, kargs, sargs, targs):
-    """:func:`control_block` with the fd-block kernel (``kargs`` its state tuple,
-    weights ``kargs[1]``; see :mod:`bpc_rt.kernels.fdblock`).
+    """:func:`control_block` with the fd-block kernel (``kargs`` its
+    :class:`~bpc_rt.kernels.fdblock.FdState`).
 
     Compiled to keep the GIL: its block takes a millisecond or more, and a
     released GIL lets the main thread in, which the callback then waits for
@@ -489,10 +490,10 @@ def control_block_fd(indata, outdata, io, kargs, sargs, targs):
     """
     bad_in, adapt = block_in(indata, io.cmd, io.x, io.e, io.rec, io.counters, io.ref_in,
                              io.mic_in, io.int_in, io.kind, io.table, io.sig, io.freq_norm,
-                             io.level, sargs, targs, kargs[1])
+                             io.level, sargs, targs, kargs.w3)
     if adapt:
-        fd_block(io.x, io.e, io.y, *kargs)
+        fd_block(io.x, io.e, io.y, kargs)
     else:
-        fd_block(io.x, io.e0, io.y, *kargs)
+        fd_block(io.x, io.e0, io.y, kargs)
     block_out(indata, outdata, io.y, io.cmd, io.blockstat, io.counters, io.gain, io.src_out,
               io.pri_out, io.limit, io.x, io.e, bad_in, sargs)

@@ -81,12 +81,13 @@ N_o, N_f, N_g as tuples); ``pad`` (2, max lanes) ft scratch; ``grp`` (G, 5) int6
 beta', eps``; ``ipar`` (4,) int64 ``L, normalised, I, Bmax``.
 """
 
+from typing import NamedTuple
+
+import numpy as np
 from numba import njit, uint64
 
+from ._jit import FAST as JIT
 from .fft import irfft_lanes, rfft, rfft_lanes
-
-FASTMATH = {"reassoc", "contract", "nsz"}
-JIT = dict(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy", _nrt=False)
 
 # grp columns
 G_SRC0, G_NSRC, G_MIC0, G_NMIC, G_PAIR0 = range(5)
@@ -283,96 +284,141 @@ def _update(w, gb, lamv, muv, ll):
             wr[c] = lamv[c] * wr[c] - muv[c] * gr[c]
 
 
-def _make_fd_block():
-    """``fd_block``, defined in a function: its compiled code depends on where it is
-    defined (numba names the LLVM function by its qualified name, and LLVM's fast-math
-    re-association then takes other paths: defined at module level, float64 results
-    moved by about 1e-17). Kept so, the results are bit-for-bit those the tests and
-    the recorded runs were made with."""
-
-    @njit(**JIT)
-    def fd_block(x, e, y, xh, w3, w, wsr, wsi, osr, osi, ob, eb, esr, esi, gsr, gsi, gb, zr,
-                 zi, ere, eim, etr, eti, tsr, tsi, et, ftr, fti, xor, xoi, xgr, xgi, spec, work,
-                 xr, gre, gim, lamv, muv, pe, zq, psum, rev_o, tw_o, split_o, rev_g, tw_g,
-                 split_g, lp_o, lp_f, lp_g, pad, grp, mics, qpos, qgrp, par, ipar):
-        """One block of the frequency-domain block FXLMS (output, then update).
-
-        Parameters
-        ----------
-        x : (K, B) ndarray
-            Reference block (float64 or float32).
-        e : (M, B) ndarray
-            Measured error block.
-        y : (J, B) ndarray
-            Output, overwritten.
-        xh, w3, ... ipar
-            State, model, scratch and tables (see the module docstring).
-        """
-        nb = x.shape[1]
-        nc = ob.shape[1]
-        no = 2 * (wsr.shape[0] - 1)
-        ng = 2 * (gsr.shape[0] - 1)
-        nj = qpos.shape[0]
-        nw = w.shape[1]
-        ll = ipar[I_L]
-        _shift_append(xh, x, nb)
-        _ref_spectra(xh, no, xor, xoi, spec[:no // 2 + 1], work[:no // 2], rev_o, tw_o,
-                     split_o, True)
-        _ref_spectra(xh, ng, xgr, xgi, spec, work, rev_g, tw_g, split_g, True)
-        # output with the weights of the block's start
-        mo = no // 2
-        rfft_lanes(w, wsr, wsi, zr[:mo], zi[:mo], nw, lp_o[0], lp_o[1], lp_o[2], lp_o[3], 0,
-                   pad[:1])
-        _output_spectra(osr, osi, wsr, wsi, xor, xoi, nj)
-        irfft_lanes(osr, osi, ob[:nb], zr[:mo], zi[:mo], nc, lp_o[0], lp_o[1], lp_o[2],
-                    lp_o[3], no - nb, pad[1:])
-        for j in range(nj):
-            q = qpos[j]
-            for b in range(nb):
-                y[j, b] = ob[b, q]
-        # the update
-        if ipar[I_NORM] != 0:
-            _power_sums(xh, xr, pe, zq, nb, ll, ipar[I_I], psum)
-        alpha = par[P_ALPHA]
-        for c in range(nw):
-            lamv[c] = 1.0
-            muv[c] = 0.0
-        for k in range(xh.shape[0]):
-            for q in range(nj):
-                g = qgrp[q]
-                mu = alpha / (par[P_EPS] + psum[g] / nb) if ipar[I_NORM] != 0 else alpha
-                lamv[k * nj + q] = 1.0 - mu * nb * par[P_BETA]
-                muv[k * nj + q] = mu
-        _load_errors(eb, e, mics, nb)
-        # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
-        ne = eb.shape[1]
-        nf = 2 * (esr.shape[0] - 1)
-        mf = nf // 2
-        ni = ipar[I_I]
-        rfft_lanes(eb[:nb], esr, esi, zr[:mf], zi[:mf], ne, lp_f[0], lp_f[1], lp_f[2],
-                   lp_f[3], nf - nb, pad[:1])
-        nm = mics.shape[0]
-        _transpose(ere, esr, nm)
-        _transpose(eim, esi, nm)
-        for g in range(grp.shape[0]):
-            s0, ns = grp[g, G_SRC0], grp[g, G_NSRC]
-            m0, nmg = grp[g, G_MIC0], grp[g, G_NMIC]
-            for jl in range(ns):
-                _filtered_error(etr[s0 + jl], eti[s0 + jl], gre, gim,
-                                grp[g, G_PAIR0] + jl * nmg, ere, eim, m0, nmg)
-        _to_lanes(tsr, etr, nj)
-        _to_lanes(tsi, eti, nj)
-        # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
-        nt = nb + ni - 1
-        irfft_lanes(tsr, tsi, et[:nt], zr[:mf], zi[:mf], nc, lp_f[0], lp_f[1], lp_f[2],
-                    lp_f[3], nf - nt, pad[1:])
-        rfft_lanes(et[:nt], ftr, fti, zr, zi, nc, lp_g[0], lp_g[1], lp_g[2], lp_g[3], ng - nt,
-                   pad[:1])
-        _gradient_spectra(gsr, gsi, ftr, fti, xgr, xgi, nj)
-        irfft_lanes(gsr, gsi, gb, zr, zi, nw, lp_g[0], lp_g[1], lp_g[2], lp_g[3], 0, pad[1:])
-        _update(w, gb, lamv, muv, ll)
-
-    return fd_block
+class FdState(NamedTuple):
+    """Everything :func:`fd_block` reads and writes besides its block's signals: the
+    controller's state, its model, scratch and tables (built by
+    :class:`~bpc_rt.controller.fd.FdBlockController`; the module docstring gives the
+    arithmetic). Weights are ``w3`` ((L, 1, lanes), ``w`` its 2-D view)."""
+    xh: np.ndarray                 # (K, N_g) reference history, newest last
+    w3: np.ndarray                 # (L, 1, lanes) the weights
+    w: np.ndarray                  # (L, lanes) a view of w3
+    wsr: np.ndarray                # weight spectra at N_o (re, im)
+    wsi: np.ndarray
+    osr: np.ndarray                # output spectra at N_o
+    osi: np.ndarray
+    ob: np.ndarray                 # (B, lanes) the output block by lane
+    eb: np.ndarray                 # (B, mic lanes) the error block by lane
+    esr: np.ndarray                # error spectra at N_f
+    esi: np.ndarray
+    gsr: np.ndarray                # gradient spectra at N_g
+    gsi: np.ndarray
+    gb: np.ndarray                 # (L, lanes) the gradient
+    zr: np.ndarray                 # FFT scratch (re, im)
+    zi: np.ndarray
+    ere: np.ndarray                # error spectra by mic
+    eim: np.ndarray
+    etr: np.ndarray                # filtered-error spectra by source
+    eti: np.ndarray
+    tsr: np.ndarray                # the same by lane
+    tsi: np.ndarray
+    et: np.ndarray                 # (B + I - 1, lanes) filtered errors in time
+    ftr: np.ndarray                # their spectra at N_g
+    fti: np.ndarray
+    xor: np.ndarray                # reference spectra at N_o
+    xoi: np.ndarray
+    xgr: np.ndarray                # reference spectra at N_g
+    xgi: np.ndarray
+    spec: np.ndarray               # one-channel FFT scratch
+    work: np.ndarray
+    xr: np.ndarray                 # the power sums' scratch
+    gre: np.ndarray                # model spectra at N_f, pair by bin (re, im)
+    gim: np.ndarray
+    lamv: np.ndarray               # (lanes,) leak factors of the block
+    muv: np.ndarray                # (lanes,) steps of the block
+    pe: np.ndarray                 # packed power weights (normalised) or zeros
+    zq: np.ndarray                 # the power sums' ring
+    psum: np.ndarray               # (groups,) power sums of the block
+    rev_o: np.ndarray              # one-channel tables at N_o ...
+    tw_o: np.ndarray
+    split_o: np.ndarray
+    rev_g: np.ndarray              # ... and at N_g
+    tw_g: np.ndarray
+    split_g: np.ndarray
+    lp_o: tuple                    # lane tables (LanePlan.tables) at N_o, N_f, N_g
+    lp_f: tuple
+    lp_g: tuple
+    pad: np.ndarray                # (2, lanes): a zero row and a junk row
+    grp: np.ndarray                # (groups, 5) the groups (G_*)
+    mics: np.ndarray               # the error mics by group order
+    qpos: np.ndarray               # each source's lane
+    qgrp: np.ndarray               # each lane's group
+    par: np.ndarray                # (P_*) alpha, beta, eps
+    ipar: np.ndarray               # (I_*) L, normalised, I, Bmax
 
 
-fd_block = _make_fd_block()
+@njit(**JIT)
+def fd_block(x, e, y, s):
+    """One block of the frequency-domain block FXLMS (output, then update).
+
+    Parameters
+    ----------
+    x : (K, B) ndarray
+        Reference block (float64 or float32).
+    e : (M, B) ndarray
+        Measured error block.
+    y : (J, B) ndarray
+        Output, overwritten.
+    s : FdState
+        State, model, scratch and tables.
+    """
+    nb = x.shape[1]
+    nc = s.ob.shape[1]
+    no = 2 * (s.wsr.shape[0] - 1)
+    ng = 2 * (s.gsr.shape[0] - 1)
+    nj = s.qpos.shape[0]
+    nw = s.w.shape[1]
+    ll = s.ipar[I_L]
+    _shift_append(s.xh, x, nb)
+    _ref_spectra(s.xh, no, s.xor, s.xoi, s.spec[:no // 2 + 1], s.work[:no // 2], s.rev_o, s.tw_o,
+                 s.split_o, True)
+    _ref_spectra(s.xh, ng, s.xgr, s.xgi, s.spec, s.work, s.rev_g, s.tw_g, s.split_g, True)
+    # output with the weights of the block's start
+    mo = no // 2
+    rfft_lanes(s.w, s.wsr, s.wsi, s.zr[:mo], s.zi[:mo], nw, s.lp_o, 0,
+               s.pad[:1])
+    _output_spectra(s.osr, s.osi, s.wsr, s.wsi, s.xor, s.xoi, nj)
+    irfft_lanes(s.osr, s.osi, s.ob[:nb], s.zr[:mo], s.zi[:mo], nc, s.lp_o, no - nb, s.pad[1:])
+    for j in range(nj):
+        q = s.qpos[j]
+        for b in range(nb):
+            y[j, b] = s.ob[b, q]
+    # the update
+    if s.ipar[I_NORM] != 0:
+        _power_sums(s.xh, s.xr, s.pe, s.zq, nb, ll, s.ipar[I_I], s.psum)
+    alpha = s.par[P_ALPHA]
+    for c in range(nw):
+        s.lamv[c] = 1.0
+        s.muv[c] = 0.0
+    for k in range(s.xh.shape[0]):
+        for q in range(nj):
+            g = s.qgrp[q]
+            mu = alpha / (s.par[P_EPS] + s.psum[g] / nb) if s.ipar[I_NORM] != 0 else alpha
+            s.lamv[k * nj + q] = 1.0 - mu * nb * s.par[P_BETA]
+            s.muv[k * nj + q] = mu
+    _load_errors(s.eb, e, s.mics, nb)
+    # the filtered errors, exact at N_f >= Bmax + I - 1 (half the model spectra of N_g)
+    ne = s.eb.shape[1]
+    nf = 2 * (s.esr.shape[0] - 1)
+    mf = nf // 2
+    ni = s.ipar[I_I]
+    rfft_lanes(s.eb[:nb], s.esr, s.esi, s.zr[:mf], s.zi[:mf], ne, s.lp_f, nf - nb, s.pad[:1])
+    nm = s.mics.shape[0]
+    _transpose(s.ere, s.esr, nm)
+    _transpose(s.eim, s.esi, nm)
+    for g in range(s.grp.shape[0]):
+        s0, ns = s.grp[g, G_SRC0], s.grp[g, G_NSRC]
+        m0, nmg = s.grp[g, G_MIC0], s.grp[g, G_NMIC]
+        for jl in range(ns):
+            _filtered_error(s.etr[s0 + jl], s.eti[s0 + jl], s.gre, s.gim,
+                            s.grp[g, G_PAIR0] + jl * nmg, s.ere, s.eim, m0, nmg)
+    _to_lanes(s.tsr, s.etr, nj)
+    _to_lanes(s.tsi, s.eti, nj)
+    # e~ in time (its nb + I - 1 samples), then its spectrum at N_g
+    nt = nb + ni - 1
+    irfft_lanes(s.tsr, s.tsi, s.et[:nt], s.zr[:mf], s.zi[:mf], nc, s.lp_f, nf - nt, s.pad[1:])
+    rfft_lanes(s.et[:nt], s.ftr, s.fti, s.zr, s.zi, nc, s.lp_g, ng - nt,
+               s.pad[:1])
+    _gradient_spectra(s.gsr, s.gsi, s.ftr, s.fti, s.xgr, s.xgi, nj)
+    irfft_lanes(s.gsr, s.gsi, s.gb, s.zr, s.zi, nw, s.lp_g, 0, s.pad[1:])
+    _update(s.w, s.gb, s.lamv, s.muv, ll)
+

@@ -32,12 +32,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from ._jit import KERNEL as _JIT
 
 __all__ = ["RfftPlan", "rfft_plan", "rfft", "irfft", "cfft_inplace", "LanePlan", "lane_plan",
            "rfft_lanes", "irfft_lanes"]
 
-# ``_nrt=False``: numba refuses to compile anything here that would allocate.
-_JIT = dict(cache=True, nogil=True, _nrt=False)
 
 
 class RfftPlan(NamedTuple):
@@ -378,7 +377,7 @@ def _dit_lanes(zr, zi, nl, tw4, offs, p1):
 
 
 @njit(**_JIT, fastmath=True)
-def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
+def rfft_lanes(x, outr, outi, zr, zi, nl, tables, t0, pad):
     """Real forward FFT along axis 0 of lanes ``< nl``: ``outr + 1j outi = rfft(u, axis=0)``
     where the length-``n`` input ``u`` is zero but for rows ``t0 .. t0 + len(x)`` (= ``x``).
 
@@ -392,13 +391,14 @@ def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
         Scratch; their length sets ``n``.
     nl : int
         Lanes to transform.
-    rev, tw4, offs, spl : ndarray
-        ``lane_plan(n).tables``.
+    tables : tuple
+        ``lane_plan(n).tables``: ``(rev, tw4, offs, spl)``.
     t0 : int
         The first row of ``x`` in the input.
     pad : (1, >= nl) float ndarray
         Zeros (read for the input's zero rows).
     """
+    rev, tw4, offs, spl = tables
     m = zr.shape[0]
     t1 = t0 + x.shape[0]
     zero = pad[0]
@@ -445,7 +445,7 @@ def rfft_lanes(x, outr, outi, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
 
 
 @njit(**_JIT, fastmath=True)
-def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
+def irfft_lanes(specr, speci, out, zr, zi, nl, tables, t0, pad):
     """Real inverse FFT along axis 0 of lanes ``< nl``: rows ``t0 .. t0 + len(out)`` of
     ``irfft(specr + 1j speci, n, axis=0)`` (the imaginary parts of the first and last
     bins ignored).
@@ -459,12 +459,13 @@ def irfft_lanes(specr, speci, out, zr, zi, nl, rev, tw4, offs, spl, t0, pad):
     zr, zi : (n // 2, >= nl) float ndarray
         Scratch; their length sets ``n``.
     nl : int
-    rev, tw4, offs, spl : ndarray
-        ``lane_plan(n).tables``.
+    tables : tuple
+        ``lane_plan(n).tables``: ``(rev, tw4, offs, spl)``.
     t0 : int
     pad : (1, >= nl) float ndarray
         Scratch (written for the output rows not wanted).
     """
+    rev, tw4, offs, spl = tables
     m = zr.shape[0]
     t1 = t0 + out.shape[0]
     junk = pad[0]

@@ -26,12 +26,13 @@ from __future__ import annotations
 
 from numba import njit
 
+from ._jit import KERNEL
 from .fft import irfft, rfft
 
 __all__ = ["fir_block"]
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(**KERNEL, fastmath=True)
 def _products(yr, yi, xr, xi, hr, hi, p):
     """``y[b, o] = sum_j h[b, o, j] x[b, p n_in + j]`` (complex, as split planes)."""
     nbin, n_out, nj = hr.shape
@@ -48,7 +49,7 @@ def _products(yr, yi, xr, xi, hr, hi, p):
             yi[b, o] = si
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def _push(win, x):
     """Shift every row of ``win`` left by ``x``'s length and append ``x``'s row."""
     n_in, nb = x.shape
@@ -61,7 +62,7 @@ def _push(win, x):
             w[n - nb + j] = x[i, j]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def _stage(win, xr, xi, hr, hi, ring, yr, yi, spec, frame, work, rev, tw, split, out):
     """One step of a stage: the window's spectra into the ring (moving ``ring[0]`` back
     a slot), the products, and the last ``out.shape[1]`` samples of each output's
@@ -91,7 +92,7 @@ def _stage(win, xr, xi, hr, hi, ring, yr, yi, spec, frame, work, rev, tw, split,
             out[o, j] = frame[n - m + j]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def fir_block(x, out, head, tail, ahead, step):
     """Filter one block: ``x`` (n_in, B) in, ``out`` (n_out, B) written.
 

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from numba import njit
 
+from ._jit import KERNEL
+
 __all__ = ["post"]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def post(y, noise, ring, state):
     """Add looping table noise to ``y`` and delay it through ``ring`` (in place).
 
