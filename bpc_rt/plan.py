@@ -39,6 +39,10 @@ class Plan:
     path_taps, filter_taps : int
         I and L.
     interior_names : tuple of str
+    card_fs : float
+        The card's rate (``fs`` but in a multirate run, :mod:`bpc_rt.multirate`).
+    ratio : int
+        ``card_fs / fs``; the card's block is ``ratio * block``.
     """
     fs: float
     block: int
@@ -54,6 +58,8 @@ class Plan:
     path_taps: int
     filter_taps: int
     interior_names: tuple
+    card_fs: float = 0.0
+    ratio: int = 1
 
     @property
     def n_mics(self) -> int:
@@ -76,7 +82,8 @@ class Plan:
                            "interior_mics": [int(v) + 1 for v in self.int_in]},
                 "outputs": {"sources": [int(v) + 1 for v in self.src_out],
                             "primary": one(self.pri_out)},
-                "channels_in": self.n_in, "channels_out": self.n_out}
+                "channels_in": self.n_in, "channels_out": self.n_out,
+                "card_fs": self.card_fs or self.fs, "fs": self.fs, "ratio": self.ratio}
 
 
 def make_plan(cfg, geo: Geometry) -> Plan:
@@ -102,9 +109,10 @@ def make_plan(cfg, geo: Geometry) -> Plan:
     used_out = [*src, pri]
     n_in = a.channels_in or (max(used_in) + 1)
     n_out = a.channels_out or (max(used_out) + 1)
-    return Plan(fs=float(cfg.fs), block=int(a.block), n_in=int(n_in), n_out=int(n_out),
+    return Plan(fs=float(cfg.fs), block=int(cfg.block), n_in=int(n_in), n_out=int(n_out),
                 ref_in=int(ref), mic_in=np.array(mic, np.int64), int_in=np.array(inner, np.int64),
                 src_out=np.array(src, np.int64), pri_out=int(pri),
                 reference=cfg.signal.reference, groups=geo.groups,
                 path_taps=int(cfg.control.path_taps), filter_taps=int(cfg.control.filter_taps),
-                interior_names=tuple(geo.interior_names)[:len(inner)])
+                interior_names=tuple(geo.interior_names)[:len(inner)],
+                card_fs=float(cfg.card_fs), ratio=int(cfg.ratio))

@@ -120,12 +120,12 @@ def _groups(cfg, M):
 
 
 def _plant_items(cfg, M, J, Q, n_in, n_out) -> list:
-    ac, B = cfg.acoustics, cfg.audio.block
-    items = [Item("the plant's impulse responses", _ir_bytes(M + Q, J + 1, ac.ir_taps),
+    ac, B, r = cfg.acoustics, cfg.audio.block, cfg.ratio
+    items = [Item("the plant's impulse responses", _ir_bytes(M + Q, J + 1, ac.ir_taps * r),
                   ("geometry.n_mics", "acoustics.ir_taps"), True),
-             Item("the plant's channel matrix", 8.0 * n_in * n_out * ac.ir_taps,
+             Item("the plant's channel matrix", 8.0 * n_in * n_out * ac.ir_taps * r,
                   ("audio.inputs", "audio.outputs", "acoustics.ir_taps"))]
-    nfft = ac.ir_taps + B
+    nfft = ac.ir_taps * r + B
     pairs = (M + Q) * (J + 1) + 1
     items.append(Item("the loopback card's FIR", 8.0 * 4 * pairs * (nfft // 2 + 1)
                       + 8.0 * 3 * (n_in + n_out) * nfft + 4.0 * 997 * B * n_in,
@@ -145,7 +145,7 @@ def estimate(cfg, command: str, *, duration=None, fmin=None, fmax=None, fstep=No
         The command line's overrides.
     """
     M, J, Q, n_in, n_out = _counts(cfg)
-    fs, B = cfg.fs, cfg.audio.block
+    fs, B = cfg.fs, cfg.block
     c, ac = cfg.control, cfg.acoustics
     I, L = c.path_taps, c.filter_taps
     items: list[Item] = []

@@ -136,8 +136,8 @@ def synthesise(cfg, geo, *, kind: str, frequency=None, direction=None, position=
     c = cfg.acoustics.speed_of_sound
     nyq = fs / 2
     if latency_samples is None:
-        latency_samples = (cfg.loopback.latency_blocks * cfg.audio.block
-                           + cfg.loopback.converter_delay)
+        latency_samples = (cfg.loopback.latency_blocks * cfg.block
+                           + cfg.loopback.converter_delay / cfg.ratio)
     lat = float(latency_samples) / fs
     pts = geo.mics if len(geo.interior) == 0 else np.concatenate([geo.mics, geo.interior])
     if kind == "n-wave":
@@ -305,7 +305,7 @@ def load_target_for(path, cfg, geo) -> Target:
     if t.interior is not None and names is not None and list(names) != list(
             geo.interior_names):
         problems.append(f"interior mics {names}, the config's {list(geo.interior_names)}")
-    if t.reference.shape[0] < 4 * cfg.audio.block:
+    if t.reference.shape[0] < 4 * cfg.block:
         problems.append(f"only {t.reference.shape[0]} samples")
     if problems:
         raise TargetError(f"{p} does not fit this config: " + "; ".join(problems))

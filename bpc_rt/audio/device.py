@@ -127,6 +127,14 @@ class DeviceBackend:
                 self._stream.close()
             self._stream = None
 
+    @property
+    def latency_s(self) -> float:
+        """Round trip as PortAudio reports it (input + output), or two blocks before the
+        stream is open."""
+        if self._stream is not None:
+            return float(sum(self._stream.latency))
+        return 2.0 * self.block / self.fs
+
     def describe(self) -> dict:
         info = {"backend": "device", "device_index": self.device_index}
         if self._stream is not None:

@@ -6,7 +6,23 @@ __all__ = ["make_backend"]
 
 
 def make_backend(cfg, geo, plan, primary):
-    """A started-nowhere backend for ``cfg.audio.backend`` (sounddevice imported only here)."""
+    """A started-nowhere backend for ``cfg.audio.backend`` (sounddevice imported only here).
+
+    In a multirate run (:mod:`bpc_rt.multirate`) the card runs at the card's rate and
+    a :class:`~bpc_rt.audio.multirate_card.MultirateCard` over it at the control rate.
+    """
+    if plan.ratio == 1:
+        return _card(cfg, geo, plan, primary)
+    import dataclasses
+
+    from ..multirate import chain_for
+    from .multirate_card import MultirateCard
+    chain = chain_for(cfg)
+    card_plan = dataclasses.replace(plan, fs=chain.card_fs, block=plan.block * chain.ratio)
+    return MultirateCard(_card(cfg, geo, card_plan, primary), chain)
+
+
+def _card(cfg, geo, plan, primary):
     if cfg.audio.backend == "loopback":
         from .loopback import LoopbackBackend
         from .plant import build_plant

@@ -93,7 +93,8 @@ def load_plant(path):
 
 
 def plant_from_config(path):
-    """h, fs and noise_rms of the loopback plant that a bpc-rt config describes."""
+    """h, fs and noise_rms of the loopback plant that a bpc-rt config describes, at the
+    card's rate (``audio.fs`` of a multirate config)."""
     from ..config import load_config
     from ..errors import BpcError
     from ..geometry import build_geometry
@@ -104,7 +105,11 @@ def plant_from_config(path):
         cfg = load_config(path)
         geo = build_geometry(cfg.geometry)
         plan = make_plan(cfg, geo)
-        plant = build_plant(cfg, geo, plan, make_primary(cfg.signal, plan.fs))
+        primary = make_primary(cfg.signal, plan.fs)
+        if plan.ratio > 1:
+            import dataclasses
+            plan = dataclasses.replace(plan, fs=plan.card_fs, block=plan.block * plan.ratio)
+        plant = build_plant(cfg, geo, plan, primary)
     except BpcError as exc:
         raise SystemExit(f"jack_plant: {type(exc).__name__}: {exc}") from None
     return plant.h, plan.fs, plant.noise_rms

@@ -151,6 +151,11 @@ class LoopbackBackend:
         self._thread = None
         self._callback = None
 
+    @property
+    def latency_s(self) -> float:
+        """Round trip, output to input, before the plant: the block latency."""
+        return self.latency_blocks * self.block / self.fs
+
     def describe(self) -> dict:
         return {"backend": "loopback", "latency_blocks": self.latency_blocks,
                 "paced": self.paced, "plant_speed_of_sound_m_s": self.plant.speed_of_sound,

@@ -92,24 +92,34 @@ def build_plant(cfg, geo: Geometry, plan: Plan, primary: PrimarySignal | None = 
 
     Sensor noise (``loopback.snr_db``) is white, the same on every mic
     (error and interior), at the SNR against the mean rms of the primary
-    field at the error mics for the configured primary signal.
+    field at the error mics for the configured primary signal, in the band
+    of the control rate (``0 .. fs / 2``).
+
+    ``plan`` at the card's rate (``plan.fs == cfg.card_fs``) gives the plant
+    there: ``acoustics.ir_taps`` and ``ir_fft_size`` times the ratio, the same
+    length in seconds; the converter delay is in the card's samples.
     """
     ac, lb = cfg.acoustics, cfg.loopback
     c = lb.plant_speed_of_sound or ac.speed_of_sound
-    sec, pri, isec, ipri = _paths(geo, plan.fs, c, ac.ir_taps, ac.ir_fft_size,
+    r = max(1, int(round(plan.fs / cfg.fs)))
+    taps = ac.ir_taps * r
+    sec, pri, isec, ipri = _paths(geo, plan.fs, c, taps, ac.ir_fft_size * r,
                                   lb.converter_delay, room=lb.room)
-    h = np.zeros((plan.n_in, plan.n_out, ac.ir_taps))
+    h = np.zeros((plan.n_in, plan.n_out, taps))
     for rows, s, p in ((plan.mic_in, sec, pri), (plan.int_in, isec, ipri)):
         for a, ch in enumerate(rows):
             h[ch, plan.src_out] = s[a]
             if plan.pri_out >= 0:
                 h[ch, plan.pri_out] = p[a].sum(axis=0)
-    if plan.ref_in >= 0 and plan.pri_out >= 0 and lb.converter_delay < ac.ir_taps:
+    if plan.ref_in >= 0 and plan.pri_out >= 0 and lb.converter_delay < taps:
         h[plan.ref_in, plan.pri_out, lb.converter_delay] = 1.0
     _apply_faults(h, plan, lb.faults)
     noise = np.zeros(plan.n_in)
     if lb.snr_db is not None and primary is not None and plan.pri_out >= 0:
-        n = int(min(8.0 * plan.fs, 1 << 16))
+        if r > 1:      # the primary's field at the control rate, where the signal is
+            pri = _paths(geo, cfg.fs, c, ac.ir_taps, ac.ir_fft_size, lb.converter_delay / r,
+                         room=lb.room)[1]
+        n = int(min(8.0 * cfg.fs, 1 << 16))
         cmd = render(primary, n + ac.ir_taps)
         # np.convolve(cmd, pri[m].sum(axis=0))[ir_taps:n] for every mic, by one FFT each
         # (direct convolution took a second at 48 kHz with 1024 taps)
@@ -117,7 +127,8 @@ def build_plant(cfg, geo: Geometry, plan: Plan, primary: PrimarySignal | None = 
         spec = np.fft.rfft(cmd, size) * np.fft.rfft(pri[:geo.n_mics].sum(axis=1), size)
         field = np.fft.irfft(spec, size)[:, ac.ir_taps:n]
         rms = float(np.mean(np.sqrt(np.mean(field ** 2, axis=1))))
-        level = rms * 10.0 ** (-lb.snr_db / 20.0)
+        # white over the card's band: the same density, R times the power
+        level = rms * 10.0 ** (-lb.snr_db / 20.0) * np.sqrt(r)
         noise[plan.mic_in] = level
         noise[plan.int_in] = level
     return PlantModel(h=h, noise_rms=noise, speed_of_sound=c)
@@ -141,15 +152,18 @@ def _apply_faults(h: np.ndarray, plan: Plan, faults) -> None:
         h[:, plan.src_out[i]] *= -1.0
 
 
-def model_paths(cfg, geo: Geometry, plan: Plan) -> np.ndarray:
+def model_paths(cfg, geo: Geometry, plan: Plan, chain=None) -> np.ndarray:
     """The ``from-plant`` secondary-path model G_hat (M, J, I).
 
     The plant's own impulse responses at the model's speed of sound
     (``acoustics.speed_of_sound``), with the card's converter delay in them,
     delayed by the card's block latency (``loopback.latency_blocks`` blocks),
-    truncated to I = ``control.path_taps``.
+    truncated to I = ``control.path_taps``. In a multirate run, the plant's
+    responses at the card's rate seen through the chain (``chain``).
     """
     ac = cfg.acoustics
+    if plan.ratio > 1:
+        return _chain_model(cfg, geo, plan, chain)
     delay = cfg.loopback.latency_blocks * plan.block
     taps = plan.path_taps
     fft = max(ac.ir_fft_size, taps)
@@ -163,4 +177,23 @@ def model_paths(cfg, geo: Geometry, plan: Plan) -> np.ndarray:
     g = np.zeros((geo.n_mics, geo.n_sources, taps))
     if delay < taps:
         g[:, :, delay:] = sec[:, :, :taps - delay]
+    return g
+
+
+def _chain_model(cfg, geo, plan, chain):
+    """:func:`model_paths` through the multirate chain: the card-rate responses at the
+    model's c, the card's block latency in them, as the decimator's control samples."""
+    from ..multirate import chain_for, chain_impulse
+    ac, lb = cfg.acoustics, cfg.loopback
+    r = plan.ratio
+    chain = chain or chain_for(cfg)
+    taps = plan.path_taps
+    sec = _responses(geo.mics, geo.sources, lb.room, fs=cfg.card_fs, c=ac.speed_of_sound,
+                     n_taps=max(taps * r, ac.ir_taps * r),
+                     fft_size=max(ac.ir_fft_size, taps) * r,
+                     delay_samples=lb.converter_delay)
+    delay = lb.latency_blocks * plan.block         # control samples: whole card blocks
+    g = np.zeros((geo.n_mics, geo.n_sources, taps))
+    if delay < taps:
+        g[:, :, delay:] = chain_impulse(chain, sec, taps - delay)
     return g

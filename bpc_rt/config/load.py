@@ -45,6 +45,7 @@ def _cross_checks(cfg: Config, errors: list[str]) -> None:
     if g.groups is not None:
         _group_checks(g, errors)
     _audio_checks(cfg, errors)
+    _multirate_checks(cfg, errors)
     _delay_checks(cfg, errors)
     if cfg.control.normalized and not cfg.control.step < NORMALIZED_STEP_MAX:
         errors.append(f"control.step: {cfg.control.step:g} is a normalised step of "
@@ -167,7 +168,9 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
     g, lb = cfg.geometry, cfg.loopback
     c = min(cfg.acoustics.speed_of_sound, lb.plant_speed_of_sound or math.inf)
     flight = (g.sphere_radius + g.source_radius) / c * cfg.fs
-    loop = lb.latency_blocks * cfg.audio.block + lb.converter_delay
+    # converter_delay is in the card's samples; a multirate chain adds a few control samples
+    conv = lb.converter_delay / cfg.ratio + (4 if cfg.ratio > 1 else 0)
+    loop = lb.latency_blocks * cfg.block + conv
     if not math.isfinite(flight) or flight > 1e9:
         errors.append(f"geometry.source_radius: {g.source_radius:g} m puts the sources "
                       f"{flight:.3g} samples of flight away; no model holds that")
@@ -179,7 +182,7 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
                       f"come up to {peak} samples late (loop delay loopback.latency_blocks x "
                       f"audio.block + loopback.converter_delay = {loop}, plus {flight:.1f} "
                       f"of flight); use at least {peak + PEAK_MARGIN_TAPS}")
-    plant_peak = math.ceil(lb.converter_delay + flight)
+    plant_peak = math.ceil(lb.converter_delay / cfg.ratio + flight)
     if plant_peak + PEAK_MARGIN_TAPS > cfg.acoustics.ir_taps:
         errors.append(f"acoustics.ir_taps: {cfg.acoustics.ir_taps} taps cannot hold the "
                       f"plant's paths, whose main peaks come {plant_peak} samples late "
@@ -205,6 +208,18 @@ def _standard_layout_checks(cfg: Config, errors: list[str]) -> None:
             errors.append(f"audio.channels_out: {a.channels_out} channels, but the standard "
                           f"layout (audio.outputs left empty) uses outputs 1-{top}; map them "
                           f"in audio.outputs")
+
+
+def _multirate_checks(cfg: Config, errors: list[str]) -> None:
+    """A card rate other than the control rate: a chain that can be designed."""
+    if cfg.audio.fs is None or cfg.audio.fs == cfg.fs:
+        return
+    from ..multirate import band_top, design_chain
+    try:
+        design_chain(cfg.card_fs, cfg.fs, band_top(cfg), passband_hz=cfg.audio.passband_hz,
+                     block=cfg.audio.block)
+    except ConfigError as exc:
+        errors.extend(exc.errors)
 
 
 def _audio_checks(cfg: Config, errors: list[str]) -> None:

@@ -246,7 +246,14 @@ class OutputMapConfig:
 class AudioConfig:
     """The sound card: a real one (device) or the simulated one (loopback)."""
     backend: Literal["loopback", "device"] = spec("loopback")
-    block: int = spec(32, range=(1, 8192), doc="samples per block (frames per callback)")
+    block: int = spec(32, range=(1, 8192), doc="samples per block (frames per callback), "
+                                               "at the card's rate")
+    fs: float | None = spec(None, range=(1.0, 384000.0),
+                            doc="the card's rate, Hz, an integer multiple R of the control "
+                                "rate fs (decimated and interpolated between them); null: fs")
+    passband_hz: float | None = spec(None, gt=0.0,
+                                     doc="multirate: the chain filters' passband edge, Hz "
+                                         "(below fs / 2); null: 0.4 fs")
     device: str | int | None = spec(None, doc="device name (substring) or index; null: default")
     host_api: str | None = spec(None, doc="host API name (e.g. JACK, ALSA); null: any")
     latency: float | Literal["low", "high"] = spec("low", doc="PortAudio latency, s or low/high")
@@ -461,7 +468,8 @@ class Config:
     mode: Literal["identify", "control", "reproduce"] = spec(
         "control", doc="what `bpc-rt run` does: identify the paths, control (noise "
                        "cancellation), or reproduce a target")
-    fs: float = spec(2048.0, range=(1.0, 384000.0), doc="sampling rate, Hz")
+    fs: float = spec(2048.0, range=(1.0, 384000.0),
+                     doc="the control rate, Hz (the card's too unless audio.fs)")
     geometry: GeometryConfig = spec(GeometryConfig())
     acoustics: AcousticsConfig = spec(AcousticsConfig())
     simulate: SimulateConfig = spec(SimulateConfig())
@@ -472,3 +480,18 @@ class Config:
     identify: IdentifyConfig = spec(IdentifyConfig())
     service: ServiceConfig = spec(ServiceConfig())
     reproduce: ReproduceConfig = spec(ReproduceConfig())
+
+    @property
+    def card_fs(self) -> float:
+        """The card's rate, Hz (``audio.fs``, else ``fs``)."""
+        return float(self.audio.fs or self.fs)
+
+    @property
+    def ratio(self) -> int:
+        """``card_fs / fs``, rounded (the config's checks refuse a non-integer)."""
+        return max(1, int(round(self.card_fs / self.fs)))
+
+    @property
+    def block(self) -> int:
+        """The control-rate block: ``audio.block / ratio``."""
+        return max(1, self.audio.block // self.ratio)

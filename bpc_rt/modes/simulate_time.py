@@ -220,7 +220,8 @@ def tone_point(cfg, f_hz: float) -> dict:
     run_cfg = tone_config(cfg, f_hz)
     n_meas = t.measure_samples
     taps = cfg.acoustics.ir_taps
-    settle = taps + cfg.loopback.latency_blocks * cfg.audio.block + cfg.loopback.converter_delay
+    lb = cfg.loopback
+    settle = taps + lb.latency_blocks * cfg.block + lb.converter_delay // cfg.ratio
     n_off = settle + n_meas
     plan, geo, h_pts, rec, outs, _, engine, k_off = _run(
         run_cfg, cfg, n_off, t.converge_samples + n_meas,
@@ -259,7 +260,8 @@ def noise_run(cfg, *, nperseg: int = 256) -> dict:
     run_cfg = noise_config(cfg)
     n_meas = t.noise_measure_samples
     taps = cfg.acoustics.ir_taps
-    settle = taps + cfg.loopback.latency_blocks * cfg.audio.block + cfg.loopback.converter_delay
+    lb = cfg.loopback
+    settle = taps + lb.latency_blocks * cfg.block + lb.converter_delay // cfg.ratio
     plan, geo, h_pts, rec, outs, ctl, engine, k_off = _run(
         run_cfg, run_cfg, settle + n_meas, t.noise_converge_samples + n_meas,
         fade_samples=max(1, t.noise_converge_samples // 16))
