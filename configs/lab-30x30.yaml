@@ -9,10 +9,12 @@
 #   mode: control    load them and control until the service is stopped
 mode: identify
 
-# Sampling rate, Hz. The paper ran at 2048 Hz. Many cards cannot go that low:
-# then use the card's own rate (e.g. 48000) and scale path_taps, filter_taps
-# and the block with it.
-fs: 2048
+# The control rate, Hz: the controller's own (the paper ran at 2048 Hz). The card
+# streams at audio.fs, an integer multiple R of it: every input is decimated and
+# every output interpolated between them (docs/multirate.md). Here R = 16: the
+# card's JACK period of 256 frames is a control block of 16, and the control band
+# may reach 0.4 fs = 1200 Hz. A 44.1 kHz card: audio.fs 44100, fs 2756.25 (R = 16).
+fs: 3000
 
 geometry:
   sphere_radius: 0.30        # m, radius of the error-microphone sphere
@@ -31,7 +33,8 @@ audio:
   backend: device            # a real card through PortAudio (ALSA or JACK)
   device: "FILL IN"          # a substring of the card's name: see `bpc-rt devices`
   host_api: JACK             # or ALSA; null: any host API that has the device
-  block: 32                  # frames per callback
+  fs: 48000                  # the card's rate, Hz (the JACK server's -r)
+  block: 256                 # frames per callback at the card's rate (a multiple of R)
   latency: low               # PortAudio latency: low, high, or seconds
   channels_in: 32            # channels opened on the card
   channels_out: 32
@@ -61,8 +64,8 @@ identify:
 
 control:
   paths: /var/lib/bpc-rt/paths.npz # the identified paths (the same file as identify.out)
-  path_taps: 200             # I: taps of each secondary-path model
-  filter_taps: 10            # L: taps of each control filter
+  path_taps: 300             # I: taps of each secondary-path model (100 ms at 3 kHz)
+  filter_taps: 16            # L: taps of each control filter
   step: 0.03                 # normalised step (live: SIGHUP)
   leakage: 0.001             # leakage beta' (live: SIGHUP)
   normalized: true

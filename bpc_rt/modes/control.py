@@ -23,6 +23,7 @@ from ..service.state import BAD_OUTCOMES, array_sha256, config_digest, file_sha2
 from ..service.supervisor import Service, Supervisor
 from ..store import atomic_write_json
 from ..engine import audio_thread_first, xrun_causes_text
+from ..multirate import margin_for, margin_line
 from ..plan import make_plan
 from .control_run import ControlResult, ControlRun, build_controller, load_model
 from .report import build_report, outcome, reproduction_fields, save_weights
@@ -95,9 +96,15 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         be = backend or make_backend(cfg, run.geo, plan, run.primary)
         out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
             f"group(s), I={run.g_hat.shape[-1]}, L={c.filter_taps}, fs={plan.fs:g} Hz, "
-            f"block {plan.block}, {cfg.signal.kind} ({run.primary.description}), backend "
+            + (f"card {plan.card_fs:g} Hz (R = {plan.ratio}), " if plan.ratio > 1 else "")
+            + f"block {plan.block}, {cfg.signal.kind} ({run.primary.description}), backend "
             f"{be.name}; paths {run.model_label}"
             + ("; until stopped" if run.total_blocks is None else ""))
+        chain = getattr(be, "chain", None)
+        if chain is not None:
+            out(chain.line())
+        margin = margin_for(cfg, run.geo, be)
+        out(margin_line(margin))
         if not getattr(be, "realtime", True):
             out("the loopback card is unpaced: the stream runs as fast as the CPU allows, "
                 "ahead of the clock (loopback.paced: true plays it in real time)")
@@ -126,6 +133,9 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
         alive = (lambda: None) if info.signal else svc.notify.keepalive
         alive()
         rep["host_steal_share"] = info.host_steal_share
+        rep["rates"] = {"fs": plan.fs, "card_fs": plan.card_fs or plan.fs, "ratio": plan.ratio,
+                        "chain": chain.describe() if chain is not None else None}
+        rep["causality"] = margin_for(cfg, run.geo, be)
         rep["stopped_by"] = info.signal
         rep["warm_start"] = None if warm is None else warm["path"]
         rep["step_in_force"] = run.step

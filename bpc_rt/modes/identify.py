@@ -275,7 +275,11 @@ def _identify(cfg, svc, *, out, report, strict, sofa, log, backend) -> dict:
     except ValueError as exc_err:
         raise ConfigError([str(exc_err)]) from None
     log(f"identify: {plan.n_sources} sources x {plan.n_mics} mics, I={I}, fs={plan.fs:g} Hz, "
-        f"backend {cfg.audio.backend}; {exc.description}")
+        + (f"card {plan.card_fs:g} Hz (R = {plan.ratio}), " if plan.ratio > 1 else "")
+        + f"backend {cfg.audio.backend}; {exc.description}")
+    from ..multirate import chain_for
+    if plan.ratio > 1:
+        log(chain_for(cfg).line())
     t0 = time.perf_counter()
     y, be_info, xruns, lost, steal = _record(cfg, geo, plan, exc, svc, backend)
     t_rec = time.perf_counter() - t0

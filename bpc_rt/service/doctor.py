@@ -116,8 +116,9 @@ def _config(path):
         return None, [Finding("FAIL", "config", str(exc), "edit the file; "
                               "`bpc-rt config validate FILE` lists every error")]
     return cfg, [Finding("ok", "config", f"{path} is valid: mode {cfg.mode}, "
-                         f"{cfg.audio.backend} backend, fs {cfg.fs:g} Hz, block "
-                         f"{cfg.audio.block}; config digest {config_digest(cfg)[:12]}")]
+                         f"{cfg.audio.backend} backend, fs {cfg.fs:g} Hz (card "
+                         f"{cfg.card_fs:g} Hz), block {cfg.audio.block}; config digest "
+                         f"{config_digest(cfg)[:12]}")]
 
 
 def _versions():
@@ -286,11 +287,12 @@ def _jack(cfg, unit):
         fs, period, rt = client.samplerate, client.blocksize, client.realtime
     finally:
         client.close()
-    out = [Finding("ok" if fs == cfg.fs else "FAIL", "JACK server",
+    want, key = cfg.card_fs, ("audio.fs" if cfg.audio.fs else "fs")
+    out = [Finding("ok" if fs == want else "FAIL", "JACK server",
                    f"{name or 'default'} runs at {fs} Hz, period {period}, "
-                   f"{'real-time' if rt else 'NOT real-time'}; the config wants fs "
-                   f"{cfg.fs:g} Hz, block {cfg.audio.block}",
-                   "" if fs == cfg.fs else f"jackd -r {cfg.fs:g} (or fs: {fs} in the config)")]
+                   f"{'real-time' if rt else 'NOT real-time'}; the config wants the card at "
+                   f"{want:g} Hz, block {cfg.audio.block}",
+                   "" if fs == want else f"jackd -r {want:g} (or {key}: {fs} in the config)")]
     if period != cfg.audio.block:
         out.append(Finding("warn", "JACK period", f"period {period} against audio.block "
                            f"{cfg.audio.block}: PortAudio adapts the blocks, adding a "
