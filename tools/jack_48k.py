@@ -4,7 +4,7 @@
     python tools/jack_48k.py [--seconds 60] [--config FILE] [--fs 48000] [--block 256]
         [--path-taps 256] [--filter-taps 256] [--variant fd-block]
         [--signal tone|noise] [--no-normalized] [--dtype float32|float64]
-        [--controller-only]
+        [--controller-only] [--ratio R]
         [--out DIR] [--json FILE]
 
 What it does, all for real: starts ``jackd -d dummy`` (a unique server name,
@@ -125,12 +125,16 @@ def make_config(args):
     far = np.linalg.norm(geo.sources[:, None, :] - geo.mics[None, :, :], axis=-1).max()
     flight = far / cfg.acoustics.speed_of_sound * fs
     conv = cfg.loopback.converter_delay
-    peak = math.ceil(2 * B + conv + flight)             # 2 blocks: PortAudio + JACK
-    ir = _pow2(conv + flight + 32)
-    data["fs"] = fs
+    r = args.ratio
+    # at the control rate: 2 card blocks (PortAudio + JACK), converters, flight, chain
+    peak = math.ceil((2 * B + conv + flight) / r) + (4 if r > 1 else 0)
+    ir = _pow2((conv + flight) / r + 32)
+    data["fs"] = fs / r
     data["audio"]["block"] = B
+    if r > 1:
+        data["audio"]["fs"] = fs            # the card's rate; the controller at fs / r
     data["acoustics"]["ir_taps"] = max(ir, 64)
-    data["acoustics"]["ir_fft_size"] = max(_pow2(fs / 4), 8 * ir)     # 16384 at 48 kHz
+    data["acoustics"]["ir_fft_size"] = max(_pow2(fs / r / 4), 8 * ir)  # 16384 at 48 kHz
     data["loopback"]["latency_blocks"] = 2
     if args.signal == "tone":
         data["signal"] = {"kind": "tone", "frequency_hz": 300.0, "level": 0.5,
@@ -172,6 +176,8 @@ def main(argv=None) -> int:
     ap.add_argument("--controller-only", action="store_true",
                     help="stop the plant before control (forced when I cannot hold the loop)")
     ap.add_argument("--identify-s", type=float, default=6.0, help="identification noise, s")
+    ap.add_argument("--ratio", type=int, default=1,
+                    help="multirate: the controller at fs / R (R divides the block)")
     ap.add_argument("--out", default=None, help="keep the config, paths, reports and logs here")
     ap.add_argument("--json", default=None, help="write the figures here")
     args = ap.parse_args(argv)
@@ -243,8 +249,8 @@ def main(argv=None) -> int:
             extra = []
             if cut:
                 import numpy as np
-                g = np.load(paths_id)["g_hat"][:, :, 2 * args.block:2 * args.block
-                                                + args.path_taps]
+                lag = 2 * args.block // args.ratio
+                g = np.load(paths_id)["g_hat"][:, :, lag:lag + args.path_taps]
                 np.savez(paths, g_hat=g)
                 extra.append("--trust-paths")      # a model of our making, no metadata
             else:
@@ -329,6 +335,10 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
                   if k in plant_stats},
         "wall_s": time.monotonic() - t0, "load_avg": os.getloadavg(),
         "steal_share": rep.get("host_steal_share"),     # over the control run
+        "ratio": args.ratio,
+        # every card callback (resampling and the engine), thread CPU, ms
+        "card_callback_cpu_ms": (rep.get("backend") or {}).get("multirate", {})
+        .get("callback_cpu"),
     }
     outcome = "n/a (no plant: silent error inputs)" if alone else fig["outcome"]
     print(f"controller: {fig['seconds']:.1f} s, outcome {outcome}, trips "
@@ -341,6 +351,12 @@ def _summary(args, out, report, ident_rep, run, peak, cut, alone, t0) -> int:
     print(f"its thread's CPU time: p50 {cpu['median']:.3f} ms, p99 {cpu['p99']:.3f}, p99.9 "
           f"{cpu['p999']:.3f}, max {cpu['max']:.3f} ms; p99.9 / half period = "
           f"{fig['cpu_p999_over_half_period']:.2f} (wall minus CPU: the thread not running)")
+    mc = fig["card_callback_cpu_ms"]
+    if mc and mc.get("callbacks"):
+        print(f"every card callback (resampling and the engine), thread CPU: p50 "
+              f"{mc['p50_ms']:.3f} ms, p99 {mc['p99_ms']:.3f}, p99.9 {mc['p999_ms']:.3f}, max "
+              f"{mc['max_ms']:.3f} ms over {mc['callbacks']} callbacks; p99 / card period = "
+              f"{mc['p99_ms'] / mc['period_ms']:.3f}")
     if not alone:
         tone = fig["tone_attenuation_mics_db"]
         print(f"attenuation at the error mics: {fig['attenuation_mics_db']:.1f} dB broadband"
