@@ -9,12 +9,17 @@ flat to ``passband_hz`` (the control band's top must lie below it), at least
 ``atten_db`` down from ``fs - passband_hz`` upwards, so that nothing the card
 carries folds into the band and no image of it reaches the loudspeakers.
 
-Sample alignment (card samples numbered from the stream's start, the card's
-block a multiple of ``R``): control sample ``k`` of an input is the decimation
-filter's output at card sample ``k R + R - 1``, the last of its group; control
-sample ``k`` of an output enters the interpolation filter at card sample
-``k R``. Both instants fall inside the same card block, which is whole before
-its outputs are played, so the alignment costs no latency.
+Sample alignment (card samples numbered from the stream's start): control
+sample ``k`` of an input is the decimation filter's output at card sample
+``k R + R - 1``, the last of its group; control sample ``k`` of an output
+enters the interpolation filter at card sample ``(k + D) R``. With the card's
+block a multiple of ``R`` every card block is one control block and ``D = 0``:
+both instants fall inside the same card block, which is whole before its
+outputs are played, so the alignment costs no latency. Otherwise the control
+block ``B`` (:func:`control_block_size`) is short, a card block completes a varying
+number of them, and the outputs wait ``D = B`` control samples (the
+``hold``), the least that never lets the interpolator run ahead of the
+controller.
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["Chain", "band_top", "causality_margin", "chain_for", "chain_impulse",
+__all__ = ["Chain", "HOLD_S", "band_top", "causality_margin", "chain_for", "chain_impulse",
+           "control_block_size",
            "design_chain", "margin_for", "margin_line", "valid_control_rates"]
 
 
@@ -51,7 +57,13 @@ class Chain:
     delay_s : float
         Card input to card output through decimator and interpolator (a wire for a
         controller), the group delay averaged over the control band (``band_hz``):
-        the two filters' less the ``R - 1`` card samples the alignment gains.
+        the two filters', less the ``R - 1`` card samples the alignment gains, plus
+        the hold.
+    hold : int
+        ``D``, control samples the outputs wait (0 when every card block is a whole
+        number of control blocks).
+    block : int
+        The control block, samples.
     band_hz : (float, float)
         The control band the delay was averaged over.
     """
@@ -66,11 +78,14 @@ class Chain:
     ripple_db: float
     delay_s: float
     band_hz: tuple
+    hold: int = 0
+    block: int = 0
 
     @property
     def filter_delay_s(self) -> float:
         """One filter's group delay averaged over the band, s."""
-        return (self.delay_s * self.card_fs + self.ratio - 1) / 2 / self.card_fs
+        return ((self.delay_s * self.card_fs + self.ratio - 1 - self.hold * self.ratio) / 2
+                / self.card_fs)
 
     def describe(self) -> dict:
         """For reports and the start-up line."""
@@ -78,7 +93,7 @@ class Chain:
                 "filter_taps": len(self.h), "passband_hz": self.passband_hz,
                 "stopband_hz": self.stopband_hz, "atten_db": round(self.atten_db, 1),
                 "ripple_db": round(self.ripple_db, 4), "delay_ms": round(self.delay_s * 1e3, 3),
-                "band_hz": list(self.band_hz)}
+                "hold_samples": self.hold, "band_hz": list(self.band_hz)}
 
     def line(self) -> str:
         """One line for the start-up print."""
@@ -86,7 +101,9 @@ class Chain:
                 f"{self.ratio}); decimator and interpolator {len(self.h)} taps each, "
                 f"minimum phase, flat to {self.passband_hz:g} Hz, {self.atten_db:.1f} dB "
                 f"down from {self.stopband_hz:g} Hz; chain delay {self.delay_s * 1e3:.2f} ms "
-                f"over {self.band_hz[0]:g}-{self.band_hz[1]:g} Hz")
+                f"over {self.band_hz[0]:g}-{self.band_hz[1]:g} Hz"
+                + (f" (of it, a hold of {self.hold} control samples: the card's block is not "
+                   f"a multiple of R x the control block {self.block})" if self.hold else ""))
 
 
 def band_top(cfg) -> tuple[float, float]:
@@ -103,25 +120,41 @@ def chain_for(cfg) -> Chain | None:
     if cfg.ratio == 1 and cfg.card_fs == cfg.fs:
         return None
     return _designed(cfg.card_fs, cfg.fs, band_top(cfg), cfg.audio.passband_hz,
-                     cfg.audio.block)
+                     cfg.audio.block, cfg.audio.control_block)
 
 
 @functools.lru_cache(maxsize=8)
-def _designed(card_fs, fs, band, passband_hz, block):
-    return design_chain(card_fs, fs, band, passband_hz=passband_hz, block=block)
+def _designed(card_fs, fs, band, passband_hz, block, control):
+    return design_chain(card_fs, fs, band, passband_hz=passband_hz, block=block,
+                        control_block=control)
+
+
+#: The longest default hold, s: the control block when the card's is not a multiple
+#: of R (shorter blocks, more engine calls a card block; a longer hold, more delay).
+HOLD_S = 0.002
+
+
+def control_block_size(card_block: int, r: int, fs: float, control=None) -> int:
+    """The control block: ``control`` if given, else ``card_block / r`` when ``r``
+    divides it, else the longest block of at most ``HOLD_S`` (and at least 1)."""
+    if control:
+        return int(control)
+    if card_block % r == 0:
+        return card_block // r
+    return max(1, min(card_block // r, int(HOLD_S * fs)))
 
 
 def valid_control_rates(card_fs: float, band_hz: float, fraction: float, block: int,
                         around: float, n: int = 3) -> list[float]:
-    """Control rates ``card_fs / R`` (``R`` dividing the card's block) whose passband
-    (``fraction`` of the rate) holds ``band_hz``, the ``n`` nearest ``around``."""
-    ok = [card_fs / r for r in range(1, block + 1)
-          if block % r == 0 and band_hz <= fraction * card_fs / r]
+    """Control rates ``card_fs / R`` (``2 <= R <= block``) whose passband (``fraction``
+    of the rate) holds ``band_hz``, the ``n`` nearest ``around``."""
+    ok = [card_fs / r for r in range(2, block + 1) if band_hz <= fraction * card_fs / r]
     return sorted(ok, key=lambda f: abs(f - around))[:n]
 
 
 def design_chain(card_fs: float, fs: float, band_hz=(0.0, 0.0), *, passband_hz=None,
-                 atten_db: float = 60.0, block: int | None = None) -> Chain:
+                 atten_db: float = 60.0, block: int | None = None,
+                 control_block: int | None = None) -> Chain:
     """The chain between ``card_fs`` and ``fs``, or ConfigError in one line.
 
     Parameters
@@ -135,22 +168,30 @@ def design_chain(card_fs: float, fs: float, band_hz=(0.0, 0.0), *, passband_hz=N
     atten_db : float
         Attenuation required from ``fs - passband_hz`` up to ``card_fs / 2``.
     block : int, optional
-        The card's block, which ``R`` must divide.
+        The card's block (at least ``R``).
+    control_block : int, optional
+        The control block (default :func:`control_block_size`); unless the card's block
+        is a multiple of ``R`` times it, the outputs wait one control block
+        (``Chain.hold``).
     """
     import scipy.signal as ss
     ratio = card_fs / fs
     r = int(round(ratio))
     frac = (passband_hz / fs) if passband_hz else 0.4
     near = ", ".join(f"{f:g}" for f in valid_control_rates(card_fs, band_hz[1], frac,
-                                                          block or r, fs))
+                                                          max(block or 0, 4 * r), fs))
     if abs(ratio - r) > 1e-9 * ratio or r < 2:
         raise ConfigError([f"fs: the card's rate {card_fs:g} Hz over the control rate "
                            f"{fs:g} Hz is {ratio:g}, not an integer >= 2; nearest valid "
                            f"control rates: {near}"])
-    if block is not None and block % r:
-        raise ConfigError([f"audio.block: the card's block {block} is not a multiple of R = "
-                           f"{r} ({card_fs:g} Hz / {fs:g} Hz); control rates whose ratio "
-                           f"divides it: {near}"])
+    if block is not None and block < r:
+        raise ConfigError([f"audio.block: the card's block {block} is shorter than R = {r} "
+                           f"({card_fs:g} Hz / {fs:g} Hz): no whole control sample a block"])
+    b = control_block_size(block or r, r, fs, control_block)
+    if block is not None and b * r > block:
+        raise ConfigError([f"audio.control_block: {b} control samples are more than the "
+                           f"card's block {block} holds at R = {r}"])
+    hold = 0 if block is None or block % (r * b) == 0 else b
     fp = float(passband_hz) if passband_hz else 0.4 * fs
     if not 0 < fp < fs / 2:
         raise ConfigError([f"audio.passband_hz: {fp:g} Hz must lie in (0, fs / 2 = "
@@ -185,16 +226,18 @@ def design_chain(card_fs: float, fs: float, band_hz=(0.0, 0.0), *, passband_hz=N
     _, gd = ss.group_delay((both, [1.0]), w=grid, fs=card_fs)
     return Chain(card_fs=float(card_fs), fs=float(fs), ratio=r, h=h, passband_hz=fp,
                  stopband_hz=fstop, atten_db=att, ripple_db=rip,
-                 delay_s=(float(np.mean(gd)) - (r - 1)) / card_fs, band_hz=(float(lo), float(hi)))
+                 delay_s=(float(np.mean(gd)) - (r - 1) + hold * r) / card_fs,
+                 band_hz=(float(lo), float(hi)), hold=hold, block=b)
 
 
-def chain_impulse(chain: Chain, h_card: np.ndarray, n_taps: int, offset: int = 0) -> np.ndarray:
+def chain_impulse(chain: Chain, h_card: np.ndarray, n_taps: int,
+                  card_delay: int = 0) -> np.ndarray:
     """Control-rate impulse responses of card-rate paths seen through the chain.
 
-    ``h_card`` (..., T) at the card's rate (input of the interpolator to output of
-    the card's converters, any latency in it); the result (..., n_taps): a unit
-    impulse at control sample 0 of an output, as the decimator's control samples
-    of the input, ``offset`` control samples dropped at the start.
+    ``h_card`` (..., T) at the card's rate (output of the interpolator to input of
+    the decimator), delayed by ``card_delay`` more card samples (the card's
+    latency); the result (..., n_taps): a unit impulse at control sample 0 of an
+    output, as the decimator's control samples of the input.
     """
     r = chain.ratio
     g = np.asarray(h_card, dtype=np.float64)
@@ -202,9 +245,9 @@ def chain_impulse(chain: Chain, h_card: np.ndarray, n_taps: int, offset: int = 0
     size = 1 << int(np.ceil(np.log2(n_card)))
     spec = np.fft.rfft(g, size) * (r * np.fft.rfft(np.convolve(chain.h, chain.h), size))
     full = np.fft.irfft(spec, size)
-    idx = (np.arange(n_taps) + offset) * r + r - 1
+    idx = np.arange(n_taps) * r + r - 1 - chain.hold * r - int(card_delay)
     out = np.zeros(g.shape[:-1] + (n_taps,))
-    ok = idx < size
+    ok = (idx >= 0) & (idx < size)
     out[..., ok] = full[..., idx[ok]]
     return out
 

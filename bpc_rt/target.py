@@ -284,12 +284,20 @@ def read_target(path) -> Target:
 
 
 def load_target_for(path, cfg, geo) -> Target:
-    """Read a target and check it against the run's config and geometry."""
+    """Read a target and check it against the run's config and geometry.
+
+    A target at the card's rate of a multirate config is resampled once to the
+    control rate (a Fourier resampling: the target is a looped table, which it
+    treats exactly).
+    """
     t = read_target(path)
     p = Path(path)
     problems = []
+    if cfg.ratio > 1 and abs(t.fs - cfg.card_fs) <= 1e-6:
+        t = _to_control_rate(t, cfg, p)
     if abs(t.fs - cfg.fs) > 1e-6:
-        problems.append(f"sampled at {t.fs:g} Hz, the config at {cfg.fs:g} Hz")
+        problems.append(f"sampled at {t.fs:g} Hz, the config at {cfg.fs:g} Hz"
+                        + (f" (card {cfg.card_fs:g} Hz)" if cfg.ratio > 1 else ""))
     if t.mics.shape[0] != geo.n_mics:
         problems.append(f"{t.mics.shape[0]} mic channels, the config has {geo.n_mics} "
                         f"error mics")
@@ -310,6 +318,19 @@ def load_target_for(path, cfg, geo) -> Target:
     if problems:
         raise TargetError(f"{p} does not fit this config: " + "; ".join(problems))
     return t
+
+
+def _to_control_rate(t: Target, cfg, p: Path) -> Target:
+    from scipy.signal import resample
+    r, n = cfg.ratio, t.reference.shape[0]
+    if n % r:
+        raise TargetError(f"{p}: {n} samples at the card's {t.fs:g} Hz are not a whole number "
+                          f"of control samples (R = {r}); make it at {cfg.fs:g} Hz")
+
+    def down(x):
+        return None if x is None else resample(x, n // r, axis=-1)
+    return Target(reference=down(t.reference), mics=down(t.mics), interior=down(t.interior),
+                  fs=float(cfg.fs), meta=dict(t.meta, resampled_from_hz=t.fs))
 
 
 def _levinson(r: np.ndarray, order: int) -> np.ndarray:

@@ -14,34 +14,54 @@ from bpc_rt.errors import ConfigError
 from bpc_rt.kernels.resample import decimate_block, interpolate_block
 from bpc_rt.multirate import design_chain
 
-# (card rate, ratio, card block): other rates and ratios than the shipped config's
-SETUPS = [(48000, 20, 320), (44100, 21, 168), (96000, 48, 384)]
+# (card rate, ratio, card block): other rates and ratios than the shipped config's,
+# blocks that R divides and blocks that it does not
+SETUPS = [(48000, 20, 320), (48000, 20, 256), (44100, 21, 168), (44100, 21, 256),
+          (96000, 48, 256)]
+
+
+class _Card:
+    """The card side of a MultirateCard driven block by block from the test (its
+    callback called directly, as a backend's audio thread would)."""
+    name, realtime, latency_s = "test", False, 0.0
+
+    def __init__(self, block, n):
+        self.block, self.n_in, self.n_out = block, n, n
+
+    def start(self, callback):
+        self.callback = callback
+
+    def describe(self):
+        return {}
+
+
+def _through(chain, x, block):
+    """``x`` (T, C) float32 at the card's rate through a MultirateCard whose engine is a
+    wire: (the control-rate samples the engine saw, the card's output)."""
+    from bpc_rt.audio.multirate_card import MultirateCard
+    card = _Card(block, x.shape[1])
+    mc = MultirateCard(card, chain)
+    seen = []
+
+    def wire(indata, outdata, frames, time_info, status):
+        assert frames == mc.block
+        seen.append(indata.copy())
+        outdata[:] = indata
+    mc.start(wire)
+    out = np.zeros_like(x)
+    for b in range(x.shape[0] // block):
+        card.callback(x[b * block:(b + 1) * block], out[b * block:(b + 1) * block], block,
+                      None, 0)
+    assert mc.underruns == 0
+    return np.concatenate(seen), out
 
 
 def _decimate(chain, x, block):
-    """x (T, C) float32 at the card's rate, through the jitted decimator block by block."""
-    r = chain.ratio
-    hist = np.zeros((x.shape[1], len(chain.h) - 1 + block))
-    hrev = np.ascontiguousarray(chain.h[::-1])
-    out = np.zeros((x.shape[0] // r, x.shape[1]), np.float32)
-    buf = np.zeros((block // r, x.shape[1]), np.float32)
-    for b in range(x.shape[0] // block):
-        decimate_block(np.ascontiguousarray(x[b * block:(b + 1) * block]), hist, hrev, r, buf)
-        out[b * (block // r):(b + 1) * (block // r)] = buf
-    return out
+    return _through(chain, x, block)[0]
 
 
-def _interpolate(chain, y, block):
-    r = chain.ratio
-    poly = polyphase(chain.h, r)
-    hist = np.zeros((y.shape[1], poly.shape[1] - 1 + block // r))
-    out = np.zeros((y.shape[0] * r, y.shape[1]), np.float32)
-    buf = np.zeros((block, y.shape[1]), np.float32)
-    nb = block // r
-    for b in range(y.shape[0] // nb):
-        interpolate_block(np.ascontiguousarray(y[b * nb:(b + 1) * nb]), hist, poly, buf)
-        out[b * block:(b + 1) * block] = buf
-    return out
+def _interpolate_wire(chain, x, block):
+    return _through(chain, x, block)[1]
 
 
 @pytest.mark.parametrize("card_fs, r, block", SETUPS)
@@ -73,7 +93,7 @@ def test_reported_delay_is_the_measured_one(card_fs, r, block):
     for n0 in (block * 8, block * 8 + r // 2, block * 8 + r - 1):
         x = np.zeros((n, 1), np.float32)
         x[n0] = 1.0
-        out = _interpolate(chain, _decimate(chain, x, block), block)[:, 0].astype(np.float64)
+        out = _interpolate_wire(chain, x, block)[:, 0].astype(np.float64)
         f = np.fft.rfftfreq(n, 1 / card_fs)
         phase = np.unwrap(np.angle(np.fft.rfft(out) * np.exp(2j * np.pi * f * n0 / card_fs)))
         sel = (f >= band[0]) & (f <= band[1])
@@ -87,11 +107,14 @@ def test_refusals_name_the_rates():
     with pytest.raises(ConfigError, match=r"48000 Hz over the control rate 2500 Hz is 19\.2"
                                           r".*nearest valid control rates: "):
         design_chain(48000, 2500, (20, 900), block=256)
-    with pytest.raises(ConfigError, match=r"not a multiple of R = 20 .*divides it: 3000"):
-        design_chain(48000, 2400, (20, 900), block=256)
+    with pytest.raises(ConfigError, match=r"block 16 is shorter than R = 20"):
+        design_chain(48000, 2400, (20, 900), block=16)
+    assert design_chain(48000, 2400, (20, 900), block=256).hold == 4          # 2 ms at most
+    assert design_chain(48000, 2400, (20, 900), block=256, control_block=12).hold == 12
+    assert design_chain(48000, 3000, (20, 900), block=256).hold == 0
     with pytest.raises(ConfigError, match=r"band's top 1100 Hz is above the decimator's "
                                           r"passband 960 Hz .*R = 20\); nearest valid "
-                                          r"control rates: 3000"):
+                                          r"control rates: 2823.53, 3000"):
         design_chain(48000, 2400, (20, 1100), block=320)
 
 
@@ -129,7 +152,7 @@ def _small(card_fs, r, block, **extra):
     return validate_data(data)
 
 
-@pytest.mark.parametrize("card_fs, r, block", [(44100, 21, 168), (96000, 48, 384)])
+@pytest.mark.parametrize("card_fs, r, block", [(44100, 21, 168), (96000, 48, 256)])
 def test_identify_then_control_a_tone_through_the_chain(tmp_path, card_fs, r, block):
     from bpc_rt.modes.control import run_control
     from bpc_rt.modes.identify import run_identify
@@ -151,3 +174,25 @@ def test_identify_then_control_a_tone_through_the_chain(tmp_path, card_fs, r, bl
         c["causality"]["primary_s"] - c["causality"]["chain_s"]
         - c["causality"]["card_latency_s"] - c["causality"]["secondary_s"])
     assert res is not None
+
+
+def test_a_target_at_the_card_rate_is_resampled_once(tmp_path):
+    from bpc_rt.geometry import build_geometry
+    from bpc_rt.target import load_target_for, synthesise, write_target
+    mr = validate_data(_multirate_cfg())
+    one = _multirate_cfg()
+    one["fs"] = 48000
+    del one["audio"]["fs"]
+    one["control"]["path_taps"] = 512
+    one = validate_data(one)                  # the same set-up at the card's rate
+    geo = build_geometry(mr.geometry)
+    kw = dict(kind="plane-wave", frequency=250.0, direction=None, position=None, level=0.1,
+              band=None, duration_ms=100.0, seconds=0.512, latency_samples=0.0)
+    write_target(tmp_path / "card.wav", synthesise(one, geo, **kw))
+    write_target(tmp_path / "ctl.wav", synthesise(mr, geo, **kw))
+    t = load_target_for(tmp_path / "card.wav", mr, geo)
+    direct = load_target_for(tmp_path / "ctl.wav", mr, geo)
+    assert t.fs == 3000 and t.meta["resampled_from_hz"] == 48000
+    assert t.mics.shape == direct.mics.shape
+    err = np.abs(t.mics - direct.mics).max() / np.abs(direct.mics).max()
+    assert err < 1e-3, err

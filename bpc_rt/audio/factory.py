@@ -18,7 +18,7 @@ def make_backend(cfg, geo, plan, primary):
     from ..multirate import chain_for
     from .multirate_card import MultirateCard
     chain = chain_for(cfg)
-    card_plan = dataclasses.replace(plan, fs=chain.card_fs, block=plan.block * chain.ratio)
+    card_plan = dataclasses.replace(plan, fs=chain.card_fs, block=cfg.audio.block)
     return MultirateCard(_card(cfg, geo, card_plan, primary), chain)
 
 

@@ -108,7 +108,7 @@ def plant_from_config(path):
         primary = make_primary(cfg.signal, plan.fs)
         if plan.ratio > 1:
             import dataclasses
-            plan = dataclasses.replace(plan, fs=plan.card_fs, block=plan.block * plan.ratio)
+            plan = dataclasses.replace(plan, fs=plan.card_fs, block=cfg.audio.block)
         plant = build_plant(cfg, geo, plan, primary)
     except BpcError as exc:
         raise SystemExit(f"jack_plant: {type(exc).__name__}: {exc}") from None

@@ -1,8 +1,8 @@
 """A backend at the control rate over a card at its own (:mod:`bpc_rt.multirate`).
 
 Every input channel is decimated and every output channel interpolated, in
-two jitted calls around the engine's callback, which sees a card at the
-control rate with blocks of ``card.block / R`` frames: identification,
+jitted calls around the engine's callback, which sees a card at the control
+rate with blocks of ``floor(card.block / R)`` frames: identification,
 control and reproduction all see the chain inside their paths.
 """
 
@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-from ..kernels.resample import decimate_block, interpolate_block
+from ..kernels.resample import (append_columns, decimate_block, interpolate_block,
+                                shift_columns, shift_rows)
 from ..multirate import Chain
 
 __all__ = ["MultirateCard"]
@@ -27,37 +28,61 @@ def polyphase(h: np.ndarray, r: int) -> np.ndarray:
 
 
 class MultirateCard:
-    """``card`` (any backend, at ``chain.card_fs``) seen at ``chain.fs``.
+    """``card`` (any backend, at ``chain.card_fs``) seen at ``chain.fs``, in control
+    blocks of ``chain.block`` samples.
 
-    The per-callback thread CPU time of the whole card callback (resampling and
-    the engine) is kept in a preallocated ring (:meth:`cpu_percentiles`).
+    A card block that is a multiple of ``R`` times the control block runs a whole
+    number of control blocks; any other a varying number (the decimated inputs
+    wait in a FIFO for a whole block, the outputs ``chain.hold`` control samples
+    for the interpolator). The
+    per-callback thread CPU time of the whole card callback (resampling and the
+    engine) is kept in a preallocated ring (:meth:`cpu_percentiles`);
+    ``underruns`` counts card blocks that needed a control output not yet made
+    (none, by the hold's choice; checked, not assumed).
     """
 
     def __init__(self, card, chain: Chain, *, timing_blocks: int = 1 << 16):
         r = chain.ratio
-        if card.block % r:
-            raise ValueError(f"card block {card.block} is not a multiple of R = {r}")
+        if card.block < r:
+            raise ValueError(f"card block {card.block} is shorter than R = {r}")
         self.card = card
         self.chain = chain
         self.name = card.name
         self.fs = chain.fs
-        self.block = card.block // r
+        self.block = chain.block or card.block // r
         self.n_in, self.n_out = card.n_in, card.n_out
         self._hrev = np.ascontiguousarray(chain.h[::-1])
         self._poly = polyphase(chain.h, r)
+        nq = self._poly.shape[1]
+        most = -(-card.block // r) + 1               # control samples a card block makes
+        if self.block > card.block // r:
+            raise ValueError(f"control block {self.block} is longer than a card block "
+                             f"{card.block} holds at R = {r}")
         self._dhist = np.zeros((self.n_in, len(chain.h) - 1 + card.block))
-        self._ihist = np.zeros((self.n_out, self._poly.shape[1] - 1 + self.block))
-        self._in = np.zeros((self.block, self.n_in), np.float32)
+        self._fin = np.zeros((self.block + most, self.n_in), np.float32)
+        self._yh = np.zeros((self.n_out, nq + 2 * self.block + 2 * most))
         self._out = np.zeros((self.block, self.n_out), np.float32)
         self._cpu = np.zeros(timing_blocks)
         self._k = 0
         self._cb = None
         self._clock = time.thread_time
+        self.underruns = 0
+        self._reset()
         # compile (or load) before the stream
         self._run(np.zeros((card.block, self.n_in), np.float32),
-                  np.zeros((card.block, self.n_out), np.float32))
+                  np.zeros((card.block, self.n_out), np.float32), 0)
+        self._reset()
+
+    def _reset(self):
+        """Stream time 0: no card sample seen, zeros before it."""
         self._dhist[:] = 0.0
-        self._ihist[:] = 0.0
+        self._yh[:] = 0.0
+        self._n0 = 0                        # the next card block's first card sample
+        self._nin = 0                       # decimated samples waiting in _fin
+        nq = self._poly.shape[1]
+        # column 0 of _yh is control output kbase; those before sample 0 are zeros
+        self._kbase = -(nq - 1) - self.chain.hold
+        self._made = 0                      # control outputs made (0 .. _made - 1)
 
     @property
     def realtime(self) -> bool:
@@ -67,30 +92,61 @@ class MultirateCard:
     def latency_s(self) -> float:
         return self.card.latency_s
 
-    def _run(self, indata, outdata):
-        decimate_block(indata, self._dhist, self._hrev, self.chain.ratio, self._in)
-        if self._cb is not None:
-            self._cb(self._in, self._out, self.block, self._time_info, self._status)
-        interpolate_block(self._out, self._ihist, self._poly, outdata)
+    def _run(self, indata, outdata, status):
+        r, nq = self.chain.ratio, self._poly.shape[1]
+        n0, bc = self._n0, self.card.block
+        s0 = (r - 1 - n0) % r
+        self._nin += decimate_block(indata, self._dhist, self._hrev, r, s0, self._fin,
+                                    self._nin)
+        b = self.block
+        while self._nin >= b:
+            if self._cb is not None:
+                self._cb(self._fin[:b], self._out, b, self._time_info, status)
+            status = 0
+            append_columns(self._yh, self._out, self._made - self._kbase)
+            self._made += b
+            shift_rows(self._fin, b, self._nin - b)
+            self._nin -= b
+        # the card samples n0 .. n0 + bc - 1 from control outputs (k + hold) r + p
+        start = n0 - self.chain.hold * r
+        m, p = start // r, start % r
+        if (start + bc - 1) // r >= self._made:
+            self.underruns += 1
+        interpolate_block(self._yh, self._poly, m - self._kbase, p, outdata)
+        self._n0 = n0 + bc
+        keep = (self._n0 - self.chain.hold * r) // r - (nq - 1)    # the oldest still needed
+        drop = keep - self._kbase
+        if drop > 0:
+            shift_columns(self._yh, drop, self._made - keep)
+            self._kbase = keep
 
     def _callback(self, indata, outdata, frames, time_info, status) -> None:
         u0 = self._clock()
-        self._time_info, self._status = time_info, status
+        self._time_info = time_info
         if frames != self.card.block:
             outdata.fill(0.0)
-            self._cb(self._in, self._out, 0, time_info, status)   # counted as a bad block
+            self._cb(self._fin[:self.block], self._out, 0, time_info, status)   # counted bad
         else:
-            self._run(indata, outdata)
+            self._run(indata, outdata, status)
         self._cpu[self._k % self._cpu.shape[0]] = self._clock() - u0
         self._k += 1
 
     def start(self, callback) -> None:
         self._cb = callback
-        self._time_info, self._status = None, 0
+        self._time_info = None
         self.card.start(self._callback)
 
     def advance(self, n_blocks, blocks_done, timeout_s=None) -> None:
-        self.card.advance(n_blocks, blocks_done, timeout_s)
+        """Until ``n_blocks`` more control blocks have run (card blocks in proportion)."""
+        target = blocks_done() + int(n_blocks)
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while blocks_done() < target:
+            need = target - blocks_done()
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                return
+            self.card.advance(max(1, need * self.block * self.chain.ratio // self.card.block),
+                              blocks_done, left)
 
     def stop(self) -> None:
         self.card.stop()
@@ -108,5 +164,6 @@ class MultirateCard:
 
     def describe(self) -> dict:
         d = dict(self.card.describe())
-        d["multirate"] = dict(self.chain.describe(), callback_cpu=self.cpu_percentiles())
+        d["multirate"] = dict(self.chain.describe(), callback_cpu=self.cpu_percentiles(),
+                              underruns=self.underruns)
         return d

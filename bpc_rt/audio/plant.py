@@ -192,8 +192,4 @@ def _chain_model(cfg, geo, plan, chain):
                      n_taps=max(taps * r, ac.ir_taps * r),
                      fft_size=max(ac.ir_fft_size, taps) * r,
                      delay_samples=lb.converter_delay)
-    delay = lb.latency_blocks * plan.block         # control samples: whole card blocks
-    g = np.zeros((geo.n_mics, geo.n_sources, taps))
-    if delay < taps:
-        g[:, :, delay:] = chain_impulse(chain, sec, taps - delay)
-    return g
+    return chain_impulse(chain, sec, taps, card_delay=lb.latency_blocks * cfg.audio.block)

@@ -168,9 +168,11 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
     g, lb = cfg.geometry, cfg.loopback
     c = min(cfg.acoustics.speed_of_sound, lb.plant_speed_of_sound or math.inf)
     flight = (g.sphere_radius + g.source_radius) / c * cfg.fs
-    # converter_delay is in the card's samples; a multirate chain adds a few control samples
-    conv = lb.converter_delay / cfg.ratio + (4 if cfg.ratio > 1 else 0)
-    loop = lb.latency_blocks * cfg.block + conv
+    loop = lb.latency_blocks * cfg.audio.block + lb.converter_delay
+    r = cfg.ratio
+    if r > 1:   # card samples to control samples; the chain's filters and its hold
+        hold = cfg.block if cfg.audio.block % (r * cfg.block) else 0
+        loop = math.ceil(loop / r) + hold + 4
     if not math.isfinite(flight) or flight > 1e9:
         errors.append(f"geometry.source_radius: {g.source_radius:g} m puts the sources "
                       f"{flight:.3g} samples of flight away; no model holds that")
@@ -217,7 +219,7 @@ def _multirate_checks(cfg: Config, errors: list[str]) -> None:
     from ..multirate import band_top, design_chain
     try:
         design_chain(cfg.card_fs, cfg.fs, band_top(cfg), passband_hz=cfg.audio.passband_hz,
-                     block=cfg.audio.block)
+                     block=cfg.audio.block, control_block=cfg.audio.control_block)
     except ConfigError as exc:
         errors.extend(exc.errors)
 

@@ -251,6 +251,10 @@ class AudioConfig:
     fs: float | None = spec(None, range=(1.0, 384000.0),
                             doc="the card's rate, Hz, an integer multiple R of the control "
                                 "rate fs (decimated and interpolated between them); null: fs")
+    control_block: int | None = spec(
+        None, range=(1, 8192), doc="multirate: samples per control block; null: block / R "
+                                   "when R divides the block, else at most 2 ms (the "
+                                   "outputs then wait one control block)")
     passband_hz: float | None = spec(None, gt=0.0,
                                      doc="multirate: the chain filters' passband edge, Hz "
                                          "(below fs / 2); null: 0.4 fs")
@@ -493,5 +497,10 @@ class Config:
 
     @property
     def block(self) -> int:
-        """The control-rate block: ``audio.block / ratio``."""
-        return max(1, self.audio.block // self.ratio)
+        """The control-rate block (``audio.block`` at one rate; see
+        :func:`bpc_rt.multirate.control_block_size`)."""
+        if self.ratio == 1:
+            return self.audio.block
+        from ..multirate import control_block_size
+        return control_block_size(self.audio.block, self.ratio, self.fs,
+                                  self.audio.control_block)

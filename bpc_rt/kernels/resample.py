@@ -1,8 +1,10 @@
 """Polyphase decimation and interpolation of card blocks, allocation-free.
 
-Both keep their channels' history in caller-owned arrays (see
-:mod:`bpc_rt.multirate` for the sample alignment); ``h`` is the chain's
-low-pass at the card's rate, ``R`` the ratio, the card's block ``R B``.
+The histories live in caller-owned arrays (see :mod:`bpc_rt.multirate` for
+the sample alignment and :mod:`bpc_rt.audio.multirate_card` for the
+bookkeeping); ``h`` is the chain's low-pass at the card's rate, ``r`` the
+ratio. A card block need not be a multiple of ``r``: the first kept sample
+of a block is at offset ``s0``, and interpolation starts at any phase.
 """
 
 from __future__ import annotations
@@ -11,71 +13,105 @@ from numba import njit
 
 from ._jit import FAST
 
-__all__ = ["decimate_block", "interpolate_block"]
+__all__ = ["append_columns", "decimate_block", "interpolate_block", "shift_columns",
+           "shift_rows"]
 
 
 @njit(**FAST)
-def decimate_block(card, hist, hrev, r, out):
-    """Low-pass and keep one sample in ``r``.
+def decimate_block(card, hist, hrev, r, s0, out, at):
+    """Low-pass ``card`` and keep the samples at offsets ``s0, s0 + r, ...``.
 
     Parameters
     ----------
-    card : (R B, C) float32 ndarray
+    card : (T, C) float32 ndarray
         The card's input block.
-    hist : (C, N - 1 + R B) float64 ndarray
+    hist : (C, N - 1 + T) float64 ndarray
         Each channel's last ``N - 1`` samples first (kept between calls), then scratch.
     hrev : (N,) float64 ndarray
         The low-pass, reversed.
-    r : int
-    out : (B, C) float32 ndarray
-        Written: control sample ``k`` is the filter's output at card sample ``k r + r - 1``.
+    r, s0 : int
+        The ratio; the block offset of the first sample kept.
+    out : (K, C) float32 ndarray
+        Rows ``at, at + 1, ...`` written, one per sample kept.
+
+    Returns
+    -------
+    n : int
+        Samples kept (rows written).
     """
-    nc = card.shape[0]
-    ch = card.shape[1]
+    nc, ch = card.shape
     n = hrev.shape[0]
-    nb = out.shape[0]
+    count = 0 if s0 >= nc else (nc - 1 - s0) // r + 1
     for c in range(ch):
         row = hist[c]
         for t in range(nc):
             row[n - 1 + t] = card[t, c]
-        for k in range(nb):
-            s = k * r + r - 1
+        for k in range(count):
+            s = s0 + k * r
             acc = 0.0
             for i in range(n):
                 acc += hrev[i] * row[s + i]
-            out[k, c] = acc
+            out[at + k, c] = acc
         for i in range(n - 1):
             row[i] = row[nc + i]
+    return count
 
 
 @njit(**FAST)
-def interpolate_block(ctl, hist, poly, card):
-    """Put control samples on the card's grid and low-pass them (gain ``r``).
+def interpolate_block(yh, poly, col, p0, card):
+    """Card samples from control samples: ``card[j] = r sum_q h[q r + p] y[m - q]``
+    for the ``j``-th card sample at phase ``p`` after control sample ``m``.
 
     Parameters
     ----------
-    ctl : (B, C) float32 ndarray
-        The control-rate output block.
-    hist : (C, Q - 1 + B) float64 ndarray
-        Each channel's last ``Q - 1`` control samples first (kept), then scratch.
+    yh : (C, W) float64 ndarray
+        Control samples by channel, oldest first (not modified).
     poly : (r, Q) float64 ndarray
         ``poly[p, Q - 1 - q] = r h[q r + p]`` (zero past the filter's end).
-    card : (r B, C) float32 ndarray
-        Written: card sample ``m r + p`` is ``r sum_q h[q r + p] ctl[m - q]``.
+    col, p0 : int
+        The column of ``m`` and the phase ``p`` of the block's first card sample
+        (``col >= Q - 1``); ``m`` advances when ``p`` wraps to 0.
+    card : (T, C) float32 ndarray
+        Written.
     """
     r, nq = poly.shape
-    nb = ctl.shape[0]
-    ch = ctl.shape[1]
+    nt, ch = card.shape
     for c in range(ch):
-        row = hist[c]
-        for k in range(nb):
-            row[nq - 1 + k] = ctl[k, c]
-        for m in range(nb):
-            for p in range(r):
-                acc = 0.0
-                taps = poly[p]
-                for q in range(nq):
-                    acc += taps[q] * row[m + q]
-                card[m * r + p, c] = acc
-        for i in range(nq - 1):
-            row[i] = row[nb + i]
+        row = yh[c]
+        m, p = col, p0
+        for j in range(nt):
+            taps = poly[p]
+            base = m - (nq - 1)
+            acc = 0.0
+            for q in range(nq):
+                acc += taps[q] * row[base + q]
+            card[j, c] = acc
+            p += 1
+            if p == r:
+                p = 0
+                m += 1
+
+
+@njit(**FAST)
+def append_columns(yh, block, col):
+    """``yh[:, col + i] = block[i, :]`` for every row ``i`` of ``block`` ((B, C))."""
+    for i in range(block.shape[0]):
+        for c in range(block.shape[1]):
+            yh[c, col + i] = block[i, c]
+
+
+@njit(**FAST)
+def shift_columns(yh, s, n):
+    """Columns ``s .. s + n`` of ``yh`` moved to ``0 .. n`` (the rest left as it was)."""
+    for c in range(yh.shape[0]):
+        row = yh[c]
+        for i in range(n):
+            row[i] = row[s + i]
+
+
+@njit(**FAST)
+def shift_rows(a, s, n):
+    """Rows ``s .. s + n`` of ``a`` moved to ``0 .. n``."""
+    for i in range(n):
+        for c in range(a.shape[1]):
+            a[i, c] = a[s + i, c]
