@@ -20,11 +20,11 @@ __all__ = ["MultirateCard"]
 
 
 def polyphase(h: np.ndarray, r: int) -> np.ndarray:
-    """``(r, Q)`` table of :func:`~bpc_rt.kernels.resample.interpolate_block`."""
+    """``(Q, r)`` table of :func:`~bpc_rt.kernels.resample.interpolate_block`."""
     q = -(-len(h) // r)
     hp = np.zeros(q * r)
     hp[:len(h)] = h * r
-    return np.ascontiguousarray(hp.reshape(q, r).T[:, ::-1])
+    return np.ascontiguousarray(hp.reshape(q, r)[::-1])
 
 
 class MultirateCard:
@@ -53,7 +53,7 @@ class MultirateCard:
         self.n_in, self.n_out = card.n_in, card.n_out
         self._hrev = np.ascontiguousarray(chain.h[::-1])
         self._poly = polyphase(chain.h, r)
-        nq = self._poly.shape[1]
+        nq = self._poly.shape[0]
         most = -(-card.block // r) + 1               # control samples a card block makes
         if self.block > card.block // r:
             raise ValueError(f"control block {self.block} is longer than a card block "
@@ -62,6 +62,7 @@ class MultirateCard:
         self._fin = np.zeros((self.block + most, self.n_in), np.float32)
         self._yh = np.zeros((self.n_out, nq + 2 * self.block + 2 * most))
         self._out = np.zeros((self.block, self.n_out), np.float32)
+        self._acc = np.zeros(r)
         self._cpu = np.zeros(timing_blocks)
         self._k = 0
         self._cb = None
@@ -79,7 +80,7 @@ class MultirateCard:
         self._yh[:] = 0.0
         self._n0 = 0                        # the next card block's first card sample
         self._nin = 0                       # decimated samples waiting in _fin
-        nq = self._poly.shape[1]
+        nq = self._poly.shape[0]
         # column 0 of _yh is control output kbase; those before sample 0 are zeros
         self._kbase = -(nq - 1) - self.chain.hold
         self._made = 0                      # control outputs made (0 .. _made - 1)
@@ -93,7 +94,7 @@ class MultirateCard:
         return self.card.latency_s
 
     def _run(self, indata, outdata, status):
-        r, nq = self.chain.ratio, self._poly.shape[1]
+        r, nq = self.chain.ratio, self._poly.shape[0]
         n0, bc = self._n0, self.card.block
         s0 = (r - 1 - n0) % r
         self._nin += decimate_block(indata, self._dhist, self._hrev, r, s0, self._fin,
@@ -112,7 +113,7 @@ class MultirateCard:
         m, p = start // r, start % r
         if (start + bc - 1) // r >= self._made:
             self.underruns += 1
-        interpolate_block(self._yh, self._poly, m - self._kbase, p, outdata)
+        interpolate_block(self._yh, self._poly, m - self._kbase, p, outdata, self._acc)
         self._n0 = n0 + bc
         keep = (self._n0 - self.chain.hold * r) // r - (nq - 1)    # the oldest still needed
         drop = keep - self._kbase

@@ -48,9 +48,10 @@ def decimate_block(card, hist, hrev, r, s0, out, at):
             row[n - 1 + t] = card[t, c]
         for k in range(count):
             s = s0 + k * r
+            w = row[s:s + n]          # a view: its index needs no wrap-around, and vectorises
             acc = 0.0
             for i in range(n):
-                acc += hrev[i] * row[s + i]
+                acc += hrev[i] * w[i]
             out[at + k, c] = acc
         for i in range(n - 1):
             row[i] = row[nc + i]
@@ -58,7 +59,7 @@ def decimate_block(card, hist, hrev, r, s0, out, at):
 
 
 @njit(**FAST)
-def interpolate_block(yh, poly, col, p0, card):
+def interpolate_block(yh, poly, col, p0, card, acc):
     """Card samples from control samples: ``card[j] = r sum_q h[q r + p] y[m - q]``
     for the ``j``-th card sample at phase ``p`` after control sample ``m``.
 
@@ -66,30 +67,36 @@ def interpolate_block(yh, poly, col, p0, card):
     ----------
     yh : (C, W) float64 ndarray
         Control samples by channel, oldest first (not modified).
-    poly : (r, Q) float64 ndarray
-        ``poly[p, Q - 1 - q] = r h[q r + p]`` (zero past the filter's end).
+    poly : (Q, r) float64 ndarray
+        ``poly[Q - 1 - q, p] = r h[q r + p]`` (zero past the filter's end).
     col, p0 : int
         The column of ``m`` and the phase ``p`` of the block's first card sample
         (``col >= Q - 1``); ``m`` advances when ``p`` wraps to 0.
     card : (T, C) float32 ndarray
         Written.
+    acc : (r,) float64 ndarray
+        Scratch: the ``r`` phases of one ``m``, summed together.
     """
-    r, nq = poly.shape
+    nq, r = poly.shape
     nt, ch = card.shape
     for c in range(ch):
         row = yh[c]
-        m, p = col, p0
-        for j in range(nt):
-            taps = poly[p]
-            base = m - (nq - 1)
-            acc = 0.0
+        j, m, p = 0, col, p0
+        while j < nt:
+            w = row[m - (nq - 1):m + 1]
+            for k in range(r):
+                acc[k] = 0.0
             for q in range(nq):
-                acc += taps[q] * row[base + q]
-            card[j, c] = acc
-            p += 1
-            if p == r:
-                p = 0
-                m += 1
+                v = w[q]
+                taps = poly[q]
+                for k in range(r):
+                    acc[k] += taps[k] * v
+            while p < r and j < nt:
+                card[j, c] = acc[p]
+                p += 1
+                j += 1
+            p = 0
+            m += 1
 
 
 @njit(**FAST)
