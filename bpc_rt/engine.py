@@ -185,7 +185,10 @@ class Engine:
         # the blocks whose callback was told of an xrun (the first XRUN_LOG of them)
         self.xrun_at = np.full(XRUN_LOG, -1, np.int64)
         self.xrun_causes = np.zeros(len(XRUN_CAUSES), np.int64)   # every xrun's, counted
-        self._budget = 0.5 * B / plan.fs     # the callback's budget: half the period, s
+        # the callback's budget: half the card's period, s (a multirate card calls it one
+        # or more times a card block, each call within that budget)
+        self._budget = 0.5 * ((plan.card_block / plan.card_fs) if plan.ratio > 1
+                              else B / plan.fs)
         self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
         self.limit = output_limit
         M, J = plan.n_mics, plan.n_sources

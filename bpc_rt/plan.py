@@ -42,7 +42,9 @@ class Plan:
     card_fs : float
         The card's rate (``fs`` but in a multirate run, :mod:`bpc_rt.multirate`).
     ratio : int
-        ``card_fs / fs``; the card's block is ``ratio * block``.
+        ``card_fs / fs``.
+    card_block : int
+        The card's frames per callback (``block`` but in a multirate run).
     """
     fs: float
     block: int
@@ -60,6 +62,7 @@ class Plan:
     interior_names: tuple
     card_fs: float = 0.0
     ratio: int = 1
+    card_block: int = 0
 
     @property
     def n_mics(self) -> int:
@@ -115,4 +118,5 @@ def make_plan(cfg, geo: Geometry) -> Plan:
                 reference=cfg.signal.reference, groups=geo.groups,
                 path_taps=int(cfg.control.path_taps), filter_taps=int(cfg.control.filter_taps),
                 interior_names=tuple(geo.interior_names)[:len(inner)],
-                card_fs=float(cfg.card_fs), ratio=int(cfg.ratio))
+                card_fs=float(cfg.card_fs), ratio=int(cfg.ratio),
+                card_block=int(cfg.audio.block))

@@ -179,3 +179,63 @@ def test_xruns_the_server_reports_are_counted(tmp_path):
     xruns = json.loads(rep.read_text())["xruns"]
     assert around >= 1, log.read_text()[-2000:]
     assert xruns >= around, (xruns, around, log.read_text()[-2000:])
+
+
+def test_multirate_on_jack_at_the_cards_rate(tmp_path):
+    """A 44.1 kHz JACK card, the controller at 2100 Hz (R = 21, which JACK's period of
+    256 frames is no multiple of): identify through the chain, then control."""
+    import yaml
+
+    from bpc_rt.audio.jackd import JackServer, unique_server_name
+    d = yaml.safe_load((CONFIGS / "jack-loopback.yaml").read_text())
+    d["fs"] = 2100
+    d["geometry"].update({"n_mics": 8, "mic_layout": "fibonacci", "sphere_radius": 0.2,
+                          "source_radius": 0.4, "groups": None, "interior_mics": []})
+    d["audio"].update({"fs": 44100, "block": 256, "channels_in": 9, "channels_out": 9,
+                       "inputs": {"reference": 1, "error_mics": "2-9"},
+                       "outputs": {"sources": "1-8", "primary": 9}})
+    d["acoustics"].update({"ir_taps": 128, "ir_fft_size": 4096})
+    d["control"].update({"path_taps": 96, "off_s": 1.0, "measure_s": 3.0})
+    d["identify"] = {"duration_s": 4.0, "repetitions": 2, "silence_s": 0.5}
+    cfg = tmp_path / "mr.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    ready, paths, report = tmp_path / "ready", tmp_path / "p.npz", tmp_path / "r.json"
+    with JackServer(unique_server_name("bpcm"), fs=44100, period=256, n_capture=9,
+                    n_playback=9) as srv:
+        plant_log = open(tmp_path / "plant.log", "w")
+        plant = subprocess.Popen([*PLANT, "--server", srv.name, "--config", str(cfg),
+                                  "--ready-file", str(ready)], env=srv.env(),
+                                 stdout=plant_log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 60
+            while not ready.exists():
+                assert plant.poll() is None, (tmp_path / "plant.log").read_text()
+                assert time.monotonic() < deadline, "the plant was not ready in 60 s"
+                time.sleep(0.05)
+            ident = subprocess.run([sys.executable, "-m", "bpc_rt", "identify", "--config",
+                                    str(cfg), "--out", str(paths), "--report",
+                                    str(tmp_path / "id.json")],
+                                   env=srv.env(), capture_output=True, text=True, timeout=180)
+            assert ident.returncode == 0, ident.stderr[-3000:] + ident.stdout
+            run = subprocess.run([sys.executable, "-m", "bpc_rt", "control", "--config",
+                                  str(cfg), "--paths", str(paths), "--duration", "12",
+                                  "--report", str(report), "--accept-weak-paths"],
+                                 env=srv.env(), capture_output=True, text=True, timeout=180)
+        finally:
+            plant.terminate()
+            plant.wait(10)
+            plant_log.close()
+    assert "multirate: card 44100 Hz, control 2100 Hz (R = 21)" in ident.stdout
+    assert run.returncode == 0, run.stderr[-3000:] + run.stdout
+    rep = json.loads(report.read_text())
+    mr = rep["backend"]["multirate"]
+    assert rep["rates"] == {"fs": 2100.0, "card_fs": 44100.0, "ratio": 21,
+                            "chain": rep["rates"]["chain"]}
+    assert mr["hold_samples"] == 4 and mr["underruns"] == 0
+    # the whole card callback's thread CPU time, every callback: p99 within a quarter
+    cpu = mr["callback_cpu"]
+    assert cpu["callbacks"] > 1000 and cpu["p99_ms"] <= 0.25 * cpu["period_ms"], cpu
+    # the xruns told to the callback are the host's (late wakes), never its work
+    assert rep["xrun_causes"]["work"] == 0, rep["xrun_causes"]
+    assert rep["tone"]["mean_attenuation_mics_db"] >= 20.0, rep["tone"]

@@ -8,10 +8,8 @@ import pytest
 import yaml
 from conftest import CONFIGS
 
-from bpc_rt.audio.multirate_card import polyphase
 from bpc_rt.config import validate_data
 from bpc_rt.errors import ConfigError
-from bpc_rt.kernels.resample import decimate_block, interpolate_block
 from bpc_rt.multirate import design_chain
 
 # (card rate, ratio, card block): other rates and ratios than the shipped config's,

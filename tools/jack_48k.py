@@ -177,7 +177,7 @@ def main(argv=None) -> int:
                     help="stop the plant before control (forced when I cannot hold the loop)")
     ap.add_argument("--identify-s", type=float, default=6.0, help="identification noise, s")
     ap.add_argument("--ratio", type=int, default=1,
-                    help="multirate: the controller at fs / R (R divides the block)")
+                    help="multirate: the controller at fs / R")
     ap.add_argument("--out", default=None, help="keep the config, paths, reports and logs here")
     ap.add_argument("--json", default=None, help="write the figures here")
     args = ap.parse_args(argv)
@@ -204,8 +204,9 @@ def main(argv=None) -> int:
           f"{plan.n_mics} x {plan.n_sources} in {len(plan.groups)} group(s), "
           f"I = {args.path_taps}, L = {args.filter_taps}, "
           f"{args.variant}{'' if not args.no_normalized else ' (not normalised)'} "
-          f"{args.dtype}, "
-          f"{args.signal}; files in {out}", flush=True)
+          f"{args.dtype}, {args.signal}"
+          + (f", control at {args.fs / args.ratio:g} Hz (R = {args.ratio})"
+             if args.ratio > 1 else "") + f"; files in {out}", flush=True)
     if cut:
         print(f"note: the loop's main peaks come up to {peak} samples late (2 blocks through "
               f"PortAudio and JACK, converters, flight): I = {args.path_taps} cannot hold "
