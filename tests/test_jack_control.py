@@ -239,3 +239,23 @@ def test_multirate_on_jack_at_the_cards_rate(tmp_path):
     # the xruns told to the callback are the host's (late wakes), never its work
     assert rep["xrun_causes"]["work"] == 0, rep["xrun_causes"]
     assert rep["tone"]["mean_attenuation_mics_db"] >= 20.0, rep["tone"]
+
+
+def test_a_card_rate_the_server_does_not_run_is_refused_in_one_line(tmp_path):
+    import yaml
+
+    from bpc_rt.audio.jackd import JackServer, unique_server_name
+    d = yaml.safe_load((CONFIGS / "jack-loopback.yaml").read_text())
+    d["fs"] = 3000
+    d["audio"].update({"fs": 48000, "block": 256})
+    d["control"]["paths"] = "from-plant"
+    cfg = tmp_path / "mr.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    with JackServer(unique_server_name("bpcw"), fs=44100, period=256, n_capture=34,
+                    n_playback=31) as srv:
+        run = subprocess.run([sys.executable, "-m", "bpc_rt", "identify", "--config", str(cfg),
+                              "--out", str(tmp_path / "p.npz")], env=srv.env(),
+                             capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0
+    line = [ln for ln in run.stderr.splitlines() if "does not offer" in ln]
+    assert line and "48000 Hz (it runs at 44100 Hz)" in line[0], run.stderr[-2000:]

@@ -162,8 +162,14 @@ def test_identify_then_control_a_tone_through_the_chain(tmp_path, card_fs, r, bl
     assert qual["backend"]["multirate"]["ratio"] == r
     # against the true plant seen through the same chain (the from-plant model)
     assert max(np.ravel(qual["quality"]["misalignment_vs_plant_db"])) <= -30.0
+    lines = []
     res = run_control(cfg, paths=str(paths), report=str(tmp_path / "c.json"),
-                      out=lambda s: None)
+                      out=lines.append)
+    assert any(ln.startswith(f"multirate: card {card_fs} Hz, control {card_fs / r:g} Hz")
+               for ln in lines)
+    assert any(ln.startswith("causality margin") for ln in lines)
+    seconds = [ln for ln in lines if ln.startswith("t=")]
+    assert seconds and all(ln.endswith(f"at {card_fs / r:g} of {card_fs} Hz") for ln in seconds)
     c = json.loads((tmp_path / "c.json").read_text())
     assert c["rates"]["card_fs"] == card_fs and c["rates"]["ratio"] == r
     assert c["backend"]["multirate"]["atten_db"] >= 60.0

@@ -92,12 +92,25 @@ class DeviceBackend:
         self.latency = latency
         self._stream = None
 
-    def start(self, callback) -> None:
-        with _check(f"opening device {self.device_index} at {self.fs:g} Hz") as sd:
+    def _check_rate(self, sd) -> None:
+        """The card's rate, or DeviceError in one line naming the one the device runs."""
+        try:
             sd.check_input_settings(device=self.device_index, channels=self.n_in,
                                     dtype="float32", samplerate=self.fs)
             sd.check_output_settings(device=self.device_index, channels=self.n_out,
                                      dtype="float32", samplerate=self.fs)
+        except sd.PortAudioError as exc:
+            if "sample rate" not in str(exc).lower():
+                raise
+            have = sd.query_devices(self.device_index)["default_samplerate"]
+            raise DeviceError(f"the card's rate: device {self.device_index} does not offer "
+                              f"{self.fs:g} Hz (it runs at {have:g} Hz); set the card's rate "
+                              f"(audio.fs, or fs at one rate) to {have:g} and the control "
+                              f"rate fs to {have:g} / R") from None
+
+    def start(self, callback) -> None:
+        with _check(f"opening device {self.device_index} at {self.fs:g} Hz") as sd:
+            self._check_rate(sd)
             self._stream = sd.Stream(samplerate=self.fs, blocksize=self.block,
                                      device=(self.device_index, self.device_index),
                                      channels=(self.n_in, self.n_out), dtype="float32",

@@ -328,7 +328,9 @@ class ControlRun:
         self.peak = float(self.engine.blockstat[:, 0].max()) if n else 0.0
         parts = "  ".join(f"{nm} {a:5.1f} dB" for nm, a in zip(names, self.a_int, strict=True))
         line = (f"t={t:6.1f} s  {state}  mics {self.a_mics:5.1f} dB  {parts}  "
-                f"out peak {self.peak:.3f}  xruns {int(self.engine.counters[C_XRUN])}")
+                f"out peak {self.peak:.3f}  xruns {int(self.engine.counters[C_XRUN])}"
+                + (f"  at {self.fs:g} of {self.plan.card_fs:g} Hz" if self.plan.ratio > 1
+                   else ""))
         self.lines.append(line)
         if self.off_power is not None and k > self.n_off:
             self.history.add(t, self.a_mics, self.a_mics_each, self.a_int, self.peak,
@@ -416,6 +418,8 @@ class ControlRun:
             "clipped_samples": int(e.counters[C_CLIPPED]),
             "callback_ms": e.timing_ms(),
             "block_period_ms": 1e3 * self.B / self.fs,
+            "fs": self.fs,
+            "card_fs": self.plan.card_fs or self.fs,
         }
 
     def notify_text(self) -> str:

@@ -84,6 +84,8 @@ def status_rows(st: dict, age: float, state_dir) -> list[tuple[str, str]]:
             rows.append(("tripped", str(st["tripped"])))
     elif st.get("run") == "identify":
         rows.append(("progress", _f(100 * (st.get("progress") or 0), "{:.0f}", " %")))
+    if st.get("card_fs") and st.get("card_fs") != st.get("fs"):
+        rows.append(("rates", f"control {st['fs']:g} Hz, card {st['card_fs']:g} Hz"))
     rows += [
         ("xruns", str(st.get("xruns"))),
         ("callback", f"median {_f(cb.get('median'), '{:.3f}')} ms, p99.9 "
