@@ -153,12 +153,16 @@ class Engine:
         The callback-timing ring covers about this much of the latest stream
         (a power of two of blocks); the all-time maximum is kept beside it, so
         memory does not grow with the length of the run.
+    ref_column : int, optional
+        Take the reference from this input column (one past the card's channels:
+        the primary a multirate card plays at its own rate, decimated like the
+        mics); the engine then plays no primary.
     """
 
     def __init__(self, plan: Plan, controller, primary: PrimarySignal, *,
                  output_limit: float = 1.0, ring_seconds: float = 4.0,
                  timing_seconds: float = 64.0, target=None, error_gain=None,
-                 play_primary: bool = True):
+                 play_primary: bool = True, ref_column: int | None = None):
         B = plan.block
         self._cargs = None      # control_block's arguments (``_bind``), once they all exist
         self.plan = plan
@@ -189,7 +193,11 @@ class Engine:
         # or more times a card block, each call within that budget)
         self._budget = 0.5 * ((plan.card_block / plan.card_fs) if plan.ratio > 1
                               else B / plan.fs)
-        self.ref_in = np.int64(plan.ref_in if plan.reference == "input" else -1)
+        # ref_column: the reference is that input column (a multirate card's decimated
+        # primary, played at the card's rate), one past the card's own channels
+        self.ref_in = np.int64(ref_column if ref_column is not None else
+                               plan.ref_in if plan.reference == "input" else -1)
+        self.n_in = plan.n_in + (1 if ref_column is not None else 0)
         self.limit = output_limit
         M, J = plan.n_mics, plan.n_sources
         self.det = np.zeros(N_DET)
@@ -302,7 +310,7 @@ class Engine:
 
     def warm_up(self) -> None:
         """Compile every kernel of the callback on this run's own arrays, then reset."""
-        indata = np.zeros((self.plan.block, self.plan.n_in), np.float32)
+        indata = np.zeros((self.plan.block, self.n_in), np.float32)
         outdata = np.zeros((self.plan.block, self.plan.n_out), np.float32)
         self.counters[C_ADAPT] = 1
         self.callback(indata, outdata, self.plan.block, None, 0)

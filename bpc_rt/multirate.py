@@ -252,24 +252,29 @@ def chain_impulse(chain: Chain, h_card: np.ndarray, n_taps: int,
     return out
 
 
-def causality_margin(cfg, geo, chain: Chain | None, card_latency_s: float) -> dict:
+def causality_margin(cfg, geo, chain: Chain | None, card_latency_s: float,
+                     reference_decimated: bool | None = None) -> dict:
     """The primary's lead over the controller's way to the mics, s.
 
     ``primary_s``: the primary's flight to the nearest error mic; against it the
     output's way there: the interpolator's delay, the card's
     round-trip latency (``card_latency_s``, as the backend reports it), and the
-    flight from that mic's nearest source. An input reference passes the
-    decimator too (the other half). ``margin_s`` negative: a broadband primary
-    cannot be cancelled there (a tone still can).
+    flight from that mic's nearest source. A reference that passes the
+    decimator (an input, or the primary a multirate card plays at its rate;
+    ``reference_decimated``, default: an input reference) adds its delay.
+    ``margin_s`` negative: a broadband primary cannot be cancelled there (a tone
+    still can).
     """
     c = cfg.acoustics.speed_of_sound
     d_pri = np.linalg.norm(geo.mics[:, None, :] - geo.primary[None, :, :], axis=-1).min(axis=1)
     m = int(np.argmin(d_pri))
     d_sec = float(np.linalg.norm(geo.sources - geo.mics[m], axis=-1).min())
+    if reference_decimated is None:
+        reference_decimated = cfg.signal.reference == "input"
     if chain is None:
         half = 0.0
-    else:       # the interpolator's filter; an input reference's decimator as well
-        half = chain.filter_delay_s * (1 if cfg.signal.reference != "input" else 2)
+    else:       # the interpolator's filter; a decimated reference's decimator as well
+        half = chain.filter_delay_s * (2 if reference_decimated else 1)
     parts = {"primary_s": float(d_pri[m] / c), "chain_s": half,
              "card_latency_s": float(card_latency_s), "secondary_s": d_sec / c}
     parts["margin_s"] = (parts["primary_s"] - parts["chain_s"] - parts["card_latency_s"]
@@ -294,4 +299,6 @@ def margin_for(cfg, geo, backend) -> dict:
     lat = float(getattr(backend, "latency_s", 0.0) or 0.0)
     if cfg.audio.backend == "loopback":
         lat += cfg.loopback.converter_delay / cfg.card_fs
-    return causality_margin(cfg, geo, getattr(backend, "chain", None), lat)
+    return causality_margin(cfg, geo, getattr(backend, "chain", None), lat,
+                            cfg.signal.reference == "input"
+                            or bool(getattr(backend, "plays_primary", False)))

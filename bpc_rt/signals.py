@@ -83,14 +83,16 @@ def _read_wav(path: str, fs: float) -> np.ndarray:
     return data
 
 
-def make_primary(sig, fs: float) -> PrimarySignal:
-    """The PrimarySignal of a validated ``SignalConfig``."""
+def make_primary(sig, fs: float, table_scale: int = 1) -> PrimarySignal:
+    """The PrimarySignal of a validated ``SignalConfig`` at ``fs`` (a noise table
+    ``table_scale`` times the usual length: at a card's rate, the same duration)."""
     if sig.kind == "tone":
         return PrimarySignal(KIND_TONE, np.zeros(1), sig.frequency_hz / fs, sig.level,
                              f"tone {sig.frequency_hz:g} Hz, peak {sig.level:g}", True,
                              sig.frequency_hz)
     if sig.kind == "noise":
-        table = band_noise(_NOISE_TABLE, fs, sig.band_hz, sig.level, sig.seed)
+        table = band_noise(_NOISE_TABLE * int(table_scale), fs, sig.band_hz, sig.level,
+                           sig.seed)
         return PrimarySignal(KIND_TABLE, table, 0.0, 1.0,
                              f"white noise {sig.band_hz[0]:g}-{sig.band_hz[1]:g} Hz, "
                              f"rms {sig.level:g}", False, 0.0)

@@ -196,7 +196,7 @@ def test_multirate_on_jack_at_the_cards_rate(tmp_path):
                        "outputs": {"sources": "1-8", "primary": 9}})
     d["acoustics"].update({"ir_taps": 128, "ir_fft_size": 4096})
     d["control"].update({"path_taps": 96, "off_s": 1.0, "measure_s": 3.0})
-    d["identify"] = {"duration_s": 4.0, "repetitions": 2, "silence_s": 0.5}
+    d["identify"] = {"duration_s": 3.0, "repetitions": 2, "silence_s": 0.5}
     cfg = tmp_path / "mr.yaml"
     cfg.write_text(yaml.safe_dump(d))
     ready, paths, report = tmp_path / "ready", tmp_path / "p.npz", tmp_path / "r.json"
@@ -219,7 +219,7 @@ def test_multirate_on_jack_at_the_cards_rate(tmp_path):
                                    env=srv.env(), capture_output=True, text=True, timeout=180)
             assert ident.returncode == 0, ident.stderr[-3000:] + ident.stdout
             run = subprocess.run([sys.executable, "-m", "bpc_rt", "control", "--config",
-                                  str(cfg), "--paths", str(paths), "--duration", "12",
+                                  str(cfg), "--paths", str(paths), "--duration", "8",
                                   "--report", str(report), "--accept-weak-paths"],
                                  env=srv.env(), capture_output=True, text=True, timeout=180)
         finally:

@@ -200,3 +200,41 @@ def test_a_target_at_the_card_rate_is_resampled_once(tmp_path):
     assert t.mics.shape == direct.mics.shape
     err = np.abs(t.mics - direct.mics).max() / np.abs(direct.mics).max()
     assert err < 1e-3, err
+
+
+def test_the_card_plays_the_primary_at_its_rate():
+    """A tone played by the card at 48 kHz is the exact sinusoid there (not an
+    interpolated one), and the engine's extra input column is that command through
+    the decimator: the tone times the filter's response at its frequency."""
+    import scipy.signal as ss
+
+    from bpc_rt.audio.multirate_card import MultirateCard
+    from bpc_rt.signals import make_primary
+    card_fs, r, block, f0, level = 48000, 20, 256, 300.0, 0.5
+    chain = design_chain(card_fs, card_fs / r, (f0, f0), block=block)
+    sig = validate_data(_multirate_cfg(signal={"frequency_hz": f0, "level": level})).signal
+    card = _Card(block, 3)
+    mc = MultirateCard(card, chain, primary=make_primary(sig, card_fs), pri_out=2)
+    assert mc.plays_primary
+    seen = []
+
+    def engine(indata, outdata, frames, time_info, status):
+        assert indata.shape[1] == 4                        # the card's 3 and the command
+        seen.append(indata[:, 3].copy())
+        outdata[:] = 0.0
+    mc.start(engine)
+    n_blocks = 200
+    out = np.zeros((n_blocks * block, 3), np.float32)
+    for b in range(n_blocks):
+        card.callback(np.zeros((block, 3), np.float32), out[b * block:(b + 1) * block],
+                      block, None, 0)
+    t = np.arange(n_blocks * block)
+    exact = level * np.sin(2 * np.pi * f0 / card_fs * t)
+    assert np.abs(out[:, 2] - exact).max() < 1e-6
+    assert np.abs(out[:, :2]).max() == 0.0
+    x = np.concatenate(seen).astype(np.float64)[400:]
+    k = np.arange(400, 400 + len(x))
+    tk = k * r + r - 1                                      # each control sample's instant
+    _, resp = ss.freqz(chain.h, worN=[f0], fs=card_fs)
+    ref = level * abs(resp[0]) * np.sin(2 * np.pi * f0 / card_fs * tk + np.angle(resp[0]))
+    assert np.abs(x - ref).max() < 1e-4 * level

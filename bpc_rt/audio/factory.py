@@ -5,11 +5,13 @@ from __future__ import annotations
 __all__ = ["make_backend"]
 
 
-def make_backend(cfg, geo, plan, primary):
+def make_backend(cfg, geo, plan, primary, card_primary=None):
     """A started-nowhere backend for ``cfg.audio.backend`` (sounddevice imported only here).
 
     In a multirate run (:mod:`bpc_rt.multirate`) the card runs at the card's rate and
-    a :class:`~bpc_rt.audio.multirate_card.MultirateCard` over it at the control rate.
+    a :class:`~bpc_rt.audio.multirate_card.MultirateCard` over it at the control rate;
+    with ``card_primary`` (a PrimarySignal at the card's rate) that card plays it on
+    ``plan.pri_out`` and gives it, decimated, as one more input column.
     """
     if plan.ratio == 1:
         return _card(cfg, geo, plan, primary)
@@ -19,7 +21,8 @@ def make_backend(cfg, geo, plan, primary):
     from .multirate_card import MultirateCard
     chain = chain_for(cfg)
     card_plan = dataclasses.replace(plan, fs=chain.card_fs, block=cfg.audio.block)
-    return MultirateCard(_card(cfg, geo, card_plan, primary), chain)
+    return MultirateCard(_card(cfg, geo, card_plan, primary), chain, primary=card_primary,
+                         pri_out=plan.pri_out)
 
 
 def _card(cfg, geo, plan, primary):

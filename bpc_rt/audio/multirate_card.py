@@ -12,8 +12,9 @@ import time
 
 import numpy as np
 
+from ..kernels.engine_io import gen_primary
 from ..kernels.resample import (append_columns, decimate_block, interpolate_block,
-                                shift_columns, shift_rows)
+                                put_column, shift_columns, shift_rows, widen)
 from ..multirate import Chain
 
 __all__ = ["MultirateCard"]
@@ -39,9 +40,15 @@ class MultirateCard:
     engine) is kept in a preallocated ring (:meth:`cpu_percentiles`);
     ``underruns`` counts card blocks that needed a control output not yet made
     (none, by the hold's choice; checked, not assumed).
+
+    With ``primary`` (a PrimarySignal at the card's rate) the card plays it on
+    output ``pri_out`` itself, and the engine's input blocks have one more
+    column: that command through the same decimator as the mics (the engine's
+    reference, ``Engine(ref_column=card.n_in)``).
     """
 
-    def __init__(self, card, chain: Chain, *, timing_blocks: int = 1 << 16):
+    def __init__(self, card, chain: Chain, *, primary=None, pri_out: int = -1,
+                 timing_blocks: int = 1 << 16):
         r = chain.ratio
         if card.block < r:
             raise ValueError(f"card block {card.block} is shorter than R = {r}")
@@ -58,8 +65,16 @@ class MultirateCard:
         if self.block > card.block // r:
             raise ValueError(f"control block {self.block} is longer than a card block "
                              f"{card.block} holds at R = {r}")
-        self._dhist = np.zeros((self.n_in, len(chain.h) - 1 + card.block))
-        self._fin = np.zeros((self.block + most, self.n_in), np.float32)
+        self._primary = primary if primary is not None and pri_out >= 0 else None
+        self._pri_out = int(pri_out)
+        n_dec = self.n_in + (1 if self._primary is not None else 0)
+        self._wide = np.zeros((card.block, n_dec), np.float32)     # the card's, + command
+        self._cmd = np.zeros(card.block)
+        self._sig = np.zeros(2)
+        if self._primary is not None:
+            self._ptable = np.ascontiguousarray(self._primary.table, dtype=np.float64)
+        self._dhist = np.zeros((n_dec, len(chain.h) - 1 + card.block))
+        self._fin = np.zeros((self.block + most, n_dec), np.float32)
         self._yh = np.zeros((self.n_out, nq + 2 * self.block + 2 * most))
         self._out = np.zeros((self.block, self.n_out), np.float32)
         self._acc = np.zeros(r)
@@ -79,6 +94,7 @@ class MultirateCard:
         self._dhist[:] = 0.0
         self._yh[:] = 0.0
         self._n0 = 0                        # the next card block's first card sample
+        self._sig[:] = 0.0                  # the card-rate primary's phase
         self._nin = 0                       # decimated samples waiting in _fin
         nq = self._poly.shape[0]
         # column 0 of _yh is control output kbase; those before sample 0 are zeros
@@ -93,11 +109,22 @@ class MultirateCard:
     def latency_s(self) -> float:
         return self.card.latency_s
 
+    @property
+    def plays_primary(self) -> bool:
+        """The card plays the primary at its own rate (see the class docstring)."""
+        return self._primary is not None
+
     def _run(self, indata, outdata, status):
         r, nq = self.chain.ratio, self._poly.shape[0]
         n0, bc = self._n0, self.card.block
         s0 = (r - 1 - n0) % r
-        self._nin += decimate_block(indata, self._dhist, self._hrev, r, s0, self._fin,
+        src = indata
+        if self._primary is not None:
+            p = self._primary
+            gen_primary(self._cmd, self._sig, p.kind, self._ptable, p.freq_norm, p.level)
+            widen(indata, self._cmd, self._wide)
+            src = self._wide
+        self._nin += decimate_block(src, self._dhist, self._hrev, r, s0, self._fin,
                                     self._nin)
         b = self.block
         while self._nin >= b:
@@ -114,6 +141,8 @@ class MultirateCard:
         if (start + bc - 1) // r >= self._made:
             self.underruns += 1
         interpolate_block(self._yh, self._poly, m - self._kbase, p, outdata, self._acc)
+        if self._primary is not None:
+            put_column(outdata, self._pri_out, self._cmd)
         self._n0 = n0 + bc
         keep = (self._n0 - self.chain.hold * r) // r - (nq - 1)    # the oldest still needed
         drop = keep - self._kbase

@@ -13,8 +13,8 @@ from numba import njit
 
 from ._jit import FAST
 
-__all__ = ["append_columns", "decimate_block", "interpolate_block", "shift_columns",
-           "shift_rows"]
+__all__ = ["append_columns", "decimate_block", "interpolate_block", "put_column",
+           "shift_columns", "shift_rows", "widen"]
 
 
 @njit(**FAST)
@@ -122,3 +122,20 @@ def shift_rows(a, s, n):
     for i in range(n):
         for c in range(a.shape[1]):
             a[i, c] = a[s + i, c]
+
+
+@njit(**FAST)
+def widen(card, col, out):
+    """``out[:, :C] = card`` ((T, C)) and ``out[:, C] = col`` ((T,))."""
+    nt, ch = card.shape
+    for t in range(nt):
+        for c in range(ch):
+            out[t, c] = card[t, c]
+        out[t, ch] = col[t]
+
+
+@njit(**FAST)
+def put_column(out, k, col):
+    """``out[:, k] = col``."""
+    for t in range(out.shape[0]):
+        out[t, k] = col[t]

@@ -93,7 +93,8 @@ def run_control(cfg, *, paths=None, duration=None, report=None, out=None, backen
                          target=target, trust_paths=trust_paths,
                          accept_weak_paths=accept_weak_paths)
         plan, c = run.plan, cfg.control
-        be = backend or make_backend(cfg, run.geo, plan, run.primary)
+        be = backend or make_backend(cfg, run.geo, plan, run.primary,
+                                     card_primary=run.card_primary)
         out(f"control: {plan.n_mics} mics x {plan.n_sources} sources in {len(plan.groups)} "
             f"group(s), I={run.g_hat.shape[-1]}, L={c.filter_taps}, fs={plan.fs:g} Hz, "
             + (f"card {plan.card_fs:g} Hz (R = {plan.ratio}), " if plan.ratio > 1 else "")

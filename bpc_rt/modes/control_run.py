@@ -176,10 +176,18 @@ class ControlRun:
         self.n_off = int(np.ceil(c.off_s * fs / B))
         measure_s = c.measure_s if forever else min(c.measure_s, duration - c.off_s - c.fade_s)
         measure_n = int(measure_s * fs)
+        # a multirate card plays the primary at its own rate; the reference is that
+        # command decimated like the mics (docs/multirate.md)
+        self.card_primary = None
+        if plan.ratio > 1 and target is None and plan.pri_out >= 0 and \
+                plan.reference == "internal":
+            self.card_primary = make_primary(cfg.signal, plan.card_fs, table_scale=4)
         self.engine = Engine(plan, self.ctl, primary, output_limit=c.output_limit,
                              ring_seconds=4.0,
                              target=None if target is None else target.pressure,
-                             play_primary=target is None, error_gain=gain)
+                             play_primary=target is None and self.card_primary is None,
+                             error_gain=gain,
+                             ref_column=plan.n_in if self.card_primary is not None else None)
         t_warm = time.perf_counter()
         self.ctl.warm_up()
         with SlowNotice("compiling the control callback (first run after an install or an "
