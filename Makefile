@@ -30,8 +30,11 @@ run: $(BIN)/.installed-run
 freq: $(BIN)/.installed-run
 	$(BIN)/bpc-rt simulate freq --config configs/paper-sim.yaml --out $(OUT)/freq
 
+# the tests that stream against the wall clock (-m realtime) run alone; the rest on
+# two workers
 test: $(BIN)/.installed-test
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q -n 2 -m "not realtime" --durations=10
+	$(BIN)/python -m pytest -q -m realtime --durations=10
 
 bench: $(BIN)/.installed-test
 	$(BIN)/python tools/bench_kernel.py --json $(OUT)/bench_kernel.json
