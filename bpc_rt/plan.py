@@ -6,6 +6,7 @@ all as 0-based int64 arrays ready for the jitted engine.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,6 +76,13 @@ class Plan:
     @property
     def n_interior(self) -> int:
         return len(self.int_in)
+
+    def card_plan(self) -> Plan:
+        """This plan at the card's rate and block (itself at one rate): what the card
+        and its simulated plant run at in a multirate run."""
+        if self.ratio == 1:
+            return self
+        return dataclasses.replace(self, fs=self.card_fs, block=self.card_block)
 
     def describe(self) -> dict:
         """The channel maps as a user reads them (numbered from 1)."""

@@ -15,13 +15,10 @@ def make_backend(cfg, geo, plan, primary, card_primary=None):
     """
     if plan.ratio == 1:
         return _card(cfg, geo, plan, primary)
-    import dataclasses
-
     from ..multirate import chain_for
     from .multirate_card import MultirateCard
     chain = chain_for(cfg)
-    card_plan = dataclasses.replace(plan, fs=chain.card_fs, block=cfg.audio.block)
-    return MultirateCard(_card(cfg, geo, card_plan, primary), chain, primary=card_primary,
+    return MultirateCard(_card(cfg, geo, plan.card_plan(), primary), chain, primary=card_primary,
                          pri_out=plan.pri_out)
 
 

@@ -106,9 +106,7 @@ def plant_from_config(path):
         geo = build_geometry(cfg.geometry)
         plan = make_plan(cfg, geo)
         primary = make_primary(cfg.signal, plan.fs)
-        if plan.ratio > 1:
-            import dataclasses
-            plan = dataclasses.replace(plan, fs=plan.card_fs, block=cfg.audio.block)
+        plan = plan.card_plan()
         plant = build_plant(cfg, geo, plan, primary)
     except BpcError as exc:
         raise SystemExit(f"jack_plant: {type(exc).__name__}: {exc}") from None

@@ -75,6 +75,7 @@ class MultirateCard:
             self._ptable = np.ascontiguousarray(self._primary.table, dtype=np.float64)
         self._dhist = np.zeros((n_dec, len(chain.h) - 1 + card.block))
         self._fin = np.zeros((self.block + most, n_dec), np.float32)
+        self._fin_block = self._fin[:self.block]       # the engine's input, a fixed view
         self._yh = np.zeros((self.n_out, nq + 2 * self.block + 2 * most))
         self._out = np.zeros((self.block, self.n_out), np.float32)
         self._acc = np.zeros(r)
@@ -129,7 +130,7 @@ class MultirateCard:
         b = self.block
         while self._nin >= b:
             if self._cb is not None:
-                self._cb(self._fin[:b], self._out, b, self._time_info, status)
+                self._cb(self._fin_block, self._out, b, self._time_info, status)
             status = 0
             append_columns(self._yh, self._out, self._made - self._kbase)
             self._made += b
@@ -155,7 +156,7 @@ class MultirateCard:
         self._time_info = time_info
         if frames != self.card.block:
             outdata.fill(0.0)
-            self._cb(self._fin[:self.block], self._out, 0, time_info, status)   # counted bad
+            self._cb(self._fin_block, self._out, 0, time_info, status)   # counted bad
         else:
             self._run(indata, outdata, status)
         self._cpu[self._k % self._cpu.shape[0]] = self._clock() - u0

@@ -169,10 +169,13 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
     c = min(cfg.acoustics.speed_of_sound, lb.plant_speed_of_sound or math.inf)
     flight = (g.sphere_radius + g.source_radius) / c * cfg.fs
     loop = lb.latency_blocks * cfg.audio.block + lb.converter_delay
-    r = cfg.ratio
-    if r > 1:   # card samples to control samples; the chain's filters and its hold
-        hold = cfg.block if cfg.audio.block % (r * cfg.block) else 0
-        loop = math.ceil(loop / r) + hold + 4
+    if cfg.ratio > 1:   # card samples to control samples, and the chain's delay
+        from ..multirate import chain_for
+        try:
+            chain_s = chain_for(cfg).delay_s
+        except ConfigError:
+            return                              # said by _multirate_checks
+        loop = math.ceil(loop / cfg.ratio + chain_s * cfg.fs)
     if not math.isfinite(flight) or flight > 1e9:
         errors.append(f"geometry.source_radius: {g.source_radius:g} m puts the sources "
                       f"{flight:.3g} samples of flight away; no model holds that")
@@ -182,7 +185,9 @@ def _delay_checks(cfg: Config, errors: list[str]) -> None:
     if peak + PEAK_MARGIN_TAPS > taps:
         errors.append(f"control.path_taps: {taps} taps cannot hold the paths, whose main peaks "
                       f"come up to {peak} samples late (loop delay loopback.latency_blocks x "
-                      f"audio.block + loopback.converter_delay = {loop}, plus {flight:.1f} "
+                      f"audio.block + loopback.converter_delay"
+                      f"{' at the control rate, plus the chain' if cfg.ratio > 1 else ''} = "
+                      f"{loop}, plus {flight:.1f} "
                       f"of flight); use at least {peak + PEAK_MARGIN_TAPS}")
     plant_peak = math.ceil(lb.converter_delay / cfg.ratio + flight)
     if plant_peak + PEAK_MARGIN_TAPS > cfg.acoustics.ir_taps:
